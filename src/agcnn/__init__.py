@@ -1,0 +1,3 @@
+"""agcnn: Attentional-GCNN pedestrian trajectory prediction (Li et al., ICRA 2021)."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,181 @@
+"""Command-line interface: ``agcnn {info,download,train,evaluate,predict,...}``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from . import __version__
+from .data import DATA_ENV, PHASES, SPLITS, DataError, load_split, resolve_data_root
+
+
+def _add_data(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", help=f"ETH/UCY root holding <split>/{{train,val,test}}/ (default: ${DATA_ENV})")
+
+
+def _splits(value: str) -> list[str]:
+    names = list(SPLITS) if value == "all" else value.split(",")
+    unknown = [n for n in names if n not in SPLITS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown split(s) {unknown}; choose from {SPLITS} or 'all'")
+    return names
+
+
+def cmd_info(args: argparse.Namespace) -> None:
+    if args.checkpoint:
+        from .checkpoint import load_checkpoint
+        from .model import count_parameters
+
+        model, meta = load_checkpoint(args.checkpoint)
+        print(f"checkpoint      {args.checkpoint}")
+        print(f"parameters      {count_parameters(model)}")
+        for key in ("model_config", "train_config", "epoch", "val", "test", "alpha_search", "data_fingerprint",
+                    "library_version"):
+            if key in meta:
+                print(f"{key:<15} {json.dumps(meta[key])}")
+        return
+    root = resolve_data_root(args.data)
+    print(f"data root {root}  (obs {args.obs_len}, pred {args.pred_len})")
+    print(f"{'split':<7}" + "".join(f"{p + ' scenes/peds':>22}" for p in PHASES))
+    for split in args.splits:
+        cells = []
+        for phase in PHASES:
+            scenes = load_split(root, split, phase, args.obs_len, args.pred_len)
+            cells.append(f"{len(scenes):>10}/{scenes.num_peds:<11}")
+        print(f"{split:<7}" + "".join(cells))
+
+
+def cmd_download(args: argparse.Namespace) -> None:
+    from .download import download_eth_ucy
+
+    path = download_eth_ucy(Path(args.out))
+    print(f"ETH/UCY splits in {path}; use --data {path} or export {DATA_ENV}={path}")
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from .pipeline import train_and_ship
+
+    torch.set_num_threads(args.threads)
+    root = resolve_data_root(args.data)
+    for split in args.splits:
+        train_and_ship(
+            root,
+            split,
+            head=args.head,
+            variant=args.variant,
+            epochs=args.epochs,
+            seed=args.seed,
+            alphas=args.alpha,
+            alpha_epochs=args.alpha_epochs,
+            out_dir=Path(args.out),
+            ship=args.ship,
+            resume=not args.no_resume,
+            limit_scenes=args.limit_scenes,
+        )
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from .report import evaluate_table, format_table
+
+    torch.set_num_threads(args.threads)
+    root = resolve_data_root(args.data)
+    results = evaluate_table(
+        root,
+        args.splits,
+        models=args.models,
+        anchors=args.anchors,
+        seeds=tuple(args.seeds),
+        sampler=args.sampler,
+        num_samples=args.samples,
+    )
+    print(format_table(results))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
+def cmd_predict(args: argparse.Namespace) -> None:
+    from .predict import run_predict
+
+    run_predict(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="agcnn", description="Attentional-GCNN pedestrian trajectory prediction")
+    parser.add_argument("--version", action="version", version=__version__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="scene/pedestrian counts per split, or a checkpoint's details")
+    _add_data(p)
+    p.add_argument("--splits", type=_splits, default=list(SPLITS), help="comma list or 'all'")
+    p.add_argument("--obs-len", type=int, default=8)
+    p.add_argument("--pred-len", type=int, default=12)
+    p.add_argument("--checkpoint", help="checkpoint file or shipped model name (e.g. zara1-probabilistic)")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet)")
+    p.add_argument("--out", default="data/eth_ucy")
+    p.set_defaults(func=cmd_download)
+
+    p = sub.add_parser("train", help="train one model per split; keeps the best-on-validation checkpoint")
+    _add_data(p)
+    p.add_argument("--splits", type=_splits, default=["zara1"], help="comma list or 'all'")
+    p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic")
+    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal"], default="agcnn",
+                   help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
+                        "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation)")
+    p.add_argument("--epochs", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--alpha", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
+                   help="L_cde α; several values are searched on validation (deterministic head)")
+    p.add_argument("--alpha-epochs", type=int, default=30, help="epochs of each α-search run")
+    p.add_argument("--out", default="runs", help="folder for run directories")
+    p.add_argument("--ship", action="store_true", help="copy the final checkpoint into the package's pretrained/")
+    p.add_argument("--no-resume", action="store_true", help="start over even if a run directory exists")
+    p.add_argument("--limit-scenes", type=int, help="use only the first scenes (smoke tests)")
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="Table 1: baselines, Social-STGCNN weights and our models on ETH/UCY")
+    _add_data(p)
+    p.add_argument("--splits", type=_splits, default=list(SPLITS))
+    p.add_argument("--models", default="pretrained", help="'pretrained' (shipped) or a folder of <split>-<name>.pt")
+    p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--sampler", choices=["mc", "qmc"], default="mc")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")
+    p.add_argument("--input", help="'frame ped_id x y' file; default: the built-in demo scene")
+    p.add_argument("--model", default="zara1-probabilistic", help="checkpoint file or shipped model name")
+    p.add_argument("--start-frame", type=float,
+                   help="observe the T_obs frames from this one (and score against the following ones); "
+                        "default: the file's last T_obs frames")
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--sampler", choices=["mc", "qmc"], default="mc")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="prediction", help="output prefix: writes PREFIX.csv, PREFIX.json, PREFIX.png")
+    p.set_defaults(func=cmd_predict)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (DataError, FileNotFoundError, ValueError) as error:
+        print(f"agcnn {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""Bivariate Gaussians per prediction step: parameters, log-density and sampling.
+
+The probabilistic head emits, per pedestrian and step, a Gaussian over the
+*displacement* of that step: (μx, μy, log σx, log σy, r) with ρ = tanh(r).
+Positions are the running sum of displacements from the last observed position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch.nn.functional import softplus
+
+SAMPLERS = ("mc", "qmc")
+_LOG_2PI = math.log(2 * math.pi)
+
+
+@dataclass
+class StepGaussians:
+    """Per-step displacement Gaussians, each field (..., T_pred, N) or (..., T_pred, N, 2)."""
+
+    mean: torch.Tensor  # (..., 2)
+    log_sigma: torch.Tensor  # (..., 2)
+    rho_raw: torch.Tensor  # (...), ρ = tanh(rho_raw)
+
+    @classmethod
+    def from_raw(cls, raw: torch.Tensor) -> "StepGaussians":
+        """Split the probabilistic head's (..., 5) output."""
+        return cls(raw[..., 0:2], raw[..., 2:4], raw[..., 4])
+
+    @property
+    def sigma(self) -> torch.Tensor:
+        return self.log_sigma.exp()
+
+    @property
+    def rho(self) -> torch.Tensor:
+        return torch.tanh(self.rho_raw)
+
+    def log_one_minus_rho2(self) -> torch.Tensor:
+        """log(1 - tanh(r)²) = -2 log cosh r, evaluated without cancellation as |ρ| → 1."""
+        r = self.rho_raw.abs()
+        return -2.0 * (r + softplus(-2.0 * r) - math.log(2.0))
+
+    def covariance(self) -> torch.Tensor:
+        """(..., 2, 2) covariance matrices."""
+        sx, sy = self.sigma.unbind(-1)
+        cross = self.rho * sx * sy
+        return torch.stack([torch.stack([sx * sx, cross], -1), torch.stack([cross, sy * sy], -1)], -2)
+
+    def nll(self, target: torch.Tensor) -> torch.Tensor:
+        """Negative log-density of (..., 2) displacements; finite for tiny σ and |ρ| → 1."""
+        a, b = ((target - self.mean) / self.sigma).unbind(-1)
+        rho = self.rho
+        log_det_term = self.log_one_minus_rho2()
+        mahalanobis = (a - rho * b) ** 2 * torch.exp(-log_det_term) + b**2
+        return _LOG_2PI + self.log_sigma.sum(-1) + 0.5 * log_det_term + 0.5 * mahalanobis
+
+    def transform(self, normal: torch.Tensor) -> torch.Tensor:
+        """Map standard normal draws (K, ..., 2) to displacement samples via the Cholesky factor."""
+        sx, sy = self.sigma.unbind(-1)
+        z1, z2 = normal.unbind(-1)
+        dx = sx * z1
+        dy = sy * (self.rho * z1 + torch.exp(0.5 * self.log_one_minus_rho2()) * z2)
+        return self.mean + torch.stack([dx, dy], -1)
+
+
+def standard_normal(
+    num_samples: int, shape: tuple[int, ...], sampler: str = "mc", generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """(num_samples, *shape) standard normal draws, Monte-Carlo or scrambled-Sobol quasi-Monte-Carlo.
+
+    For ``qmc`` each of the ``num_samples`` draws is one point of a scrambled
+    Sobol sequence over all of ``shape`` (so the K samples of a scene are spread
+    jointly), mapped through the inverse normal CDF.
+    """
+    if sampler == "mc":
+        return torch.randn((num_samples, *shape), generator=generator)
+    if sampler == "qmc":
+        dim = math.prod(shape)
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+        chunks = []
+        for begin in range(0, dim, 21201):  # SobolEngine's maximum dimension
+            engine = torch.quasirandom.SobolEngine(min(21201, dim - begin), scramble=True, seed=seed + begin)
+            chunks.append(engine.draw(num_samples, dtype=torch.float64))
+        uniform = torch.cat(chunks, dim=1).clamp(1e-7, 1 - 1e-7)
+        return (math.sqrt(2.0) * torch.erfinv(2.0 * uniform - 1.0)).float().reshape(num_samples, *shape)
+    raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
+
+
+def sample_displacements(
+    gaussians: StepGaussians, num_samples: int, sampler: str = "mc", generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """(K, ..., T_pred, N, 2) displacement samples, independent per step and pedestrian."""
+    normal = standard_normal(num_samples, tuple(gaussians.mean.shape), sampler, generator)
+    return gaussians.transform(normal)

@@ -1,0 +1,93 @@
+"""Spatio-temporal scene graph: node features and normalised adjacency per timestep.
+
+Nodes are per-step displacements (zero at the first observed step). Edge kernels:
+
+``npa``          Near Pedestrian Attention, what the paper's text means: for each
+                 pedestrian a softmax over the *other* pedestrians of ``-d_ij``
+                 (Euclidean distance at that step), so closer neighbours get more
+                 attention. Rows sum to 1 (0 for a pedestrian alone).
+``npa-literal``  the paper's Eq. 2 as printed, softmax of ``+d_ij``: farther
+                 neighbours get more attention. Kept only as an ablation.
+``stgcnn``       Social-STGCNN's kernel ``1 / ||v_i - v_j||`` of the displacements
+                 (0 where they coincide), the baseline.
+
+Normalisations:
+
+``symmetric``    D̃^-1/2 (A + I) D̃^-1/2, the paper's Eq. 3 (Kipf & Welling).
+``laplacian``    I - D̃^-1/2 (A + I) D̃^-1/2, what the Social-STGCNN reference code
+                 actually feeds its network (NetworkX's normalised Laplacian of the
+                 graph with unit self-loops); needed to reproduce its weights.
+
+Edge cases, all finite: a pedestrian alone has Â = [1] (``symmetric``) or [0]
+(``laplacian``); coincident pedestrians have distance 0 and share attention
+equally under ``npa``; padded slots have all-zero rows and columns.
+"""
+
+from __future__ import annotations
+
+import torch
+
+KERNELS = ("npa", "npa-literal", "stgcnn")
+NORMALISATIONS = ("symmetric", "laplacian")
+
+
+def displacements(positions: torch.Tensor) -> torch.Tensor:
+    """(..., T, 2) absolute positions → (..., T, 2) per-step displacements, first step zero."""
+    return torch.cat([torch.zeros_like(positions[..., :1, :]), positions.diff(dim=-2)], dim=-2)
+
+
+def _pairwise_distance(points: torch.Tensor) -> torch.Tensor:
+    """(..., N, 2) → (..., N, N) exact Euclidean distances (no matmul shortcut: 0 stays 0)."""
+    return torch.cdist(points, points, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+def edge_weights(positions: torch.Tensor, mask: torch.Tensor, kernel: str) -> torch.Tensor:
+    """Raw edge weights A (B, T, N, N), zero diagonal and zero for padded slots.
+
+    ``positions`` (B, N, T, 2) absolute observed positions, ``mask`` (B, N) bool.
+    """
+    pos = positions.transpose(1, 2)  # (B, T, N, 2)
+    count = pos.shape[2]
+    valid = mask[:, None, :, None] & mask[:, None, None, :]
+    valid = valid & ~torch.eye(count, dtype=torch.bool, device=pos.device)
+    if kernel in ("npa", "npa-literal"):
+        dist = _pairwise_distance(pos)
+        logits = -dist if kernel == "npa" else dist
+        logits = logits.masked_fill(~valid, float("-inf"))
+        # rows without any neighbour are all -inf: softmax would give NaN, so give them 0
+        has_neighbour = valid.any(dim=-1, keepdim=True)
+        weights = torch.softmax(logits.masked_fill(~has_neighbour, 0.0), dim=-1)
+        return weights.masked_fill(~valid, 0.0)
+    if kernel == "stgcnn":
+        vel = displacements(positions).transpose(1, 2)
+        dist = _pairwise_distance(vel)
+        nonzero = valid & (dist > 0)
+        return torch.where(nonzero, 1.0 / dist.masked_fill(~nonzero, 1.0), torch.zeros_like(dist))
+    raise ValueError(f"unknown graph kernel {kernel!r}; choose from {KERNELS}")
+
+
+def normalise(weights: torch.Tensor, mask: torch.Tensor, normalisation: str = "symmetric") -> torch.Tensor:
+    """Â = D̃^-1/2 (A + I) D̃^-1/2 over the valid nodes (or I - Â for ``laplacian``)."""
+    eye = torch.diag_embed(mask.to(weights.dtype))[:, None]  # (B, 1, N, N), zero on padding
+    with_loops = weights + eye
+    degree = with_loops.sum(dim=-1)
+    inv_sqrt = torch.where(degree > 0, degree.clamp(min=1e-12).rsqrt(), torch.zeros_like(degree))
+    adjacency = inv_sqrt[..., :, None] * with_loops * inv_sqrt[..., None, :]
+    if normalisation == "symmetric":
+        return adjacency
+    if normalisation == "laplacian":
+        return eye - adjacency
+    raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
+
+
+def build_graph(
+    positions: torch.Tensor, mask: torch.Tensor, kernel: str = "npa", normalisation: str = "symmetric"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Node features V (B, 2, T, N) and adjacency Â (B, T, N, N) of observed scenes.
+
+    ``positions`` (B, N, T, 2) absolute, ``mask`` (B, N) bool; padded slots may hold anything.
+    """
+    positions = positions * mask[:, :, None, None]
+    nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
+    adjacency = normalise(edge_weights(positions, mask, kernel), mask, normalisation)
+    return nodes, adjacency

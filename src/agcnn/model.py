@@ -1,0 +1,138 @@
+"""Attentional-GCNN: one ST-GCNN layer embeds the scene graph, TXP-CNN extrapolates in time.
+
+Tensors are batched scenes padded to N pedestrians: features (B, C, T, N), adjacency
+(B, T, N, N) and a (B, N) mask. Every layer re-zeros padded slots, and batch norm
+takes its statistics over real pedestrians only, so a scene gives the same output
+alone or inside a padded batch.
+
+Layout follows the Social-STGCNN reference so that its published weights load
+unchanged (see ``anchors.py``), including its quirk of *reshaping* (not
+transposing) (C, T) ↔ (T, C) between the two stages; for a trained model this is
+only a fixed relabelling of features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+HEADS = {"probabilistic": 5, "deterministic": 2}  # μx, μy, log σx, log σy, atanh ρ | x, y
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    head: str = "probabilistic"
+    obs_len: int = 8
+    pred_len: int = 12
+    kernel_size: int = 3
+    txp_layers: int = 5  # first TXP conv + residual convs, before the output conv
+    equivariant: bool = False  # TXP kernels (3, 1): no mixing across the pedestrian axis
+    graph_kernel: str = "npa"
+    normalisation: str = "symmetric"
+    dropout: float = 0.0
+
+    @property
+    def out_channels(self) -> int:
+        return HEADS[self.head]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class MaskedBatchNorm(nn.Module):
+    """BatchNorm2d over (B, C, T, N) whose statistics ignore padded pedestrians.
+
+    Parameter and buffer names match ``nn.BatchNorm2d`` so state dicts load.
+    """
+
+    def __init__(self, channels: int, momentum: float = 0.1, eps: float = 1e-5):
+        super().__init__()
+        self.momentum, self.eps = momentum, eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.register_buffer("running_mean", torch.zeros(channels))
+        self.register_buffer("running_var", torch.ones(channels))
+        self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        shape = (1, -1, 1, 1)
+        if self.training:
+            weight = mask.to(x.dtype).expand(x.shape[0], 1, x.shape[2], x.shape[3])
+            count = weight.sum().clamp(min=2.0)
+            mean = (x * weight).sum(dim=(0, 2, 3)) / count
+            var = (((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3)) / count
+            with torch.no_grad():
+                self.num_batches_tracked += 1
+                self.running_mean.lerp_(mean, self.momentum)
+                self.running_var.lerp_(var * count / (count - 1), self.momentum)
+        else:
+            mean, var = self.running_mean, self.running_var
+        scale = self.weight * (var + self.eps).rsqrt()
+        return (x - mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
+
+
+class STGCNN(nn.Module):
+    """Graph convolution Â·H·W followed by a temporal convolution, with a residual path."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, dropout: float):
+        super().__init__()
+        self.graph_conv = nn.Conv2d(in_channels, out_channels, kernel_size=1)
+        self.bn_in = MaskedBatchNorm(out_channels)
+        self.act_in = nn.PReLU()
+        self.temporal_conv = nn.Conv2d(
+            out_channels, out_channels, kernel_size=(kernel_size, 1), padding=((kernel_size - 1) // 2, 0)
+        )
+        self.bn_out = MaskedBatchNorm(out_channels)
+        self.dropout = nn.Dropout(dropout)
+        self.residual_conv = nn.Conv2d(in_channels, out_channels, kernel_size=1)
+        self.residual_bn = MaskedBatchNorm(out_channels)
+        self.act_out = nn.PReLU()
+
+    def forward(self, x: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        residual = self.residual_bn(self.residual_conv(x), mask)
+        h = torch.einsum("bctw,btvw->bctv", self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w
+        h = self.act_in(self.bn_in(h, mask))
+        h = self.dropout(self.bn_out(self.temporal_conv(h), mask))
+        return self.act_out(h + residual) * mask
+
+
+class TXPCNN(nn.Module):
+    """Time-extrapolator: convolutions whose channels are timesteps (T_obs → T_pred), residual, PReLU."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        k = config.kernel_size
+        kernel, padding = ((k, 1), ((k - 1) // 2, 0)) if config.equivariant else ((k, k), ((k - 1) // 2,) * 2)
+        steps = [config.obs_len] + [config.pred_len] * config.txp_layers
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, kernel, padding=padding) for a, b in zip(steps, steps[1:]))
+        self.acts = nn.ModuleList(nn.PReLU() for _ in self.convs)
+        self.output = nn.Conv2d(config.pred_len, config.pred_len, kernel, padding=padding)
+
+    def forward(self, u: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        u = self.acts[0](self.convs[0](u)) * mask
+        for conv, act in zip(self.convs[1:], self.acts[1:]):
+            u = (act(conv(u)) + u) * mask
+        return self.output(u) * mask
+
+
+class AttentionalGCNN(nn.Module):
+    """Graph (B, 2, T_obs, N) + adjacency → raw outputs (B, T_pred, N, C), C = 5 or 2 by head."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.stgcnn = STGCNN(2, config.out_channels, config.kernel_size, config.dropout)
+        self.txpcnn = TXPCNN(config)
+
+    def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        batch, _, _, count = nodes.shape
+        mask4 = mask[:, None, None, :].to(nodes.dtype)
+        h = self.stgcnn(nodes, adjacency, mask4)
+        u = self.txpcnn(h.reshape(batch, self.config.obs_len, -1, count), mask4)
+        return u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

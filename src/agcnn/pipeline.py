@@ -1,0 +1,105 @@
+"""Train → select → test → ship: what ``agcnn train`` runs for each split."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from .checkpoint import PRETRAINED_DIR, load_checkpoint, save_atomic
+from .data import load_split
+from .evaluate import evaluate, network_forecaster
+from .model import ModelConfig
+from .train import TrainConfig, train
+
+VARIANTS = {
+    "agcnn": {},
+    "equivariant": {"equivariant": True},
+    "stgcnn": {"graph_kernel": "stgcnn", "normalisation": "laplacian"},
+    "npa-literal": {"graph_kernel": "npa-literal"},
+}
+
+
+def model_name(head: str, variant: str = "agcnn") -> str:
+    """``probabilistic`` for the paper's model, else ``<variant>-<head>``."""
+    return head if variant == "agcnn" else f"{variant}-{head}"
+
+
+def model_config(head: str, variant: str = "agcnn") -> ModelConfig:
+    return ModelConfig(head=head, **VARIANTS[variant])
+
+
+def search_alpha(
+    root: Path, config: TrainConfig, alphas: list[float], epochs: int, out_dir: Path, resume: bool
+) -> tuple[float, list[dict]]:
+    """Short runs per α; the α with the lowest validation ADE + FDE wins."""
+    trials = []
+    for alpha in alphas:
+        trial = replace(config, alpha=alpha, epochs=epochs)
+        best_path = train(trial, root, out_dir / f"alpha-{alpha:g}", resume=resume)
+        val = torch.load(best_path, map_location="cpu", weights_only=False)["val"]
+        trials.append({"alpha": alpha, "epochs": epochs, "val_ade": val["ade"], "val_fde": val["fde"]})
+        print(f"  α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
+    best = min(trials, key=lambda t: t["val_ade"] + t["val_fde"])
+    return best["alpha"], trials
+
+
+def train_and_ship(
+    root: Path,
+    split: str,
+    head: str = "probabilistic",
+    variant: str = "agcnn",
+    epochs: int = 150,
+    seed: int = 0,
+    alphas: list[float] | None = None,
+    alpha_epochs: int = 30,
+    out_dir: Path = Path("runs"),
+    ship: bool = False,
+    resume: bool = True,
+    limit_scenes: int | None = None,
+) -> Path:
+    """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
+    name = model_name(head, variant)
+    run_dir = out_dir / f"{split}-{name}"
+    config = TrainConfig(split=split, model=model_config(head, variant), epochs=epochs, seed=seed,
+                         limit_scenes=limit_scenes)
+    started = time.perf_counter()
+    search = None
+    alphas = alphas or [config.alpha]
+    if head == "deterministic":
+        if len(alphas) > 1:
+            print(f"{split}/{name}: searching α over {alphas} ({alpha_epochs} epochs each)")
+            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume)
+        else:
+            alpha = alphas[0]
+        config = replace(config, alpha=alpha)
+    best_path = train(config, root, run_dir / "main", resume=resume)
+    train_seconds = time.perf_counter() - started
+
+    blob = torch.load(best_path, map_location="cpu", weights_only=False)
+    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len)
+
+    model, _ = load_checkpoint(best_path)
+    test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
+    final = {
+        **{k: blob[k] for k in ("train_config", "model_config", "parameters", "library_version", "epoch", "val")},
+        "model": blob["model"],
+        "name": f"{split}-{name}",
+        "seed": seed,
+        "data_fingerprint": {**blob["data_fingerprint"], "test": test_set.fingerprint()},
+        "alpha_search": search,
+        "test": test,
+        "train_seconds": train_seconds,
+    }
+    final_path = run_dir / "final.pt"
+    save_atomic(final, final_path)
+    summary = {k: round(v, 3) for k, v in test.items() if k in ("ade", "fde", "bon_ped_ade", "bon_ped_fde")}
+    print(f"{split}/{name}: best epoch {blob['epoch']}, test {summary}, {train_seconds:.0f}s → {final_path}")
+    if ship:
+        PRETRAINED_DIR.mkdir(exist_ok=True)
+        shutil.copyfile(final_path, PRETRAINED_DIR / f"{split}-{name}.pt")
+        print(f"  shipped as {split}-{name}")
+    return final_path

@@ -1,0 +1,59 @@
+"""Figures: a scene's observed paths, truth, and the forecast (a path or samples with density contours)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.stats import gaussian_kde  # noqa: E402
+
+
+def plot_scene(
+    observed: np.ndarray,
+    path: str | os.PathLike,
+    point: np.ndarray | None = None,
+    samples: np.ndarray | None = None,
+    truth: np.ndarray | None = None,
+    title: str = "",
+) -> None:
+    """Save a PNG. observed (N, T_obs, 2); point / truth (N, T_pred, 2); samples (K, N, T_pred, 2)."""
+    fig, ax = plt.subplots(figsize=(7, 6))
+    colours = plt.cm.tab10(np.arange(len(observed)) % 10)
+    for i, colour in enumerate(colours):
+        ax.plot(observed[i, :, 0], observed[i, :, 1], "-o", color=colour, ms=3, lw=2,
+                label="observed" if i == 0 else None)
+        start = observed[i, -1:]
+        if truth is not None:
+            gt = np.concatenate([start, truth[i]])
+            ax.plot(gt[:, 0], gt[:, 1], "--", color="k", lw=1.2, label="ground truth" if i == 0 else None)
+        if samples is not None:
+            ends = samples[:, i]  # (K, T, 2)
+            for k in range(len(ends)):
+                ax.plot(*np.concatenate([start, ends[k]]).T, color=colour, lw=0.5, alpha=0.35)
+            _density(ax, ends.reshape(-1, 2), colour)
+        if point is not None:
+            ax.plot(*np.concatenate([start, point[i]]).T, "-", color=colour, lw=2.2, alpha=0.9,
+                    label="prediction" if i == 0 else None)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _density(ax, points: np.ndarray, colour) -> None:
+    """Kernel-density contours of sampled positions, as in the paper's figures."""
+    if len(points) < 5 or np.linalg.matrix_rank(points - points.mean(0)) < 2:
+        return
+    kde = gaussian_kde(points.T)
+    lo, hi = points.min(0) - 0.5, points.max(0) + 0.5
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
+    density = kde(np.vstack([gx.ravel(), gy.ravel()])).reshape(gx.shape)
+    ax.contour(gx, gy, density, levels=4, colors=[colour], linewidths=0.8, alpha=0.8)

@@ -1,0 +1,108 @@
+"""The paper's Table 1 on ETH/UCY: every method through one evaluator, as JSON and markdown."""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+from .anchors import load_social_stgcnn
+from .checkpoint import PRETRAINED_DIR, load_checkpoint
+from .data import load_split
+from .evaluate import baseline_forecaster, evaluate, network_forecaster
+
+BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
+ANCHOR = "social-stgcnn-official"
+LABELS = {
+    **BASELINES,
+    ANCHOR: "Social-STGCNN (official weights)",
+    "stgcnn-probabilistic": "Social-STGCNN (trained here)",
+    "probabilistic": "Ours, probabilistic",
+    "deterministic": "Ours, deterministic",
+    "equivariant-probabilistic": "Ours, probabilistic, equivariant TXP",
+    "equivariant-deterministic": "Ours, deterministic, equivariant TXP",
+    "npa-literal-probabilistic": "Ours, probabilistic, NPA as printed (ablation)",
+}
+SPLIT_LABELS = {"eth": "ETH", "hotel": "Hotel", "univ": "Univ", "zara1": "Zara1", "zara2": "Zara2"}
+
+
+def _model_files(models: str | Path, split: str) -> dict[str, Path]:
+    folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
+    return {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
+
+
+def evaluate_table(
+    root: Path,
+    splits: list[str],
+    models: str | Path = "pretrained",
+    anchors: str | Path | None = None,
+    seeds: tuple[int, ...] = (0, 1, 2),
+    sampler: str = "mc",
+    num_samples: int = 20,
+) -> dict:
+    """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split."""
+    per_split: dict[str, dict[str, dict]] = {}
+    for split in splits:
+        scenes = load_split(root, split, "test")
+        rows: dict[str, dict] = {}
+        for name in BASELINES:
+            rows[name] = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples), scenes, seeds)
+        if anchors is not None:
+            model = load_social_stgcnn(Path(anchors) / split / "val_best.pth")
+            rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
+        for name, path in _model_files(models, split).items():
+            model, _ = load_checkpoint(path)
+            rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
+        per_split[split] = rows
+        print(f"evaluated {split}: {len(rows)} methods", flush=True)
+    methods = [m for m in per_split[splits[0]] if all(m in per_split[s] for s in splits)]
+    average = {
+        m: {k: statistics.fmean(per_split[s][m][k] for s in splits) for k in per_split[splits[0]][m]}
+        for m in methods
+    }
+    return {
+        "protocol": {"obs_len": 8, "pred_len": 12, "samples": num_samples, "sampler": sampler, "seeds": list(seeds),
+                     "note": "bon_ped: min over samples per pedestrian (Social-STGCNN); bon_scene: per-scene "
+                             "min of summed error (Social-GAN); nll: per step, displacement, nats"},
+        "splits": per_split,
+        "average": average,
+    }
+
+
+def _cell(metrics: dict | None, ade: str, fde: str) -> str:
+    if metrics is None or ade not in metrics:
+        return "–"
+    return f"{metrics[ade]:.2f}/{metrics[fde]:.2f}"
+
+
+def _table(results: dict, title: str, ade: str, fde: str, methods: list[str]) -> list[str]:
+    splits = list(results["splits"])
+    header = f"| {title} | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |"
+    lines = [header, "|" + "---|" * (len(splits) + 2)]
+    for m in methods:
+        cells = [_cell(results["splits"][s].get(m), ade, fde) for s in splits]
+        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + f" | {_cell(results['average'].get(m), ade, fde)} |")
+    return lines
+
+
+def format_table(results: dict) -> str:
+    """Markdown: (1) best-of-N per pedestrian, (1b) per scene, NLL, (2) single-path ADE/FDE."""
+    first = next(iter(results["splits"].values()))
+    sampled = [m for m in LABELS if m in first and "bon_ped_ade" in first[m]]
+    with_nll = [m for m in LABELS if m in first and "nll" in first[m]]
+    point = [m for m in LABELS if m in first and "ade" in first[m]]
+    k = results["protocol"]["samples"]
+    lines = _table(results, f"(1) ADE/FDE, best of {k}, per pedestrian", "bon_ped_ade", "bon_ped_fde", sampled)
+    lines += [""] + _table(results, f"(1b) ADE/FDE, best of {k}, per scene", "bon_scene_ade", "bon_scene_fde", sampled)
+    lines += [""] + _nll_table(results, with_nll)
+    lines += [""] + _table(results, "(2) ADE/FDE, single path (most-likely for probabilistic)", "ade", "fde", point)
+    return "\n".join(lines)
+
+
+def _nll_table(results: dict, methods: list[str]) -> list[str]:
+    splits = list(results["splits"])
+    lines = ["| NLL of the truth (nats/step) | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |",
+             "|" + "---|" * (len(splits) + 2)]
+    for m in methods:
+        cells = [f"{results['splits'][s][m]['nll']:.2f}" for s in splits]
+        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + f" | {results['average'][m]['nll']:.2f} |")
+    return lines

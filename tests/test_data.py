@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+import torch
+
+from agcnn.data import (
+    DataError,
+    batch_order,
+    cut_scenes,
+    load_files,
+    load_split,
+    make_batch,
+    read_trajectory_file,
+    resolve_data_root,
+)
+from conftest import write_rows
+
+
+def test_tiny_file_scene_counts(tmp_path):
+    # frames 0..5 (step 10), obs 2 + pred 2 = windows of 4 frames: starts at frames 0, 10, 20.
+    # ped 1 in all frames, ped 2 in frames 0..30, ped 3 in frames 20..50 (gap-free), ped 4 only frame 0.
+    rows = []
+    for f in range(6):
+        rows.append((f * 10, 1, f * 1.0, 0.0))
+        if f <= 3:
+            rows.append((f * 10, 2, f * 1.0, 1.0))
+        if f >= 2:
+            rows.append((f * 10, 3, 5.0, f * 0.5))
+    rows.append((0, 4, 9.0, 9.0))
+    path = write_rows(tmp_path / "tiny.txt", rows)
+    scenes = load_files([path], obs_len=2, pred_len=2)
+    # window 0 (frames 0-30): peds 1, 2; window 1 (10-40): ped 1 only -> dropped; window 2 (20-50): peds 1, 3
+    assert len(scenes) == 2
+    assert scenes.sizes.tolist() == [2, 2]
+    assert scenes.ped_ids.tolist() == [1.0, 2.0, 1.0, 3.0]
+    assert scenes.first_frames.tolist() == [0.0, 20.0]
+    assert torch.allclose(scenes.scene(1)[1, :, 1], torch.tensor([1.0, 1.5, 2.0, 2.5]))
+
+
+def test_windows_walk_unique_frames_not_frame_ids():
+    # a jump in frame ids (0, 10, 500, 510) is ignored: the 4 rows form one consecutive window
+    data = np.array([[f, p, f / 10.0, p] for f in (0, 10, 500, 510) for p in (1, 2)], dtype=float)
+    positions, sizes, _, first = cut_scenes(data, obs_len=2, pred_len=2)
+    assert sizes.tolist() == [2] and first.tolist() == [0.0]
+    assert positions.shape == (2, 4, 2)
+
+
+def test_standard_counts_match_reference_loader(data_root):
+    expected = {"eth": (70, 181), "hotel": (301, 1053), "univ": (947, 24334), "zara1": (602, 2253),
+                "zara2": (921, 5833)}
+    for split, (scenes, peds) in expected.items():
+        test = load_split(data_root, split, "test")
+        assert (len(test), test.num_peds) == (scenes, peds), split
+
+
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("10\t1\t2.0\n", "expected 4 columns"),
+        ("10\t1\tabc\t2.0\n", "not a number"),
+        ("10\t1\tnan\t2.0\n", "non-finite"),
+        ("0\t1\t1.0\t1.0\n", "duplicate row for frame 0 ped 1"),
+    ],
+)
+def test_bad_rows_name_file_and_line(tmp_path, line, message):
+    path = tmp_path / "bad.txt"
+    path.write_text("0\t1\t1.0\t1.0\n0\t2\t1.0\t1.0\n" + line)
+    with pytest.raises(DataError, match=rf"bad.txt:3: .*{message}|bad.txt:3: {message}"):
+        read_trajectory_file(path)
+
+
+def test_missing_and_empty_splits(tmp_path):
+    with pytest.raises(DataError, match="missing split folder"):
+        load_split(tmp_path, "zara1", "test")
+    (tmp_path / "zara1" / "test").mkdir(parents=True)
+    with pytest.raises(DataError, match="holds no .txt files"):
+        load_split(tmp_path, "zara1", "test")
+    write_rows(tmp_path / "zara1" / "test" / "short.txt", [(0, 1, 0.0, 0.0), (10, 1, 1.0, 0.0)])
+    with pytest.raises(DataError, match="no scene with 2\\+ pedestrians"):
+        load_split(tmp_path, "zara1", "test")
+    empty = tmp_path / "empty.txt"
+    empty.write_text("\n")
+    with pytest.raises(DataError, match="empty.txt: file holds no trajectory rows"):
+        read_trajectory_file(empty)
+
+
+def test_data_root_from_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("AGCNN_DATA", str(tmp_path))
+    assert resolve_data_root(None) == tmp_path
+    monkeypatch.delenv("AGCNN_DATA")
+    with pytest.raises(DataError, match="pass --data or set AGCNN_DATA"):
+        resolve_data_root(None)
+
+
+def test_batches_pad_and_cover_every_scene_once(data_root):
+    scenes = load_split(data_root, "zara1", "val")
+    batches = batch_order(scenes, 64, shuffle=True, generator=torch.Generator().manual_seed(1))
+    seen = torch.cat(batches).sort().values
+    assert torch.equal(seen, torch.arange(len(scenes)))
+    batch = make_batch(scenes, batches[0])
+    sizes = scenes.sizes[batches[0]]
+    assert batch.mask.sum(1).tolist() == sizes.tolist()
+    assert torch.equal(batch.positions[0, : sizes[0]], scenes.scene(int(batches[0][0])))
+    assert (batch.positions[~batch.mask] == 0).all()

@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from agcnn.gaussian import StepGaussians, sample_displacements, standard_normal
+from agcnn.losses import cde_loss, gaussian_nll_loss
+
+
+def _gaussians(mx, my, sx, sy, rho):
+    raw = torch.tensor([[mx, my, np.log(sx), np.log(sy), np.arctanh(rho)]], dtype=torch.float64)
+    return StepGaussians.from_raw(raw)
+
+
+@pytest.mark.parametrize("params", [(0.1, -0.2, 0.3, 0.5, 0.4), (1.0, 2.0, 0.05, 0.02, -0.9), (0, 0, 1, 1, 0)])
+def test_nll_matches_scipy(params):
+    mx, my, sx, sy, rho = params
+    target = torch.tensor([[0.2, 0.1]], dtype=torch.float64)
+    cov = [[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]]
+    expected = -multivariate_normal(mean=[mx, my], cov=cov).logpdf([0.2, 0.1])
+    assert float(_gaussians(*params).nll(target)) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_nll_is_finite_for_tiny_sigma_and_extreme_rho():
+    raw = torch.tensor([[0.0, 0.0, -12.0, -12.0, 30.0], [0.0, 0.0, 0.0, 0.0, -40.0]], requires_grad=True)
+    target = torch.tensor([[1e-6, 1e-6], [0.5, -0.5]])
+    nll = StepGaussians.from_raw(raw).nll(target)
+    assert torch.isfinite(nll).all()
+    nll.sum().backward()
+    assert torch.isfinite(raw.grad).all()
+
+
+def test_samples_have_the_model_covariance():
+    g = _gaussians(0.5, -1.0, 0.3, 0.6, 0.7)
+    samples = sample_displacements(g, 200_000, generator=torch.Generator().manual_seed(0))[:, 0]
+    assert np.allclose(samples.mean(0).numpy(), [0.5, -1.0], atol=0.01)
+    assert np.allclose(np.cov(samples.numpy().T), g.covariance()[0].numpy(), atol=0.01)
+
+
+def test_qmc_draws_are_normal_and_reproducible():
+    a = standard_normal(1024, (3, 4, 2), "qmc", torch.Generator().manual_seed(5))
+    b = standard_normal(1024, (3, 4, 2), "qmc", torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
+    flat = a.reshape(1024, -1)
+    assert flat.mean(0).abs().max() < 0.05  # scrambled Sobol: much tighter than MC's ~0.1 at 3σ
+    assert (flat.std(0) - 1).abs().max() < 0.05
+    with pytest.raises(ValueError, match="unknown sampler"):
+        standard_normal(2, (1,), "lhs")
+
+
+def test_losses_average_per_scene_then_over_scenes():
+    mask = torch.tensor([[True, False], [True, True]])
+    truth = torch.zeros(2, 1, 2, 2)
+    pred = torch.zeros(2, 1, 2, 2)
+    pred[0, 0, 0] = torch.tensor([3.0, 4.0])  # scene 0: one pedestrian, error 5
+    pred[0, 0, 1] = torch.tensor([100.0, 0.0])  # padded: ignored
+    pred[1, 0, 0] = torch.tensor([1.0, 0.0])  # scene 1: errors 1 and 0 -> mean 0.5
+    assert float(cde_loss(pred, truth, mask, alpha=1.0)) == pytest.approx((5 + 0.5) / 2)
+    raw = torch.zeros(2, 1, 2, 5)
+    expected = float(np.log(2 * np.pi))  # standard normal at its mean
+    assert float(gaussian_nll_loss(raw, truth, mask)) == pytest.approx(expected, rel=1e-6)

@@ -1,0 +1,39 @@
+import pytest
+import torch
+
+from agcnn import baselines
+from agcnn.metrics import ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
+
+
+def test_ade_fde_hand_case():
+    truth = torch.zeros(1, 3, 1, 2)
+    pred = torch.tensor([[[[3.0, 4.0]], [[0.0, 1.0]], [[0.0, 2.0]]]])  # errors 5, 1, 2
+    ade, fde = ade_fde(pred, truth)
+    assert float(ade) == pytest.approx(8 / 3) and float(fde) == pytest.approx(2.0)
+
+
+def test_best_of_n_per_pedestrian_versus_per_scene():
+    # 2 samples, 2 pedestrians, 1 step: sample 0 is perfect for ped 0, sample 1 for ped 1
+    truth = torch.zeros(1, 1, 2, 2)
+    samples = torch.tensor([[[[[0.0, 0.0], [3.0, 0.0]]]], [[[[2.0, 0.0], [0.0, 0.0]]]]])  # (K=2, B, T, N, 2)
+    ade, fde = best_of_n_per_pedestrian(samples, truth)
+    assert ade.tolist() == [[0.0, 0.0]] and fde.tolist() == [[0.0, 0.0]]
+    scene_ade, scene_fde = best_of_n_per_scene(samples, truth, torch.tensor([[True, True]]))
+    assert scene_ade.tolist() == [2.0] and scene_fde.tolist() == [2.0]  # sample 1: 2 + 0 beats 0 + 3
+    masked_ade, _ = best_of_n_per_scene(samples, truth, torch.tensor([[True, False]]))
+    assert masked_ade.tolist() == [0.0]
+
+
+def test_linear_and_constant_velocity_extrapolate():
+    t = torch.arange(8.0)
+    obs = torch.stack([1.0 + 0.5 * t, 2.0 - 0.25 * t], -1)[None, None]  # straight line
+    future_t = torch.arange(8.0, 20.0)
+    expected = torch.stack([1.0 + 0.5 * future_t, 2.0 - 0.25 * future_t], -1)
+    assert torch.allclose(baselines.linear(obs, 12)[0, :, 0], expected, atol=1e-5)
+    assert torch.allclose(baselines.constant_velocity(obs, 12)[0, :, 0], expected, atol=1e-5)
+    bent = obs.clone()
+    bent[0, 0, -1] += torch.tensor([0.0, 1.0])  # last step turns: CV follows it, the fit does not
+    cv = baselines.constant_velocity(bent, 12)[0, 0, 0]
+    assert torch.allclose(cv, bent[0, 0, -1] + (bent[0, 0, -1] - bent[0, 0, -2]))
+    samples = baselines.sampled_constant_velocity(obs, 12, 7, generator=torch.Generator().manual_seed(0))
+    assert samples.shape == (7, 1, 12, 1, 2)
