@@ -2,7 +2,8 @@
 
 The reference forward pass runs its residual loop over TXP layers 1..3 only, so
 ``tpcnns.4`` / ``prelus.4`` exist in the file but never act: they are dropped and
-the model is built with ``txp_layers=4``. Its graph is the ``stgcnn`` kernel with
+the model is built with ``txp_layers=4`` and the reference's reshape
+``layout``. Its graph is the ``stgcnn`` kernel with
 the ``laplacian`` normalisation (NetworkX normalised Laplacian).
 """
 
@@ -18,7 +19,7 @@ import torch
 from .model import AttentionalGCNN, ModelConfig
 
 ANCHOR_CONFIG = ModelConfig(
-    head="probabilistic", txp_layers=4, graph_kernel="stgcnn", normalisation="laplacian"
+    head="probabilistic", txp_layers=4, graph_kernel="stgcnn", normalisation="laplacian", layout="reference"
 )
 UNUSED_KEYS = ("tpcnns.4.weight", "tpcnns.4.bias", "prelus.4.weight")
 

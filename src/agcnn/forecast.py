@@ -9,8 +9,8 @@ from .graph import build_graph
 from .model import AttentionalGCNN
 
 
-def run_network(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Raw head output (B, T_pred, N, C) for observed positions (B, N, T_obs, 2)."""
+def run_network(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Raw head output (B, T_pred, N, 5) for observed positions (B, N, T_obs, 2); ``mask`` None: no padding."""
     config = model.config
     nodes, adjacency = build_graph(obs, mask, config.graph_kernel, config.normalisation)
     return model(nodes, adjacency, mask)

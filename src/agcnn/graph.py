@@ -33,23 +33,28 @@ NORMALISATIONS = ("symmetric", "laplacian")
 
 def displacements(positions: torch.Tensor) -> torch.Tensor:
     """(..., T, 2) absolute positions → (..., T, 2) per-step displacements, first step zero."""
-    return torch.cat([torch.zeros_like(positions[..., :1, :]), positions.diff(dim=-2)], dim=-2)
+    steps = positions[..., 1:, :] - positions[..., :-1, :]
+    return torch.cat([torch.zeros_like(positions[..., :1, :]), steps], dim=-2)
 
 
 def _pairwise_distance(points: torch.Tensor) -> torch.Tensor:
     """(..., N, 2) → (..., N, N) exact Euclidean distances (no matmul shortcut: 0 stays 0)."""
+    if torch.onnx.is_in_onnx_export():  # cdist has no ONNX form; same numbers, more memory
+        return (points[..., :, None, :] - points[..., None, :, :]).norm(dim=-1)
     return torch.cdist(points, points, compute_mode="donot_use_mm_for_euclid_dist")
 
 
-def edge_weights(positions: torch.Tensor, mask: torch.Tensor, kernel: str) -> torch.Tensor:
+def edge_weights(positions: torch.Tensor, mask: torch.Tensor | None, kernel: str) -> torch.Tensor:
     """Raw edge weights A (B, T, N, N), zero diagonal and zero for padded slots.
 
-    ``positions`` (B, N, T, 2) absolute observed positions, ``mask`` (B, N) bool.
+    ``positions`` (B, N, T, 2) absolute observed positions, ``mask`` (B, N) bool
+    or None when every slot is a real pedestrian.
     """
     pos = positions.transpose(1, 2)  # (B, T, N, 2)
     count = pos.shape[2]
-    valid = mask[:, None, :, None] & mask[:, None, None, :]
-    valid = valid & ~torch.eye(count, dtype=torch.bool, device=pos.device)
+    valid = torch.eye(count, device=pos.device) == 0
+    if mask is not None:
+        valid = valid & mask[:, None, :, None] & mask[:, None, None, :]
     if kernel in ("npa", "npa-literal"):
         dist = _pairwise_distance(pos)
         logits = -dist if kernel == "npa" else dist
@@ -66,9 +71,12 @@ def edge_weights(positions: torch.Tensor, mask: torch.Tensor, kernel: str) -> to
     raise ValueError(f"unknown graph kernel {kernel!r}; choose from {KERNELS}")
 
 
-def normalise(weights: torch.Tensor, mask: torch.Tensor, normalisation: str = "symmetric") -> torch.Tensor:
+def normalise(weights: torch.Tensor, mask: torch.Tensor | None, normalisation: str = "symmetric") -> torch.Tensor:
     """Â = D̃^-1/2 (A + I) D̃^-1/2 over the valid nodes (or I - Â for ``laplacian``)."""
-    eye = torch.diag_embed(mask.to(weights.dtype))[:, None]  # (B, 1, N, N), zero on padding
+    if mask is None:
+        eye = torch.eye(weights.shape[-1], dtype=weights.dtype, device=weights.device)
+    else:
+        eye = torch.diag_embed(mask.to(weights.dtype))[:, None]  # (B, 1, N, N), zero on padding
     with_loops = weights + eye
     degree = with_loops.sum(dim=-1)
     inv_sqrt = torch.where(degree > 0, degree.clamp(min=1e-12).rsqrt(), torch.zeros_like(degree))
@@ -81,13 +89,15 @@ def normalise(weights: torch.Tensor, mask: torch.Tensor, normalisation: str = "s
 
 
 def build_graph(
-    positions: torch.Tensor, mask: torch.Tensor, kernel: str = "npa", normalisation: str = "symmetric"
+    positions: torch.Tensor, mask: torch.Tensor | None, kernel: str = "npa", normalisation: str = "symmetric"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Node features V (B, 2, T, N) and adjacency Â (B, T, N, N) of observed scenes.
 
-    ``positions`` (B, N, T, 2) absolute, ``mask`` (B, N) bool; padded slots may hold anything.
+    ``positions`` (B, N, T, 2) absolute, ``mask`` (B, N) bool (padded slots may hold
+    anything) or None for unpadded scenes (the deployment fast path).
     """
-    positions = positions * mask[:, :, None, None]
+    if mask is not None:
+        positions = positions * mask[:, :, None, None]
     nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
     adjacency = normalise(edge_weights(positions, mask, kernel), mask, normalisation)
     return nodes, adjacency

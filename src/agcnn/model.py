@@ -5,10 +5,12 @@ Tensors are batched scenes padded to N pedestrians: features (B, C, T, N), adjac
 takes its statistics over real pedestrians only, so a scene gives the same output
 alone or inside a padded batch.
 
-Layout follows the Social-STGCNN reference so that its published weights load
-unchanged (see ``anchors.py``), including its quirk of *reshaping* (not
-transposing) (C, T) ↔ (T, C) between the two stages; for a trained model this is
-only a fixed relabelling of features.
+Parameter names and shapes follow the Social-STGCNN reference so its published
+weights load (see ``anchors.py``). Between the stages TXP-CNN needs time as its
+channel axis. The paper describes a transpose, (B, C, T, N) → (B, T, C, N), which
+is our default; the reference code instead *reshapes* the memory (a ``view``),
+which scrambles features and timesteps. ``layout="reference"`` reproduces that,
+for the official weights.
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-HEADS = {"probabilistic": 5, "deterministic": 2}  # μx, μy, log σx, log σy, atanh ρ | x, y
+HEADS = ("probabilistic", "deterministic")
+LAYOUTS = ("transpose", "reference")
+OUT_CHANNELS = 5  # μx, μy, log σx, log σy, atanh ρ; the deterministic head is trained on (μx, μy) alone
 
 
 @dataclass(frozen=True)
@@ -32,13 +36,15 @@ class ModelConfig:
     graph_kernel: str = "npa"
     normalisation: str = "symmetric"
     dropout: float = 0.0
-
-    @property
-    def out_channels(self) -> int:
-        return HEADS[self.head]
+    layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _masked(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Zero padded pedestrian slots (mask (B, 1, 1, N)); a no-op without padding."""
+    return x if mask is None else x * mask
 
 
 class MaskedBatchNorm(nn.Module):
@@ -56,19 +62,19 @@ class MaskedBatchNorm(nn.Module):
         self.register_buffer("running_var", torch.ones(channels))
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         shape = (1, -1, 1, 1)
-        if self.training:
-            weight = mask.to(x.dtype).expand(x.shape[0], 1, x.shape[2], x.shape[3])
-            count = weight.sum().clamp(min=2.0)
-            mean = (x * weight).sum(dim=(0, 2, 3)) / count
-            var = (((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3)) / count
-            with torch.no_grad():
-                self.num_batches_tracked += 1
-                self.running_mean.lerp_(mean, self.momentum)
-                self.running_var.lerp_(var * count / (count - 1), self.momentum)
-        else:
-            mean, var = self.running_mean, self.running_var
+        if not self.training:
+            scale = self.weight * (self.running_var + self.eps).rsqrt()
+            return (x - self.running_mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
+        weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
+        count = weight.sum().clamp(min=2.0)
+        mean = (x * weight).sum(dim=(0, 2, 3)) / count
+        var = (((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3)) / count
+        with torch.no_grad():
+            self.num_batches_tracked += 1
+            self.running_mean.lerp_(mean, self.momentum)
+            self.running_var.lerp_(var * count / (count - 1), self.momentum)
         scale = self.weight * (var + self.eps).rsqrt()
         return (x - mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
 
@@ -90,12 +96,12 @@ class STGCNN(nn.Module):
         self.residual_bn = MaskedBatchNorm(out_channels)
         self.act_out = nn.PReLU()
 
-    def forward(self, x: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         residual = self.residual_bn(self.residual_conv(x), mask)
         h = torch.einsum("bctw,btvw->bctv", self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w
         h = self.act_in(self.bn_in(h, mask))
         h = self.dropout(self.bn_out(self.temporal_conv(h), mask))
-        return self.act_out(h + residual) * mask
+        return _masked(self.act_out(h + residual), mask)
 
 
 class TXPCNN(nn.Module):
@@ -110,28 +116,40 @@ class TXPCNN(nn.Module):
         self.acts = nn.ModuleList(nn.PReLU() for _ in self.convs)
         self.output = nn.Conv2d(config.pred_len, config.pred_len, kernel, padding=padding)
 
-    def forward(self, u: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        u = self.acts[0](self.convs[0](u)) * mask
+    def forward(self, u: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        u = _masked(self.acts[0](self.convs[0](u)), mask)
         for conv, act in zip(self.convs[1:], self.acts[1:]):
-            u = (act(conv(u)) + u) * mask
-        return self.output(u) * mask
+            u = _masked(act(conv(u)) + u, mask)
+        return _masked(self.output(u), mask)
 
 
 class AttentionalGCNN(nn.Module):
-    """Graph (B, 2, T_obs, N) + adjacency → raw outputs (B, T_pred, N, C), C = 5 or 2 by head."""
+    """Graph (B, 2, T_obs, N) + adjacency → raw outputs (B, T_pred, N, 5).
+
+    One architecture for both heads, as in the paper: only the loss differs. The
+    deterministic model's path is its (μx, μy) channels.
+    """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        self.stgcnn = STGCNN(2, config.out_channels, config.kernel_size, config.dropout)
+        if config.head not in HEADS:
+            raise ValueError(f"unknown head {config.head!r}; choose from {HEADS}")
+        if config.layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {config.layout!r}; choose from {LAYOUTS}")
+        self.stgcnn = STGCNN(2, OUT_CHANNELS, config.kernel_size, config.dropout)
         self.txpcnn = TXPCNN(config)
 
-    def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``mask`` (B, N) marks real pedestrians; None means no padding (skips the masking work)."""
         batch, _, _, count = nodes.shape
-        mask4 = mask[:, None, None, :].to(nodes.dtype)
-        h = self.stgcnn(nodes, adjacency, mask4)
-        u = self.txpcnn(h.reshape(batch, self.config.obs_len, -1, count), mask4)
-        return u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
+        mask4 = None if mask is None else mask[:, None, None, :].to(nodes.dtype)
+        h = self.stgcnn(nodes, adjacency, mask4)  # (B, C, T_obs, N)
+        if self.config.layout == "reference":
+            u = self.txpcnn(h.reshape(batch, self.config.obs_len, -1, count), mask4)
+            return u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
+        u = self.txpcnn(h.transpose(1, 2), mask4)  # (B, T_pred, C, N)
+        return u.permute(0, 1, 3, 2)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -79,8 +79,7 @@ class Predictor:
             raise ValueError("histories contain non-finite positions")
         with torch.inference_mode():
             obs = obs[None]
-            mask = torch.ones(obs.shape[:2], dtype=torch.bool)
-            raw = run_network(self.model, obs, mask)
+            raw = run_network(self.model, obs, None)
             point = point_forecast(raw, obs)[0].transpose(0, 1)
             if not self.probabilistic:
                 return Prediction(point=point.numpy())

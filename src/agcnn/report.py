@@ -26,8 +26,11 @@ SPLIT_LABELS = {"eth": "ETH", "hotel": "Hotel", "univ": "Univ", "zara1": "Zara1"
 
 
 def _model_files(models: str | Path, split: str) -> dict[str, Path]:
+    """Models of ``split`` in a folder: shipped-style ``<split>-<name>.pt`` or run dirs ``<split>-<name>/final.pt``."""
     folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
-    return {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
+    found = {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
+    found.update({p.parent.name[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*/final.pt"))})
+    return found
 
 
 def evaluate_table(

@@ -1,0 +1,80 @@
+"""Export the whole positions → forecast path (graph construction included) to ONNX, and run it with ONNX Runtime."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .forecast import run_network
+from .gaussian import StepGaussians
+from .model import AttentionalGCNN
+
+
+class EndToEnd(nn.Module):
+    """One scene, no padding: positions (N, T_obs, 2) [and standard normals (K, T_pred, N, 2)] →
+
+    deterministic head: ``path`` (N, T_pred, 2);
+    probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) and ``raw`` (T_pred, N, 5) Gaussian parameters.
+    """
+
+    def __init__(self, model: AttentionalGCNN):
+        super().__init__()
+        self.model = model.eval()
+
+    def forward(self, positions: torch.Tensor, normal: torch.Tensor | None = None):
+        obs = positions[None]
+        raw = run_network(self.model, obs, None)[0]  # (T, N, 5)
+        last = positions[:, -1][None]  # (1, N, 2)
+        path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
+        if normal is None:
+            return path
+        steps = StepGaussians.from_raw(raw).transform(normal)  # (K, T, N, 2)
+        samples = (last[None] + steps.cumsum(1)).transpose(1, 2)
+        return path, samples, raw
+
+
+def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
+    """Write an ONNX file with a dynamic number of pedestrians (and of samples)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = model.config
+    positions = torch.randn(3, config.obs_len, 2).cumsum(1)
+    probabilistic = config.head == "probabilistic"
+    if probabilistic:
+        args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
+        inputs, outputs = ["positions", "normal"], ["path", "samples", "raw"]
+        axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"},
+                "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
+    else:
+        args, inputs, outputs = (positions,), ["positions"], ["path"]
+        axes = {"positions": {0: "N"}, "path": {0: "N"}}
+    with torch.no_grad():
+        torch.onnx.export(EndToEnd(model), args, str(path), input_names=inputs, output_names=outputs,
+                          dynamic_axes=axes, opset_version=17, dynamo=False)
+    return path
+
+
+class OnnxForecaster:
+    """ONNX Runtime session for an exported model, single-threaded by default."""
+
+    def __init__(self, path: str | os.PathLike, threads: int = 1):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.probabilistic = len(self.session.get_inputs()) == 2
+
+    def run(self, positions: np.ndarray, normal: np.ndarray | None = None) -> list[np.ndarray]:
+        feeds = {"positions": np.ascontiguousarray(positions, dtype=np.float32)}
+        if self.probabilistic:
+            if normal is None:
+                raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2)")
+            feeds["normal"] = np.ascontiguousarray(normal, dtype=np.float32)
+        return self.session.run(None, feeds)

@@ -1,0 +1,84 @@
+import pytest
+import torch
+
+from agcnn.anchors import load_social_stgcnn
+from agcnn.data import load_split, make_batch
+from agcnn.evaluate import evaluate, network_forecaster
+from agcnn.forecast import run_network
+from agcnn.model import AttentionalGCNN, ModelConfig, count_parameters
+
+
+def _trained_like(config: ModelConfig) -> AttentionalGCNN:
+    """A model with non-trivial batch-norm statistics and PReLU slopes."""
+    torch.manual_seed(1)
+    model = AttentionalGCNN(config)
+    for module in model.modules():
+        if hasattr(module, "running_mean"):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+    return model.eval()
+
+
+def test_parameter_counts():
+    assert count_parameters(AttentionalGCNN(ModelConfig())) == 7563  # "7.6K", as the paper and the anchors
+    assert count_parameters(AttentionalGCNN(ModelConfig(head="deterministic"))) == 7563
+    assert count_parameters(load_social_stgcnn_config()) == 7563 - 1308 - 1  # TXP layer 4 never used
+
+
+def load_social_stgcnn_config():
+    from agcnn.anchors import ANCHOR_CONFIG
+
+    return AttentionalGCNN(ANCHOR_CONFIG)
+
+
+@pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(head="deterministic", graph_kernel="stgcnn")])
+def test_scene_in_padded_batch_equals_scene_alone(data_root, config):
+    scenes = load_split(data_root, "zara1", "val")
+    model = _trained_like(config)
+    indices = torch.tensor([0, 5, 17, 40, 41])
+    batch = make_batch(scenes, indices)
+    assert batch.mask.sum(1).unique().numel() > 1  # really padded
+    with torch.no_grad():
+        together = run_network(model, batch.obs, batch.mask)
+        for row, index in enumerate(indices):
+            alone = make_batch(scenes, [int(index)])
+            single = run_network(model, alone.obs, alone.mask)
+            n = int(alone.mask.sum())
+            assert torch.allclose(together[row, :, :n], single[0], atol=1e-5)
+            assert (together[row, :, n:] == 0).all()
+
+
+def test_masked_batch_norm_ignores_padding_in_training():
+    model = AttentionalGCNN(ModelConfig())
+    model.train()
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.randn(2, 3, 8, 2, generator=gen).cumsum(2)
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    out = run_network(model, pos, mask)
+    padded = torch.cat([pos, torch.full((2, 4, 8, 2), 50.0)], 1)
+    out_padded = run_network(model, padded, torch.cat([mask, torch.zeros(2, 4, dtype=torch.bool)], 1))
+    assert torch.allclose(out, out_padded[:, :, :3], atol=1e-5)
+
+
+def test_equivariant_variant_is_exactly_permutation_equivariant():
+    model = _trained_like(ModelConfig(equivariant=True))
+    pos = torch.randn(1, 6, 8, 2).cumsum(2)
+    mask = torch.ones(1, 6, dtype=torch.bool)
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    with torch.no_grad():
+        out = run_network(model, pos, mask)
+        out_perm = run_network(model, pos[:, perm], mask)
+    assert torch.allclose(out[:, :, perm], out_perm, atol=1e-5)
+    faithful = _trained_like(ModelConfig())
+    with torch.no_grad():
+        diff = (run_network(faithful, pos, mask)[:, :, perm] - run_network(faithful, pos[:, perm], mask)).abs().max()
+    assert diff > 1e-3  # the paper's TXP-CNN mixes neighbouring pedestrian indices
+
+
+def test_official_social_stgcnn_weights_reproduce_reference(data_root, anchor_root):
+    # reference implementation on this data: eth 0.72/1.20, hotel 0.41/0.67 (best of 20 per pedestrian)
+    for split, (ade, fde) in {"eth": (0.72, 1.20), "hotel": (0.41, 0.67)}.items():
+        model = load_social_stgcnn(anchor_root / split / "val_best.pth")
+        result = evaluate(network_forecaster(model), load_split(data_root, split, "test"), seeds=(0, 1))
+        assert result["bon_ped_ade"] == pytest.approx(ade, abs=0.015), split
+        assert result["bon_ped_fde"] == pytest.approx(fde, abs=0.03), split

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+import torch
+
+from agcnn.data import load_split, make_batch
+from agcnn.evaluate import network_forecaster
+from agcnn.model import AttentionalGCNN, ModelConfig
+from agcnn.predictor import Predictor
+
+
+@pytest.fixture(scope="module")
+def scenes(data_root):
+    return load_split(data_root, "zara1", "test")
+
+
+def _model(head="probabilistic"):
+    torch.manual_seed(2)
+    return AttentionalGCNN(ModelConfig(head=head)).eval()
+
+
+def test_predictor_matches_evaluator(scenes):
+    model = _model()
+    predictor = Predictor(model, num_samples=20, seed=7)
+    for index in (0, 10, 100):
+        batch = make_batch(scenes, [index])
+        reference = network_forecaster(model, num_samples=20)(batch, torch.Generator().manual_seed(7))
+        predictor.generator.manual_seed(7)
+        out = predictor.predict(batch.obs[0].numpy())
+        assert np.allclose(out.point, reference.point[0].transpose(0, 1).numpy(), atol=1e-5)
+        assert np.allclose(out.samples, reference.samples[:, 0].transpose(1, 2).numpy(), atol=1e-5)
+
+
+def test_position_covariance_is_running_sum_and_matches_samples(scenes):
+    predictor = Predictor(_model(), num_samples=20000, seed=0)
+    out = predictor.predict(scenes.scene(3)[:, :8].numpy())
+    assert np.allclose(out.position_cov, np.cumsum(out.step_cov, axis=1), atol=1e-6)
+    empirical = np.cov(out.samples[:, 0, -1].T)
+    scale = np.trace(out.position_cov[0, -1])
+    assert np.abs(empirical - out.position_cov[0, -1]).max() < 0.03 * scale  # ~5 sampling σ at K = 20000
+
+
+def test_deterministic_predictor_has_no_samples(scenes):
+    out = Predictor(_model("deterministic")).predict(scenes.scene(0)[:, :8].numpy())
+    assert out.samples is None and out.point.shape == (len(scenes.scene(0)), 12, 2)
+
+
+def test_predict_rejects_bad_histories():
+    predictor = Predictor(_model())
+    with pytest.raises(ValueError, match=r"must be \(N, 8, 2\)"):
+        predictor.predict(np.zeros((3, 7, 2)))
+    bad = np.zeros((2, 8, 2))
+    bad[1, 3, 0] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        predictor.predict(bad)
+
+
+def test_streaming_bookkeeping():
+    predictor = Predictor(_model("deterministic"))
+    walk = lambda i, t: (0.4 * t, float(i))  # noqa: E731
+    for t in range(7):
+        assert predictor.update(t * 0.4, {"a": walk(0, t), "b": walk(1, t)}) == {}  # short tracks: no prediction
+    out = predictor.update(7 * 0.4, {"a": walk(0, 7), "b": walk(1, 7), "c": (5.0, 5.0)})
+    assert set(out) == {"a", "b"}  # c appeared: kept, not predicted yet
+    assert out["a"].point.shape == (12, 2)
+    expected = predictor.predict(np.array([[walk(0, t) for t in range(8)], [walk(1, t) for t in range(8)]]))
+    assert np.allclose(out["a"].point, expected.point[0], atol=1e-6)
+    out = predictor.update(8 * 0.4, {"a": walk(0, 8), "c": (5.0, 5.0)})  # b vanished
+    assert set(out) == {"a"}
+    out = predictor.update(9 * 0.4, {"a": walk(0, 9), "b": walk(1, 9)})  # b back: starts again, c gone
+    assert set(out) == {"a"}
+    assert len(predictor._tracks["b"]) == 1 and "c" not in predictor._tracks
+    assert all(len(h) <= 8 for h in predictor._tracks.values())  # bounded history
+
+
+def test_streaming_rejects_bad_frames():
+    predictor = Predictor(_model())
+    predictor.update(1.0, {1: (0.0, 0.0)})
+    with pytest.raises(ValueError, match="not after the previous frame"):
+        predictor.update(1.0, {1: (0.0, 0.0)})
+    with pytest.raises(ValueError, match="not after the previous frame"):
+        predictor.update(0.5, {1: (0.0, 0.0)})
+    with pytest.raises(ValueError, match="track 1: position must be two finite numbers"):
+        predictor.update(2.0, {1: (float("nan"), 0.0)})
+    predictor.update(2.0, {1: (0.1, 0.0)})  # a rejected frame changes nothing
+    assert len(predictor._tracks[1]) == 2

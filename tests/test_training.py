@@ -1,0 +1,43 @@
+import json
+
+import torch
+
+from agcnn.checkpoint import load_checkpoint, save_atomic
+from agcnn.data import load_split, make_batch
+from agcnn.forecast import run_network
+from agcnn.model import ModelConfig
+from agcnn.train import TrainConfig, train
+
+
+def _config(**kw):
+    return TrainConfig(**{"split": "zara1", "epochs": 2, "batch_size": 32, "limit_scenes": 96, **kw})
+
+
+def test_training_is_seeded_and_resumable(tmp_path, data_root):
+    full = train(_config(), data_root, tmp_path / "full", progress=False)
+    # interrupted after one epoch, then resumed from last.pt
+    train(_config(epochs=1), data_root, tmp_path / "split", progress=False)
+    last = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
+    last["train_config"]["epochs"] = 2  # the same run, continued
+    save_atomic(last, tmp_path / "split" / "last.pt")
+    resumed = train(_config(), data_root, tmp_path / "split", progress=False)
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    log = [json.loads(line) for line in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [0, 1]
+    assert full.exists() and resumed.exists()
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, data_root):
+    best = train(_config(model=ModelConfig(head="deterministic"), epochs=1), data_root, tmp_path, progress=False)
+    model, meta = load_checkpoint(best)
+    assert meta["model_config"]["head"] == "deterministic"
+    scenes = load_split(data_root, "zara1", "test")
+    batch = make_batch(scenes, [0, 1, 2])
+    copy = tmp_path / "copy.pt"
+    save_atomic({**meta, "model": model.state_dict()}, copy)
+    again, _ = load_checkpoint(copy)
+    with torch.no_grad():
+        assert torch.equal(run_network(model, batch.obs, batch.mask), run_network(again, batch.obs, batch.mask))
+    assert not list(tmp_path.glob("*.tmp"))
