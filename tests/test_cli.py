@@ -49,3 +49,24 @@ def test_bad_data_is_reported_not_raised(tmp_path, capsys):
     write_rows(tmp_path / "zara1" / "train" / "a.txt", [(0, 1, 0.0, "oops")])
     assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 2
     assert "a.txt:1: not a number" in capsys.readouterr().err
+
+
+def test_export_onnx_cli_runs_with_any_number_of_pedestrians(tmp_path, data_root):
+    import numpy as np
+    import torch
+
+    from agcnn.checkpoint import save_atomic
+    from agcnn.export import OnnxForecaster
+    from agcnn.model import AttentionalGCNN, ModelConfig
+
+    model = AttentionalGCNN(ModelConfig())
+    ckpt = tmp_path / "m.pt"
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict()}, ckpt)
+    out = tmp_path / "m.onnx"
+    assert main(["export", "--format", "onnx", "--model", str(ckpt), "--out", str(out)]) == 0
+    session = OnnxForecaster(out)
+    for n in (1, 2, 9):
+        path, samples, raw = session.run(np.zeros((n, 8, 2), np.float32), np.zeros((5, 12, n, 2), np.float32))
+        assert path.shape == (n, 12, 2) and samples.shape == (5, n, 12, 2) and raw.shape == (12, n, 5)
+        assert np.isfinite(samples).all()
+        assert torch.allclose(torch.from_numpy(samples[0]), torch.from_numpy(path), atol=1e-5)  # zero noise = mean

@@ -37,3 +37,13 @@ def test_linear_and_constant_velocity_extrapolate():
     assert torch.allclose(cv, bent[0, 0, -1] + (bent[0, 0, -1] - bent[0, 0, -2]))
     samples = baselines.sampled_constant_velocity(obs, 12, 7, generator=torch.Generator().manual_seed(0))
     assert samples.shape == (7, 1, 12, 1, 2)
+
+
+def test_coverage_of_a_known_gaussian():
+    from agcnn.evaluate import mahalanobis_squared
+
+    cov = torch.tensor([[0.5, 0.3], [0.3, 0.8]])
+    draws = torch.distributions.MultivariateNormal(torch.zeros(2), cov).sample((200_000,),)
+    maha2 = mahalanobis_squared(draws, cov.expand(200_000, 2, 2))
+    assert float((maha2 <= 1).float().mean()) == pytest.approx(1 - torch.exp(torch.tensor(-0.5)).item(), abs=0.005)
+    assert float((maha2 <= 4).float().mean()) == pytest.approx(0.8647, abs=0.005)

@@ -39,6 +39,20 @@ def test_position_covariance_is_running_sum_and_matches_samples(scenes):
     assert np.abs(empirical - out.position_cov[0, -1]).max() < 0.03 * scale  # ~5 sampling σ at K = 20000
 
 
+def test_onnx_backend_matches_torch(scenes, tmp_path):
+    model = _model()
+    torch_predictor = Predictor(model, seed=3)
+    onnx_predictor = Predictor(model, seed=3, backend="onnx", onnx_path=None)
+    for index in (0, 50, 300):  # different numbers of pedestrians through one dynamic-N file
+        history = scenes.scene(index)[:, :8].numpy()
+        a, b = torch_predictor.predict(history), onnx_predictor.predict(history)
+        for x, y in ((a.point, b.point), (a.samples, b.samples), (a.raw, b.raw)):
+            assert np.abs(x - y).max() < 1e-5
+    det = _model("deterministic")
+    one = np.array([[[0.4 * t, 0.0] for t in range(8)]])  # a single pedestrian: the graph's edge case
+    assert np.abs(Predictor(det).predict(one).point - Predictor(det, backend="onnx").predict(one).point).max() < 1e-5
+
+
 def test_deterministic_predictor_has_no_samples(scenes):
     out = Predictor(_model("deterministic")).predict(scenes.scene(0)[:, :8].numpy())
     assert out.samples is None and out.point.shape == (len(scenes.scene(0)), 12, 2)
@@ -61,9 +75,9 @@ def test_streaming_bookkeeping():
         assert predictor.update(t * 0.4, {"a": walk(0, t), "b": walk(1, t)}) == {}  # short tracks: no prediction
     out = predictor.update(7 * 0.4, {"a": walk(0, 7), "b": walk(1, 7), "c": (5.0, 5.0)})
     assert set(out) == {"a", "b"}  # c appeared: kept, not predicted yet
-    assert out["a"].point.shape == (12, 2)
+    assert out["a"].point.shape == (1, 12, 2)
     expected = predictor.predict(np.array([[walk(0, t) for t in range(8)], [walk(1, t) for t in range(8)]]))
-    assert np.allclose(out["a"].point, expected.point[0], atol=1e-6)
+    assert np.allclose(out["a"].point[0], expected.point[0], atol=1e-6)
     out = predictor.update(8 * 0.4, {"a": walk(0, 8), "c": (5.0, 5.0)})  # b vanished
     assert set(out) == {"a"}
     out = predictor.update(9 * 0.4, {"a": walk(0, 9), "b": walk(1, 9)})  # b back: starts again, c gone

@@ -105,6 +105,38 @@ def cmd_predict(args: argparse.Namespace) -> None:
     run_predict(args)
 
 
+def cmd_export(args: argparse.Namespace) -> None:
+    from .checkpoint import load_checkpoint
+    from .export import export_onnx
+
+    model, _ = load_checkpoint(args.model)
+    path = export_onnx(model, args.out, args.samples)
+    print(f"wrote {path} ({model.config.head}, dynamic number of pedestrians)")
+
+
+def cmd_benchmark(args: argparse.Namespace) -> None:
+    from .benchmark import format_benchmark, run_benchmark
+    from .checkpoint import load_checkpoint
+
+    root = resolve_data_root(args.data)
+    models = {head: load_checkpoint(f"{args.split}-{head}")[0] for head in ("deterministic", "probabilistic")}
+    results = run_benchmark(models, load_split(root, args.split, "test"), load_split(root, args.throughput_split, "test"),
+                            repeats=args.repeats)
+    results["split"], results["throughput_split"] = args.split, args.throughput_split
+    print(format_benchmark(results))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    from .report import update_readme
+
+    for name in update_readme(Path(args.readme), Path(args.results)):
+        print(f"updated section {name!r} of {args.readme}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="agcnn", description="Attentional-GCNN pedestrian trajectory prediction")
     parser.add_argument("--version", action="version", version=__version__)
@@ -164,6 +196,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="prediction", help="output prefix: writes PREFIX.csv, PREFIX.json, PREFIX.png")
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("export", help="export a model's positions → trajectories path to ONNX")
+    p.add_argument("--format", choices=["onnx"], default="onnx")
+    p.add_argument("--model", default="zara1-probabilistic", help="checkpoint file or shipped model name")
+    p.add_argument("--samples", type=int, default=20, help="example sample count (the file takes any)")
+    p.add_argument("--out", default="model.onnx")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("benchmark", help="latency (median/p99) and throughput of the deployment path, one thread")
+    _add_data(p)
+    p.add_argument("--split", default="zara1", help="shipped models and test scenes to time")
+    p.add_argument("--throughput-split", default="univ", help="test split for batched throughput")
+    p.add_argument("--repeats", type=int, default=500)
+    p.add_argument("--json", help="write the results here")
+    p.set_defaults(func=cmd_benchmark)
+
+    p = sub.add_parser("report", help="regenerate the README's result tables from results/*.json")
+    p.add_argument("--results", default="results")
+    p.add_argument("--readme", default="README.md")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

@@ -27,6 +27,7 @@ class Forecast:
     point: torch.Tensor | None = None  # (B, T, N, 2)
     samples: torch.Tensor | None = None  # (K, B, T, N, 2)
     nll: torch.Tensor | None = None  # (B, T, N), displacement NLL of the truth
+    position_cov: torch.Tensor | None = None  # (B, T, N, 2, 2), covariance of ``point`` (probabilistic head)
 
 
 Forecaster = Callable[[Batch, torch.Generator], Forecast]
@@ -48,8 +49,9 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
                 return Forecast(point=point)
             samples = sample_forecast(raw, batch.obs, num_samples, sampler, generator) if num_samples else None
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
-            nll = StepGaussians.from_raw(raw).nll(truth_steps)
-            return Forecast(point=point, samples=samples, nll=nll)
+            gaussians = StepGaussians.from_raw(raw)
+            position_cov = gaussians.covariance().cumsum(dim=1)  # steps are independent: covariances add
+            return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov)
 
     return forecast
 
@@ -68,6 +70,13 @@ def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20) -> Fore
         raise ValueError(f"unknown baseline {name!r}")
 
     return forecast
+
+
+def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """r^T Σ^-1 r for residuals (..., 2) and covariances (..., 2, 2)."""
+    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    x, y = residual.unbind(-1)
+    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
 
 
 def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: int) -> dict[str, float]:
@@ -93,6 +102,11 @@ def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: i
             sums.add_total("bon_scene_fde", scene_fde.sum())
         if out.nll is not None:
             sums.add_total("nll", (out.nll * mask[:, None, :]).sum())
+        if out.position_cov is not None:
+            maha2 = mahalanobis_squared(truth - out.point, out.position_cov)  # (B, T, N)
+            for step in range(maha2.shape[1]):
+                for k in (1, 2):
+                    sums.add_per_pedestrian(f"coverage_{k}sigma@{step + 1}", (maha2[:, step] <= k * k).float(), mask)
     return sums.summary()
 
 
@@ -110,3 +124,30 @@ def evaluate(
     result["scenes"] = len(scenes)
     result["pedestrians"] = scenes.num_peds
     return result
+
+
+def permutation_sensitivity(model: AttentionalGCNN, scenes: SceneSet, permutations: int = 3, seed: int = 0,
+                            batch_size: int = 256) -> dict[str, float]:
+    """How much the point forecast moves when the pedestrians of each scene are listed in another order.
+
+    Returns the mean and max over pedestrians of the average displacement (m) between
+    the forecast in file order and in a random order, over ``permutations`` orders.
+    """
+    model.eval()
+    generator = torch.Generator().manual_seed(seed)
+    total, count, worst = 0.0, 0, 0.0
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        with torch.inference_mode():
+            reference = point_forecast(run_network(model, batch.obs, batch.mask), batch.obs)
+            for _ in range(permutations):
+                # a random order of the real pedestrians of each scene; padding stays at the end
+                keys = torch.rand(batch.mask.shape, generator=generator).masked_fill(~batch.mask, 2.0)
+                order = keys.argsort(dim=1)
+                obs = torch.gather(batch.obs, 1, order[:, :, None, None].expand_as(batch.obs))
+                moved = point_forecast(run_network(model, obs, batch.mask), obs)
+                back = torch.empty_like(moved).scatter_(2, order[:, None, :, None].expand_as(moved), moved)
+                shift = (back - reference).norm(dim=-1).mean(dim=1)[batch.mask]  # per pedestrian
+                total, count = total + float(shift.sum()), count + shift.numel()
+                worst = max(worst, float(shift.max()))
+    return {"mean_shift_m": total / count, "max_shift_m": worst, "permutations": permutations}

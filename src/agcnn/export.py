@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,8 @@ class EndToEnd(nn.Module):
 
     def __init__(self, model: AttentionalGCNN):
         super().__init__()
-        self.model = model.eval()
+        self.model = model
+        self.eval()  # the wrapper too: exporters restore the wrapper's mode, recursively
 
     def forward(self, positions: torch.Tensor, normal: torch.Tensor | None = None):
         obs = positions[None]
@@ -37,25 +39,47 @@ class EndToEnd(nn.Module):
         return path, samples, raw
 
 
-def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
-    """Write an ONNX file with a dynamic number of pedestrians (and of samples)."""
+class NetworkOnly(nn.Module):
+    """The network on a prebuilt graph: nodes (1, 2, T_obs, N), adjacency (1, T_obs, N, N) → raw (1, T_pred, N, 5)."""
+
+    def __init__(self, model: AttentionalGCNN):
+        super().__init__()
+        self.model = model
+        self.eval()
+
+    def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
+        return self.model(nodes, adjacency)
+
+
+def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: list[str], outputs: list[str],
+            axes: dict) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter needs no onnxscript
+        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs, dynamic_axes=axes,
+                          opset_version=17, dynamo=False)
+    return path
+
+
+def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
+    """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples)."""
     config = model.config
     positions = torch.randn(3, config.obs_len, 2).cumsum(1)
-    probabilistic = config.head == "probabilistic"
-    if probabilistic:
+    if config.head == "probabilistic":
         args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
-        inputs, outputs = ["positions", "normal"], ["path", "samples", "raw"]
         axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"},
                 "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
-    else:
-        args, inputs, outputs = (positions,), ["positions"], ["path"]
-        axes = {"positions": {0: "N"}, "path": {0: "N"}}
-    with torch.no_grad():
-        torch.onnx.export(EndToEnd(model), args, str(path), input_names=inputs, output_names=outputs,
-                          dynamic_axes=axes, opset_version=17, dynamo=False)
-    return path
+        return _export(EndToEnd(model), args, path, ["positions", "normal"], ["path", "samples", "raw"], axes)
+    axes = {"positions": {0: "N"}, "path": {0: "N"}}
+    return _export(EndToEnd(model), (positions,), path, ["positions"], ["path"], axes)
+
+
+def export_network_onnx(model: AttentionalGCNN, path: str | os.PathLike) -> Path:
+    """Write the network alone (graph built elsewhere), for model-only timing."""
+    nodes, adjacency = torch.randn(1, 2, model.config.obs_len, 3), torch.rand(1, model.config.obs_len, 3, 3)
+    axes = {"nodes": {3: "N"}, "adjacency": {2: "N", 3: "N"}, "raw": {2: "N"}}
+    return _export(NetworkOnly(model), (nodes, adjacency), path, ["nodes", "adjacency"], ["raw"], axes)
 
 
 class OnnxForecaster:

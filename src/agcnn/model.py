@@ -36,6 +36,7 @@ class ModelConfig:
     graph_kernel: str = "npa"
     normalisation: str = "symmetric"
     dropout: float = 0.0
+    velocity_prior: bool = False  # add the last observed displacement to every predicted step's mean (not in the paper)
     layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
 
     def to_dict(self) -> dict:
@@ -147,9 +148,12 @@ class AttentionalGCNN(nn.Module):
         h = self.stgcnn(nodes, adjacency, mask4)  # (B, C, T_obs, N)
         if self.config.layout == "reference":
             u = self.txpcnn(h.reshape(batch, self.config.obs_len, -1, count), mask4)
-            return u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
-        u = self.txpcnn(h.transpose(1, 2), mask4)  # (B, T_pred, C, N)
-        return u.permute(0, 1, 3, 2)
+            raw = u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
+        else:
+            raw = self.txpcnn(h.transpose(1, 2), mask4).permute(0, 1, 3, 2)  # (B, T_pred, N, C)
+        if self.config.velocity_prior:  # the network then predicts the deviation from constant velocity
+            raw = torch.cat([raw[..., :2] + nodes[:, :, -1].transpose(1, 2)[:, None], raw[..., 2:]], dim=-1)
+        return raw
 
 
 def count_parameters(model: nn.Module) -> int:

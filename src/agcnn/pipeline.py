@@ -29,7 +29,8 @@ def model_name(head: str, variant: str = "agcnn") -> str:
 
 
 def model_config(head: str, variant: str = "agcnn") -> ModelConfig:
-    return ModelConfig(head=head, **VARIANTS[variant])
+    """The deterministic head predicts the deviation from constant velocity (see README, 'Deviations')."""
+    return ModelConfig(head=head, velocity_prior=head == "deterministic", **VARIANTS[variant])
 
 
 def search_alpha(

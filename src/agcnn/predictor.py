@@ -1,43 +1,73 @@
-"""Inference API for one scene at a time: ``Predictor.predict`` and the streaming ``Predictor.update``."""
+"""Inference API for one scene at a time: ``Predictor.predict`` and the streaming ``Predictor.update``.
+
+Both backends run the same end-to-end graph (``export.EndToEnd``: positions in,
+graph construction, network, sampling transform, positions out): PyTorch eager,
+or ONNX Runtime on the exported file (faster on a vehicle CPU).
+"""
 
 from __future__ import annotations
 
 import math
 import os
+import tempfile
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
 from typing import Hashable, Mapping
 
 import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
-from .forecast import point_forecast, run_network, to_positions
-from .gaussian import SAMPLERS, StepGaussians, sample_displacements
+from .export import EndToEnd, OnnxForecaster, export_onnx
+from .gaussian import SAMPLERS, StepGaussians, standard_normal
 from .model import AttentionalGCNN
+
+BACKENDS = ("torch", "onnx")
 
 
 @dataclass
 class Prediction:
-    """Forecast of one scene, world frame, meters.
+    """Forecast of one scene (or one track), world frame, meters.
 
     ``point`` (N, T_pred, 2): the deterministic path, or the most-likely (μ) path.
-    ``samples`` (K, N, T_pred, 2), ``step_mean`` (N, T_pred, 2) and
-    ``step_cov`` (N, T_pred, 2, 2): per-step displacement Gaussians; only for the
-    probabilistic head. ``position_cov`` (N, T_pred, 2, 2): covariance of the
-    position at each step, the running sum of the step covariances (steps are
-    independent under the model).
+    Probabilistic head only: ``samples`` (K, N, T_pred, 2) and ``raw`` (T_pred, N, 5)
+    Gaussian parameters of each step's displacement, from which ``step_cov`` and
+    ``position_cov`` (N, T_pred, 2, 2) are derived on first use. The position at
+    step t is the sum of the step displacements, independent under the model, so
+    its covariance is the running sum of the step covariances.
     """
 
     point: np.ndarray
     samples: np.ndarray | None = None
-    step_mean: np.ndarray | None = None
-    step_cov: np.ndarray | None = None
-    position_cov: np.ndarray | None = None
+    raw: np.ndarray | None = None
+
+    @cached_property
+    def step_mean(self) -> np.ndarray | None:
+        return None if self.raw is None else self.raw[..., :2].swapaxes(0, 1)
+
+    @cached_property
+    def step_cov(self) -> np.ndarray | None:
+        if self.raw is None:
+            return None
+        return StepGaussians.from_raw(torch.from_numpy(self.raw)).covariance().numpy().swapaxes(0, 1)
+
+    @cached_property
+    def position_cov(self) -> np.ndarray | None:
+        return None if self.raw is None else np.cumsum(self.step_cov, axis=1)
+
+    def track(self, index: int) -> "Prediction":
+        """The part of a scene prediction that belongs to pedestrian ``index``."""
+        return Prediction(
+            point=self.point[index : index + 1],
+            samples=None if self.samples is None else self.samples[:, index : index + 1],
+            raw=None if self.raw is None else self.raw[:, index : index + 1],
+        )
 
 
 class Predictor:
-    """A trained model ready for deployment; thread-count and sampling set once."""
+    """A trained model ready for deployment; sampling and backend are fixed at construction."""
 
     def __init__(
         self,
@@ -46,15 +76,27 @@ class Predictor:
         num_samples: int = 20,
         sampler: str = "mc",
         seed: int = 0,
+        backend: str = "torch",
+        onnx_path: str | os.PathLike | None = None,
     ):
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
         self.model = model.eval()
         self.metadata = metadata or {}
         self.config = model.config
         self.num_samples = num_samples
         self.sampler = sampler
+        self.backend = backend
         self.generator = torch.Generator().manual_seed(seed)
+        self._end_to_end = EndToEnd(self.model)
+        self._onnx: OnnxForecaster | None = None
+        if backend == "onnx":
+            if onnx_path is None:
+                onnx_path = Path(tempfile.mkdtemp(prefix="agcnn-")) / "model.onnx"
+                export_onnx(self.model, onnx_path, num_samples)
+            self._onnx = OnnxForecaster(onnx_path)
         self._tracks: dict[Hashable, deque] = {}
         self._last_timestamp: float | None = None
 
@@ -77,38 +119,36 @@ class Predictor:
             raise ValueError("histories holds no pedestrian")
         if not torch.isfinite(obs).all():
             raise ValueError("histories contain non-finite positions")
-        with torch.inference_mode():
-            obs = obs[None]
-            raw = run_network(self.model, obs, None)
-            point = point_forecast(raw, obs)[0].transpose(0, 1)
-            if not self.probabilistic:
-                return Prediction(point=point.numpy())
-            gaussians = StepGaussians.from_raw(raw[0])  # (T, N, ...)
-            steps = sample_displacements(gaussians, self.num_samples, self.sampler, self.generator)
-            samples = to_positions(steps, obs[:, :, -1]).transpose(1, 2)
-            step_cov = gaussians.covariance()
-            return Prediction(
-                point=point.numpy(),
-                samples=samples.numpy(),
-                step_mean=gaussians.mean.transpose(0, 1).numpy(),
-                step_cov=step_cov.transpose(0, 1).numpy(),
-                position_cov=step_cov.cumsum(dim=0).transpose(0, 1).numpy(),
-            )
+        normal = None
+        if self.probabilistic:
+            shape = (self.config.pred_len, obs.shape[0], 2)
+            normal = standard_normal(self.num_samples, shape, self.sampler, self.generator)
+        if self._onnx is not None:
+            outputs = self._onnx.run(obs.numpy(), None if normal is None else normal.numpy())
+        else:
+            with torch.inference_mode():
+                result = self._end_to_end(obs, normal)
+            outputs = [t.numpy() for t in (result if normal is not None else (result,))]
+        if not self.probabilistic:
+            return Prediction(point=outputs[0])
+        point, samples, raw = outputs
+        return Prediction(point=point, samples=samples, raw=raw)
 
     # --- streaming -------------------------------------------------------------------------
 
     def update(self, timestamp: float, detections: Mapping[Hashable, tuple[float, float]]) -> dict[Hashable, Prediction]:
         """Add one sensor frame of tracked positions and forecast every track with enough history.
 
-        Policy: a track is predicted only once it has ``obs_len`` consecutive
-        frames (a track seen for fewer frames is kept but not predicted, and
-        gives no input to others' graphs). A track missing from a frame loses its
-        history: when it returns it starts again, since the model assumes one
-        observation per step. Tracks are forgotten once missing, so memory stays
-        bounded by the live tracks × ``obs_len``. Timestamps must strictly
-        increase; positions must be finite.
+        Policy: a track is predicted once it has ``obs_len`` consecutive frames;
+        a younger track is kept, but neither predicted nor used as a neighbour
+        (the model needs a full history for every node of the graph). A track
+        missing from a frame is dropped: if it comes back it starts a new history,
+        since the model assumes one observation per step. So memory is bounded by
+        the live tracks × ``obs_len``. Timestamps must strictly increase and
+        positions be finite; a rejected frame changes nothing.
 
-        Returns {track_id: Prediction of that track alone (T_pred, 2) fields}.
+        Returns {track_id: Prediction} for the predicted tracks, fields as in
+        ``predict`` with N = 1.
         """
         timestamp = float(timestamp)
         if not math.isfinite(timestamp):
@@ -119,7 +159,7 @@ class Predictor:
             )
         parsed = {}
         for track_id, position in detections.items():
-            xy = np.asarray(position, dtype=np.float64).reshape(-1)
+            xy = np.asarray(position, dtype=np.float32).reshape(-1)
             if xy.shape != (2,) or not np.isfinite(xy).all():
                 raise ValueError(f"track {track_id!r}: position must be two finite numbers, got {position!r}")
             parsed[track_id] = xy
@@ -127,30 +167,14 @@ class Predictor:
         for gone in [t for t in self._tracks if t not in parsed]:
             del self._tracks[gone]
         for track_id, xy in parsed.items():
-            history = self._tracks.setdefault(track_id, deque(maxlen=self.config.obs_len))
-            history.append(xy)
+            self._tracks.setdefault(track_id, deque(maxlen=self.config.obs_len)).append(xy)
         ready = [t for t, h in self._tracks.items() if len(h) == self.config.obs_len]
         if not ready:
             return {}
-        histories = np.stack([np.stack(self._tracks[t]) for t in ready])
-        scene = self.predict(histories)
-        return {track_id: _select(scene, i) for i, track_id in enumerate(ready)}
+        scene = self.predict(np.array([self._tracks[t] for t in ready]))
+        return {track_id: scene.track(i) for i, track_id in enumerate(ready)}
 
     def reset(self) -> None:
         """Forget every track and the last timestamp."""
         self._tracks.clear()
         self._last_timestamp = None
-
-
-def _select(scene: Prediction, index: int) -> Prediction:
-    """One pedestrian's part of a scene prediction."""
-    def pick(array: np.ndarray | None, axis: int = 0) -> np.ndarray | None:
-        return None if array is None else np.take(array, index, axis=axis)
-
-    return Prediction(
-        point=pick(scene.point),
-        samples=pick(scene.samples, axis=1),
-        step_mean=pick(scene.step_mean),
-        step_cov=pick(scene.step_cov),
-        position_cov=pick(scene.position_cov),
-    )

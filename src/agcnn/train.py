@@ -30,8 +30,7 @@ class TrainConfig:
     alpha: float = 0.5  # L_cde weight of the average-displacement term
     seed: int = 0
     clip_grad: float | None = 10.0
-    augment: bool = True  # rotate each training scene by a random angle (the scene graph is rotation-equivariant)
-    schedule: str = "constant"  # learning rate: "constant" or "cosine" decay to 0 over the epochs
+    augment: bool = False  # rotate each training scene by a random angle (not in the paper; off by default)
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
 
     @property
@@ -117,8 +116,6 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     optimizer = _optimizer(config, model)
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
-    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.epochs)
-                 if config.schedule == "cosine" else None)
 
     if resume and last_path.exists():
         state = torch.load(last_path, map_location="cpu", weights_only=False)
@@ -126,8 +123,6 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             raise ValueError(f"{last_path} was written with another configuration; use a new --out or --no-resume")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        if scheduler is not None:
-            scheduler.load_state_dict(state["scheduler"])
         generator.set_state(state["generator"])
         start_epoch, best = state["epoch"] + 1, state["best"]
     elif log_path.exists():
@@ -158,8 +153,6 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
             optimizer.step()
             total, batches = total + loss.item(), batches + 1
-        if scheduler is not None:
-            scheduler.step()
         val = validation_score(model, val_set)
         if val["score"] < best["score"]:
             best = {"epoch": epoch, **val}
@@ -169,7 +162,6 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         with open(log_path, "a", encoding="utf-8") as log:
             log.write(json.dumps(record) + "\n")
         save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                     "generator": generator.get_state(), "epoch": epoch, "best": best,
-                     "scheduler": scheduler.state_dict() if scheduler is not None else None}, last_path)
+                     "generator": generator.get_state(), "epoch": epoch, "best": best}, last_path)
         bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
     return best_path

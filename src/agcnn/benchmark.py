@@ -1,0 +1,180 @@
+"""``agcnn benchmark``: latency and throughput of the deployment path, one CPU thread.
+
+Timed paths, for both heads:
+- model-only: the network on a prebuilt graph (what the paper's Table 4 times);
+- end-to-end: absolute positions in → trajectories out, graph construction and
+  (probabilistic) drawing and transforming K standard normals included;
+each in PyTorch eager (inference mode) and ONNX Runtime.
+"""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .data import SceneSet, batch_order, make_batch
+from .export import OnnxForecaster, export_network_onnx, export_onnx
+from .forecast import run_network, sample_forecast
+from .graph import build_graph
+from .model import AttentionalGCNN, count_parameters
+from .predictor import Predictor
+
+
+def _time(fn: Callable[[], object], repeats: int, warmup: int = 20) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    ms = np.asarray(times) * 1e3
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "runs": repeats}
+
+
+def synthetic_scene(count: int, obs_len: int, seed: int = 0) -> np.ndarray:
+    """``count`` walkers spread over a 20 m square, 0.4 m steps in random directions: (N, T_obs, 2)."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0, 20, (count, 1, 2))
+    heading = rng.uniform(0, 2 * np.pi, (count, 1))
+    step = 0.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    return (start + step * np.arange(obs_len)[None, :, None]).astype(np.float32)
+
+
+def latency_table(model: AttentionalGCNN, onnx_path: Path, sizes: tuple[int, ...], num_samples: int,
+                  repeats: int) -> list[dict]:
+    """Median/p99 per (N, path, backend)."""
+    config = model.config
+    probabilistic = config.head == "probabilistic"
+    torch_predictor = Predictor(model, num_samples=num_samples)
+    onnx_predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)
+    network_session = OnnxForecaster(onnx_path.with_name(onnx_path.stem + "-network.onnx"))
+    rows = []
+    for count in sizes:
+        history = synthetic_scene(count, config.obs_len)
+        obs = torch.from_numpy(history)[None]
+        with torch.inference_mode():
+            nodes, adjacency = build_graph(obs, None, config.graph_kernel, config.normalisation)
+
+        def torch_model_only():
+            with torch.inference_mode():
+                return model(nodes, adjacency)
+
+        feeds = {"nodes": nodes.numpy(), "adjacency": adjacency.numpy()}
+        timings = {
+            ("model-only", "torch"): _time(torch_model_only, repeats),
+            ("model-only", "onnxruntime"): _time(lambda: network_session.session.run(None, feeds), repeats),
+            ("end-to-end", "torch"): _time(lambda: torch_predictor.predict(history), repeats),
+            ("end-to-end", "onnxruntime"): _time(lambda: onnx_predictor.predict(history), repeats),
+        }
+        for (path, backend), timing in timings.items():
+            rows.append({"head": config.head, "pedestrians": count, "path": path, "backend": backend,
+                         "samples": num_samples if probabilistic else 0, **timing})
+    return rows
+
+
+def scene_latency(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num_samples: int) -> dict:
+    """End-to-end median over every scene of a split (positions in, trajectories out), both backends."""
+    out = {}
+    for backend in ("torch", "onnx"):
+        predictor = Predictor(model, num_samples=num_samples, backend=backend,
+                              onnx_path=onnx_path if backend == "onnx" else None)
+        histories = [scenes.scene(i)[:, : scenes.obs_len].numpy() for i in range(len(scenes))]
+        for history in histories[:20]:
+            predictor.predict(history)
+        times = []
+        for history in histories:
+            start = time.perf_counter()
+            predictor.predict(history)
+            times.append(time.perf_counter() - start)
+        ms = np.asarray(times) * 1e3
+        out[backend] = {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+                        "scenes": len(scenes)}
+    return out
+
+
+def streaming_latency(model: AttentionalGCNN, onnx_path: Path, tracks: int, num_samples: int, frames: int) -> dict:
+    """Median time of ``Predictor.update`` with ``tracks`` live tracks, every one predicted (ONNX backend)."""
+    predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)
+    scene = synthetic_scene(tracks, frames + model.config.obs_len)
+    times = []
+    for frame in range(scene.shape[1]):
+        detections = {f"track-{i}": tuple(scene[i, frame]) for i in range(tracks)}
+        start = time.perf_counter()
+        predictor.update(frame * 0.4, detections)
+        if frame >= model.config.obs_len:
+            times.append(time.perf_counter() - start)
+    return {"tracks": tracks, "median_ms": float(statistics.median(times)) * 1e3, "frames": len(times)}
+
+
+def throughput(model: AttentionalGCNN, scenes: SceneSet, num_samples: int, batch_size: int = 256) -> dict:
+    """Scenes per second predicting a whole split in padded batches (PyTorch)."""
+    generator = torch.Generator().manual_seed(0)
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for indices in batch_order(scenes, batch_size, shuffle=False):
+            batch = make_batch(scenes, indices)
+            raw = run_network(model, batch.obs, batch.mask)
+            if model.config.head == "probabilistic":
+                sample_forecast(raw, batch.obs, num_samples, generator=generator)
+    seconds = time.perf_counter() - start
+    return {"scenes": len(scenes), "pedestrians": scenes.num_peds, "seconds": seconds,
+            "scenes_per_second": len(scenes) / seconds, "batch_size": batch_size}
+
+
+def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughput_scenes: SceneSet,
+                  sizes: tuple[int, ...] = (1, 4, 16, 64), num_samples: int = 20, repeats: int = 300) -> dict:
+    """Everything ``agcnn benchmark`` reports; single-threaded PyTorch and ONNX Runtime."""
+    torch.set_num_threads(1)
+    results: dict = {"threads": 1, "torch": torch.__version__, "heads": {}}
+    workdir = Path(tempfile.mkdtemp(prefix="agcnn-bench-"))
+    for head, model in models.items():
+        onnx_path = export_onnx(model, workdir / f"{head}.onnx", num_samples)
+        export_network_onnx(model, onnx_path.with_name(onnx_path.stem + "-network.onnx"))
+        print(f"benchmarking {head} …", flush=True)
+        results["heads"][head] = {
+            "parameters": count_parameters(model),
+            "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
+            "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
+            "streaming": streaming_latency(model, onnx_path, 20, num_samples, frames=200),
+            "throughput": throughput(model, throughput_scenes, num_samples),
+        }
+    results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results["scene_split"] = {"scenes": len(scenes)}
+    return results
+
+
+def format_benchmark(results: dict) -> str:
+    """Markdown tables of the latency results."""
+    lines = []
+    for head, res in results["heads"].items():
+        lines.append(f"**{head}** ({res['parameters']} parameters" +
+                     (f", {res['latency'][0]['samples']} samples)" if res["latency"][0]["samples"] else ")"))
+        lines.append("")
+        lines.append("| N | model-only torch | model-only ORT | end-to-end torch | end-to-end ORT |")
+        lines.append("|---|---|---|---|---|")
+        by_n: dict[int, dict] = {}
+        for row in res["latency"]:
+            by_n.setdefault(row["pedestrians"], {})[(row["path"], row["backend"])] = row
+        for n, cells in by_n.items():
+            fmt = [f"{cells[k]['median_ms']:.3f} / {cells[k]['p99_ms']:.3f}" for k in
+                   [("model-only", "torch"), ("model-only", "onnxruntime"), ("end-to-end", "torch"),
+                    ("end-to-end", "onnxruntime")]]
+            lines.append(f"| {n} | " + " | ".join(fmt) + " |")
+        sl = res["scene_latency"]
+        lines.append("")
+        lines.append(f"zara1 test scenes, end-to-end median: ORT {sl['onnx']['median_ms']:.3f} ms, "
+                     f"torch {sl['torch']['median_ms']:.3f} ms ({sl['onnx']['scenes']} scenes); "
+                     f"streaming update, {res['streaming']['tracks']} tracks: {res['streaming']['median_ms']:.3f} ms; "
+                     f"batched throughput: {res['throughput']['scenes_per_second']:.0f} scenes/s "
+                     f"({res['throughput']['scenes']} scenes).")
+        lines.append("")
+    lines.append(f"Peak resident memory of the benchmark process: {results['peak_rss_mib']:.0f} MiB.")
+    return "\n".join(lines)
