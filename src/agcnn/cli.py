@@ -75,6 +75,8 @@ def cmd_train(args: argparse.Namespace) -> None:
             ship=args.ship,
             resume=not args.no_resume,
             limit_scenes=args.limit_scenes,
+            overrides={"normalisation": args.normalisation, "layout": args.layout,
+                       "velocity_prior": args.velocity_prior},
         )
 
 
@@ -137,6 +139,35 @@ def cmd_report(args: argparse.Namespace) -> None:
         print(f"updated section {name!r} of {args.readme}")
 
 
+def cmd_vehicle_view(args: argparse.Namespace) -> None:
+    from .onvehicle import build_dataset
+    from .vehicle import SensorConfig
+
+    config = SensorConfig(camera_hfov_deg=args.camera_hfov, max_range=args.max_range, dropout=args.dropout,
+                          noise_std=args.noise, max_gap=args.max_gap)
+    out = Path(args.out)
+    if args.citr:
+        summary = build_dataset(out, "citr", config, citr=Path(args.citr), seed=args.seed)
+        print(f"citr: hidden fractions {json.dumps({k: round(v, 3) for k, v in summary['fractions'].items()})}")
+    if args.eth_ucy:
+        summary = build_dataset(out, "eth_ucy", config, eth_ucy=Path(args.eth_ucy), seed=args.seed)
+        print(f"eth_ucy: hidden fractions {json.dumps({k: round(v, 3) for k, v in summary['fractions'].items()})}")
+    if not (args.citr or args.eth_ucy):
+        raise ValueError("give --citr and/or --eth-ucy")
+
+
+def cmd_experiment(args: argparse.Namespace) -> None:
+    from .onvehicle import format_experiment, reliability_plot, run_experiment
+
+    torch.set_num_threads(args.threads)
+    results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs)
+    print(format_experiment(results))
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    reliability_plot(results, Path(args.json).with_suffix(".png"))
+    print(f"wrote {args.json} and {Path(args.json).with_suffix('.png')}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="agcnn", description="Attentional-GCNN pedestrian trajectory prediction")
     parser.add_argument("--version", action="version", version=__version__)
@@ -161,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal"], default="agcnn",
                    help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
                         "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation)")
+    p.add_argument("--normalisation", choices=["symmetric", "laplacian"], help="ablation: graph normalisation")
+    p.add_argument("--layout", choices=["transpose", "reference"], help="ablation: ST-GCNN → TXP hand-over")
+    p.add_argument("--velocity-prior", action=argparse.BooleanOptionalAction, default=None,
+                   help="ablation: add the last displacement to the mean (default: on for the deterministic head)")
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--alpha", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
@@ -211,6 +246,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=500)
     p.add_argument("--json", help="write the results here")
     p.set_defaults(func=cmd_benchmark)
+
+    p = sub.add_parser("vehicle-view", help="simulate on-vehicle sensing of top-down data (CITR, ETH/UCY)")
+    p.add_argument("--citr", help="CITR root (<dir>/<scenario>/*_traj_ped_filtered.csv)")
+    p.add_argument("--eth-ucy", help="folder of raw ETH/UCY files (e.g. <data>/raw/all_data), synthetic ego path")
+    p.add_argument("--out", default="data/onvehicle")
+    p.add_argument("--camera-hfov", type=float, default=70.0, help="each of the three front cameras (deg)")
+    p.add_argument("--max-range", type=float, default=30.0, help="m")
+    p.add_argument("--dropout", type=float, default=0.05, help="per-frame miss probability")
+    p.add_argument("--noise", type=float, default=0.05, help="position noise σ (m)")
+    p.add_argument("--max-gap", type=int, default=3, help="longest gap (frames) filled by interpolation")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_vehicle_view)
+
+    p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study")
+    p.add_argument("name", choices=["on-vehicle"])
+    p.add_argument("--data", default="data/onvehicle", help="output folder of 'agcnn vehicle-view'")
+    p.add_argument("--dataset", default="citr")
+    p.add_argument("--epochs", type=int, default=150)
+    p.add_argument("--out", default="runs/on-vehicle")
+    p.add_argument("--json", default="results/on_vehicle.json")
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("report", help="regenerate the README's result tables from results/*.json")
     p.add_argument("--results", default="results")

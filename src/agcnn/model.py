@@ -34,7 +34,7 @@ class ModelConfig:
     txp_layers: int = 5  # first TXP conv + residual convs, before the output conv
     equivariant: bool = False  # TXP kernels (3, 1): no mixing across the pedestrian axis
     graph_kernel: str = "npa"
-    normalisation: str = "symmetric"
+    normalisation: str = "laplacian"  # see graph.py; the paper's Eq. 3 is "symmetric"
     dropout: float = 0.0
     velocity_prior: bool = False  # add the last observed displacement to every predicted step's mean (not in the paper)
     layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
@@ -65,9 +65,9 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         shape = (1, -1, 1, 1)
-        if not self.training:
-            scale = self.weight * (self.running_var + self.eps).rsqrt()
-            return (x - self.running_mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
+        if not self.training:  # plain batch norm: exporters emit one op that fuses into the preceding conv
+            return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
+                                            training=False, eps=self.eps)
         weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
         count = weight.sum().clamp(min=2.0)
         mean = (x * weight).sum(dim=(0, 2, 3)) / count

@@ -28,9 +28,12 @@ def model_name(head: str, variant: str = "agcnn") -> str:
     return head if variant == "agcnn" else f"{variant}-{head}"
 
 
-def model_config(head: str, variant: str = "agcnn") -> ModelConfig:
-    """The deterministic head predicts the deviation from constant velocity (see README, 'Deviations')."""
-    return ModelConfig(head=head, velocity_prior=head == "deterministic", **VARIANTS[variant])
+def model_config(head: str, variant: str = "agcnn", **overrides) -> ModelConfig:
+    """The variant's config; the deterministic head predicts the deviation from constant velocity
+    unless overridden (see README, 'Deviations'). ``overrides`` with value None are ignored."""
+    fields = {"velocity_prior": head == "deterministic", **VARIANTS[variant]}
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    return ModelConfig(head=head, **fields)
 
 
 def search_alpha(
@@ -61,11 +64,12 @@ def train_and_ship(
     ship: bool = False,
     resume: bool = True,
     limit_scenes: int | None = None,
+    overrides: dict | None = None,
 ) -> Path:
     """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
     name = model_name(head, variant)
     run_dir = out_dir / f"{split}-{name}"
-    config = TrainConfig(split=split, model=model_config(head, variant), epochs=epochs, seed=seed,
+    config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
                          limit_scenes=limit_scenes)
     started = time.perf_counter()
     search = None

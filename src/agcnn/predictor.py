@@ -112,19 +112,20 @@ class Predictor:
 
     def predict(self, histories: np.ndarray | torch.Tensor) -> Prediction:
         """Forecast one scene from (N, T_obs, 2) absolute observed positions."""
-        obs = torch.as_tensor(histories, dtype=torch.float32)
-        if obs.ndim != 3 or obs.shape[1:] != (self.config.obs_len, 2):
-            raise ValueError(f"histories must be (N, {self.config.obs_len}, 2), got {tuple(obs.shape)}")
-        if obs.shape[0] == 0:
+        array = np.asarray(histories, dtype=np.float32)
+        if array.ndim != 3 or array.shape[1:] != (self.config.obs_len, 2):
+            raise ValueError(f"histories must be (N, {self.config.obs_len}, 2), got {array.shape}")
+        if array.shape[0] == 0:
             raise ValueError("histories holds no pedestrian")
-        if not torch.isfinite(obs).all():
+        if not np.isfinite(array).all():
             raise ValueError("histories contain non-finite positions")
+        obs = torch.from_numpy(array)
         normal = None
         if self.probabilistic:
             shape = (self.config.pred_len, obs.shape[0], 2)
             normal = standard_normal(self.num_samples, shape, self.sampler, self.generator)
         if self._onnx is not None:
-            outputs = self._onnx.run(obs.numpy(), None if normal is None else normal.numpy())
+            outputs = self._onnx.run(array, None if normal is None else normal.numpy())
         else:
             with torch.inference_mode():
                 result = self._end_to_end(obs, normal)

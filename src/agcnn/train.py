@@ -32,6 +32,7 @@ class TrainConfig:
     clip_grad: float | None = 10.0
     augment: bool = False  # rotate each training scene by a random angle (not in the paper; off by default)
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
+    min_peds: int = 2  # scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader)
 
     @property
     def learning_rate(self) -> float:
@@ -107,8 +108,11 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     last_path, best_path, log_path = out_dir / "last.pt", out_dir / "best.pt", out_dir / "log.jsonl"
     mc = config.model
     prepare_start = time.perf_counter()
-    train_set = _subset(load_split(data_root, config.split, "train", mc.obs_len, mc.pred_len), config.limit_scenes)
-    val_set = _subset(load_split(data_root, config.split, "val", mc.obs_len, mc.pred_len), config.limit_scenes)
+    train_set, val_set = (
+        _subset(load_split(data_root, config.split, phase, mc.obs_len, mc.pred_len, config.min_peds),
+                config.limit_scenes)
+        for phase in ("train", "val")
+    )
     prepare_seconds = time.perf_counter() - prepare_start
 
     torch.manual_seed(config.seed)

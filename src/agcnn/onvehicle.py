@@ -1,0 +1,188 @@
+"""On-vehicle datasets (the paper's USyd setting) built from public top-down data, and the Table 3 experiment.
+
+``build_dataset`` writes, for every source clip, the visible-only tracks and the full
+top-down tracks at 10 Hz, split by time 3/5 : 1/5 : 1/5, in the 4-column format:
+
+    <out>/<name>/{train,val,test}/<clip>.txt        what the vehicle sees (visible only)
+    <out>/<name>-full/{train,val,test}/<clip>.txt   every pedestrian (full observability)
+    <out>/<name>/hidden.csv                         clip, frame, ped_id, reason for every hidden point
+    <out>/<name>/summary.json                       sensor config and hidden fractions
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .data import PHASES, read_trajectory_file
+from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
+
+SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
+
+
+def _phase_of(frames: np.ndarray, total: int) -> np.ndarray:
+    """Phase index (0 train, 1 val, 2 test) of each frame by time."""
+    edges = np.cumsum(SPLIT_FRACTIONS)[:-1] * total
+    return np.searchsorted(edges, frames, side="right")
+
+
+def _write_rows(path: Path, rows: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, rows, fmt=["%d", "%d", "%.4f", "%.4f"], delimiter="\t")
+
+
+def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
+    frame, ped = np.nonzero(~np.isnan(positions[..., 0]))
+    return np.column_stack([frame, ped_ids[ped], positions[frame, ped]])
+
+
+def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_full: np.ndarray, frames: int) -> None:
+    for rows, folder in ((rows_visible, name), (rows_full, f"{name}-full")):
+        phases = _phase_of(rows[:, 0], frames)
+        for index, phase in enumerate(PHASES):
+            part = rows[phases == index]
+            if len(part):
+                _write_rows(out / folder / phase / f"{clip}.txt", part)
+
+
+def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
+    """(clip name, ped ids, (F, P, 2) positions at 10 Hz, platform, platform kind) for every source clip."""
+    if citr is not None:
+        for ped_csv in sorted(citr.glob("*/*_traj_ped_filtered.csv")):
+            ped_ids, positions, platform, kind = citr_clip(ped_csv, config)
+            yield ped_csv.name.replace("_traj_ped_filtered.csv", ""), ped_ids, positions, platform, kind
+    if eth_ucy is not None:
+        for path in sorted(eth_ucy.glob("*.txt")):
+            data = read_trajectory_file(path)
+            # ETH/UCY: annotations every 10 video frames = 0.4 s, i.e. 25 frames per second
+            ped_ids, positions, _ = resample(data[:, 0] / 25.0, data[:, 1], data[:, 2:4], config.rate_hz)
+            yield path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
+
+
+def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None = None,
+                  eth_ucy: Path | None = None, seed: int = 0) -> dict:
+    """Run the sensor model over every clip and write the visible-only and full datasets."""
+    hidden_rows, per_clip = [], []
+    counts = np.zeros(len(HIDDEN_REASONS))
+    for index, (clip, ped_ids, positions, platform, kind) in enumerate(_clips(citr, eth_ucy, config)):
+        view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
+        _write_clip(out, name, clip, view.rows, _full_rows(positions, ped_ids), positions.shape[0])
+        frame, ped = np.nonzero(view.reason > 0)
+        hidden_rows.extend(zip([clip] * len(frame), frame.tolist(), ped_ids[ped].tolist(),
+                               [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))
+        counts += np.bincount(view.reason[view.reason >= 0], minlength=len(HIDDEN_REASONS))
+        per_clip.append({"clip": clip, "platform": kind, "frames": int(positions.shape[0]),
+                         "pedestrians": len(ped_ids), "tracks": view.tracks, "interpolated": view.interpolated})
+        print(f"{clip}: {kind} platform, {len(ped_ids)} pedestrians → {view.tracks} tracks, "
+              f"{view.summary['visible']:.0%} visible", flush=True)
+    if not per_clip:
+        raise ValueError("no source clips found (CITR: <dir>/*/*_traj_ped_filtered.csv; ETH/UCY: <dir>/*.txt)")
+    with open(out / name / "hidden.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["clip", "frame", "ped_id", "reason"])
+        writer.writerows(hidden_rows)
+    summary = {"sensor": asdict(config), "seed": seed, "split_fractions": SPLIT_FRACTIONS,
+               "fractions": {r: float(c / counts.sum()) for r, c in zip(HIDDEN_REASONS, counts)}, "clips": per_clip}
+    (out / name / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+
+
+# --- the experiment ------------------------------------------------------------------------------
+
+OBS_LEN, PRED_LEN = 4, 12  # 0.4 s observed, 1.2 s predicted at 10 Hz, as the paper's Table 3
+
+EXPERIMENT_MODELS = {
+    # name: (training data, head, model overrides)
+    "stgcnn-probabilistic": ("visible", "probabilistic", {"graph_kernel": "stgcnn", "normalisation": "laplacian"}),
+    "probabilistic": ("visible", "probabilistic", {}),
+    # no velocity prior here: at 10 Hz with sensor noise the last displacement is mostly noise (CV trails Linear)
+    "deterministic": ("visible", "deterministic", {"velocity_prior": False}),
+    "probabilistic-full-view": ("full", "probabilistic", {}),
+}
+LABELS = {
+    "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",
+    "probabilistic": "Ours, probabilistic", "deterministic": "Ours, deterministic",
+    "probabilistic-full-view": "Ours, probabilistic, trained on the full view",
+}
+
+
+def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed: int = 0,
+                   seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
+    """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
+    from .checkpoint import load_checkpoint
+    from .data import load_split
+    from .evaluate import baseline_forecaster, evaluate, network_forecaster
+    from .model import ModelConfig
+    from .train import TrainConfig, train
+
+    test = load_split(root, name, "test", OBS_LEN, PRED_LEN, min_peds=1)
+    rows = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
+    for model_name, (source, head, overrides) in EXPERIMENT_MODELS.items():
+        config = TrainConfig(split=name if source == "visible" else f"{name}-full",
+                             model=ModelConfig(head=head, obs_len=OBS_LEN, pred_len=PRED_LEN, **overrides),
+                             epochs=epochs, seed=seed, min_peds=1)
+        best = train(config, root, out_dir / model_name)
+        model, _ = load_checkpoint(best)
+        rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
+        print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
+    return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
+            "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows}
+
+
+def format_experiment(results: dict) -> str:
+    """Table 3 layout plus the calibration comparison, markdown."""
+    rows = results["rows"]
+    lines = [f"| {results['dataset']} on-vehicle (obs {results['obs_len']}, pred {results['pred_len']}, 10 Hz) "
+             "| ADE/FDE | best of 20 per pedestrian | best of 20 per scene | NLL |", "|---|---|---|---|---|"]
+    for name, label in LABELS.items():
+        r = rows.get(name)
+        if r is None:
+            continue
+        pair = lambda a, f: f"{r[a]:.2f}/{r[f]:.2f}" if a in r else "–"  # noqa: E731
+        nll = f"{r['nll']:.2f}" if "nll" in r else "–"
+        lines.append(f"| {label} | {pair('ade', 'fde')} | {pair('bon_ped_ade', 'bon_ped_fde')} | "
+                     f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
+    calibrated = [n for n in LABELS if n in rows and "coverage_2sigma@1" in rows[n]]
+    steps = results["pred_len"]
+    lines += ["", "| 2σ coverage of the position (nominal 86.5 %) | "
+              + " | ".join(f"t{t}" for t in range(1, steps + 1)) + " |", "|---|" + "---|" * steps]
+    for name in calibrated:
+        cells = [f"{100 * rows[name][f'coverage_2sigma@{t}']:.0f}" for t in range(1, steps + 1)]
+        lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    lines += ["", "| 1σ coverage (nominal 39.3 %) | " + " | ".join(f"t{t}" for t in range(1, steps + 1)) + " |",
+              "|---|" + "---|" * steps]
+    for name in calibrated:
+        cells = [f"{100 * rows[name][f'coverage_1sigma@{t}']:.0f}" for t in range(1, steps + 1)]
+        lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def reliability_plot(results: dict, path: Path) -> None:
+    """Coverage of the 1σ and 2σ position regions per step against the nominal levels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, steps = results["rows"], np.arange(1, results["pred_len"] + 1)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for level, nominal, style in ((1, 0.393, "--"), (2, 0.865, "-")):
+        ax.axhline(nominal, color="grey", lw=0.8, ls=style)
+        for name, colour in (("probabilistic", "C0"), ("probabilistic-full-view", "C3"), ("stgcnn-probabilistic", "C2")):
+            if name in rows:
+                ax.plot(steps, [rows[name][f"coverage_{level}sigma@{t}"] for t in steps], style, color=colour,
+                        marker="o", ms=3, label=f"{LABELS[name]}, {level}σ")
+    ax.set_xlabel("prediction step (0.1 s)")
+    ax.set_ylabel("empirical coverage")
+    ax.set_ylim(0, 1)
+    ax.set_title("Calibration on visible-only test inputs (grey: nominal)")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

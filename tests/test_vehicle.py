@@ -1,0 +1,77 @@
+import numpy as np
+import pytest
+
+from agcnn.vehicle import HIDDEN_REASONS, Platform, SensorConfig, build_tracks, resample, visibility
+
+CLEAN = SensorConfig(dropout=0.0, noise_std=0.0, mount_offset=0.0)
+
+
+def _reasons(points, config=CLEAN, heading=0.0):
+    positions = np.asarray(points, dtype=float)[None]  # one frame
+    platform = Platform(np.zeros(1), np.zeros(1), np.full(1, heading))
+    codes = visibility(positions, platform, config, np.random.default_rng(0))[0]
+    return [HIDDEN_REASONS[c] for c in codes]
+
+
+def test_pedestrian_behind_another_is_hidden():
+    assert _reasons([[5.0, 0.0], [10.0, 0.1], [10.0, 3.0]]) == ["visible", "pedestrian", "visible"]
+
+
+def test_outside_fov_or_range_is_hidden():
+    # cameras cover ±95° (three 70° cameras at -60, 0, 60): straight behind is out of view
+    assert _reasons([[-5.0, 0.0], [0.0, 5.0], [40.0, 0.0], [0.2, 0.0]]) == ["fov", "visible", "range", "range"]
+    # turning the vehicle around brings the one behind into view
+    assert _reasons([[-5.0, 0.0]], heading=np.pi) == ["visible"]
+
+
+def test_vehicle_body_hides_what_is_behind_it():
+    config = SensorConfig(dropout=0.0, noise_std=0.0, mount_offset=-2.0,  # sensor at the back, looking forward
+                          camera_yaws_deg=(0.0,), camera_hfov_deg=120.0)
+    assert _reasons([[5.0, 0.0], [5.0, 8.0]], config) == ["vehicle", "visible"]
+
+
+def test_dropout_rate_and_absent_pedestrians():
+    config = SensorConfig(dropout=0.3, noise_std=0.0, mount_offset=0.0)
+    positions = np.tile(np.array([[[5.0, 0.5], [np.nan, np.nan]]]), (20000, 1, 1))
+    platform = Platform(np.zeros(20000), np.zeros(20000), np.zeros(20000))
+    codes = visibility(positions, platform, config, np.random.default_rng(1))
+    assert (codes[:, 1] == -1).all()
+    assert np.mean(codes[:, 0] == HIDDEN_REASONS.index("dropout")) == pytest.approx(0.3, abs=0.01)
+
+
+def test_interpolation_fills_only_short_gaps():
+    frames = 12
+    positions = np.stack([np.arange(frames, dtype=float), np.zeros(frames)], -1)[:, None]
+    visible = np.ones((frames, 1), dtype=bool)
+    visible[3:5] = False  # gap of 2: filled
+    visible[7:11] = False  # gap of 4: track breaks
+    rows, interpolated, tracks = build_tracks(positions, visible, max_gap=3)
+    assert tracks == 2 and interpolated == 2
+    first = rows[rows[:, 1] == 1]
+    assert first[:, 0].tolist() == [0, 1, 2, 3, 4, 5, 6]
+    assert np.allclose(first[:, 2], np.arange(7))  # linear fill
+    assert rows[rows[:, 1] == 2][:, 0].tolist() == [11]
+
+
+def test_resample_to_10hz_is_linear_and_stays_inside_each_track():
+    t = np.arange(0, 31) / 29.97  # ~1 s at 29.97 fps
+    ids = np.ones_like(t)
+    xy = np.stack([2.0 * t, -t], -1)
+    peds, out, grid = resample(t, ids, xy, 10.0)
+    assert peds.tolist() == [1.0]
+    assert np.allclose(grid, np.arange(11) / 10.0)
+    assert np.allclose(out[:, 0, 0], 2.0 * grid) and np.allclose(out[:, 0, 1], -grid)
+    later = np.concatenate([t, t + 2.0])
+    peds, out, grid = resample(later, np.r_[ids, 2 * ids], np.r_[xy, xy], 10.0)
+    assert np.isnan(out[grid > 1.01, 0]).all() and not np.isnan(out[grid > 2.0, 1]).any()
+
+
+def test_synthetic_platform_patrols_the_scene():
+    from agcnn.vehicle import synthetic_platform
+
+    positions = np.zeros((600, 1, 2))
+    positions[:, 0, 0] = np.linspace(0.0, 20.0, 600)
+    platform = synthetic_platform(positions, speed=2.0)
+    assert platform.x.min() == pytest.approx(-5.0) and platform.x.max() == pytest.approx(25.0, abs=0.21)
+    assert np.allclose(platform.y, -4.0)
+    assert set(np.round(platform.heading, 6)) == {0.0, round(np.pi, 6)}  # drives out and back
