@@ -1,11 +1,13 @@
 # One-command entry points. Each target sets up .venv first (CPU PyTorch, pinned in constraints.txt).
-PYTHON ?= python3
-VENV   ?= .venv
-BIN     = $(VENV)/bin
-DATA   ?= $(if $(AGCNN_DATA),$(AGCNN_DATA),../shared/datasets/eth_ucy)
+PYTHON  ?= python3
+VENV    ?= .venv
+BIN      = $(VENV)/bin
+DATA    ?= $(if $(AGCNN_DATA),$(AGCNN_DATA),../shared/datasets/eth_ucy)
 ANCHORS ?= $(abspath $(DATA)/../../anchors/social-stgcnn)
+CITR    ?= $(abspath $(DATA)/../citr)
+ALPHAS   = --alpha 0.25 0.5 0.75 1.0 --alpha-epochs 20
 
-.PHONY: setup demo test table train-all benchmark
+.PHONY: setup demo test table benchmark pretrained on-vehicle report
 
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -15,15 +17,29 @@ $(BIN)/agcnn: pyproject.toml constraints.txt
 
 setup: $(BIN)/agcnn
 
-demo: setup          ## the main job: forecast the built-in demo scene with the shipped model
+demo: setup        ## the main job: forecast the built-in demo scene with a shipped model
 	$(BIN)/agcnn predict --model zara1-probabilistic --out results/demo
 
-test: setup          ## the test suite (needs the ETH/UCY data at $(DATA))
+test: setup        ## the test suite (needs the ETH/UCY data at $(DATA))
 	AGCNN_DATA=$(DATA) $(BIN)/python -m pytest -q
 
-table: setup         ## Table 1: every method, five splits, results/eth_ucy.json
-	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
-
-train-all: setup     ## retrain every shipped model (about 2-4 min per model on 2 cores)
+pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run two of these lines in parallel)
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic $(ALPHAS) --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant stgcnn --ship
+
+table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (and QMC → results/eth_ucy_qmc.json)
+	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
+	$(BIN)/agcnn evaluate --data $(DATA) --sampler qmc --json results/eth_ucy_qmc.json
+
+benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
+	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
+
+on-vehicle: setup  ## the paper's on-vehicle setting from CITR → results/on_vehicle.{json,png}
+	$(BIN)/agcnn vehicle-view --citr $(CITR) --out data/onvehicle
+	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --json results/on_vehicle.json
+
+report: setup      ## regenerate the README tables from results/*.json
+	$(BIN)/agcnn report

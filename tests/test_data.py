@@ -101,3 +101,24 @@ def test_batches_pad_and_cover_every_scene_once(data_root):
     assert batch.mask.sum(1).tolist() == sizes.tolist()
     assert torch.equal(batch.positions[0, : sizes[0]], scenes.scene(int(batches[0][0])))
     assert (batch.positions[~batch.mask] == 0).all()
+
+
+def test_download_extracts_the_split_layout(tmp_path):
+    import zipfile
+
+    from agcnn.download import download_eth_ucy
+
+    archive = tmp_path / "repo.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("Social-STGCNN-master/datasets/zara1/test/crowds_zara01.txt", "0\t1\t1.0\t2.0\n")
+        zf.writestr("Social-STGCNN-master/datasets/zara1/train/a.txt", "0\t1\t1.0\t2.0\n")
+        zf.writestr("Social-STGCNN-master/README.md", "not data")
+        zf.writestr("Social-STGCNN-master/datasets/raw/all_data/x.txt", "skipped: not a split")
+    out = download_eth_ucy(tmp_path / "data", url=archive.as_uri())
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.txt")) == [
+        "zara1/test/crowds_zara01.txt", "zara1/train/a.txt"]
+    empty = tmp_path / "empty.zip"
+    with zipfile.ZipFile(empty, "w") as zf:
+        zf.writestr("README.md", "")
+    with pytest.raises(ValueError, match="no datasets/<split>/<phase>"):
+        download_eth_ucy(tmp_path / "none", url=empty.as_uri())

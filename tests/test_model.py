@@ -82,3 +82,16 @@ def test_official_social_stgcnn_weights_reproduce_reference(data_root, anchor_ro
         result = evaluate(network_forecaster(model), load_split(data_root, split, "test"), seeds=(0, 1))
         assert result["bon_ped_ade"] == pytest.approx(ade, abs=0.015), split
         assert result["bon_ped_fde"] == pytest.approx(fde, abs=0.03), split
+
+
+def test_velocity_prior_adds_the_last_displacement_to_the_mean_only():
+    with_prior = _trained_like(ModelConfig(velocity_prior=True))
+    without = _trained_like(ModelConfig(velocity_prior=False))
+    without.load_state_dict(with_prior.state_dict())
+    pos = torch.randn(2, 4, 8, 2).cumsum(2)
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        a, b = run_network(with_prior, pos, mask), run_network(without, pos, mask)
+    last_step = (pos[:, :, -1] - pos[:, :, -2])[:, None]  # (B, 1, N, 2)
+    assert torch.allclose(a[..., :2], b[..., :2] + last_step, atol=1e-5)
+    assert torch.equal(a[..., 2:], b[..., 2:])

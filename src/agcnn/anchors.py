@@ -19,7 +19,8 @@ import torch
 from .model import AttentionalGCNN, ModelConfig
 
 ANCHOR_CONFIG = ModelConfig(
-    head="probabilistic", txp_layers=4, graph_kernel="stgcnn", normalisation="laplacian", layout="reference"
+    head="probabilistic", txp_layers=4, graph_kernel="stgcnn", normalisation="laplacian", layout="reference",
+    velocity_prior=False,
 )
 UNUSED_KEYS = ("tpcnns.4.weight", "tpcnns.4.bias", "prelus.4.weight")
 

@@ -25,6 +25,12 @@ def _splits(value: str) -> list[str]:
     return names
 
 
+def _write_json(results: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
 def cmd_info(args: argparse.Namespace) -> None:
     if args.checkpoint:
         from .checkpoint import load_checkpoint
@@ -96,9 +102,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     )
     print(format_table(results))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
-        print(f"wrote {args.json}")
+        _write_json(results, Path(args.json))
 
 
 def cmd_predict(args: argparse.Namespace) -> None:
@@ -127,9 +131,7 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     results["split"], results["throughput_split"] = args.split, args.throughput_split
     print(format_benchmark(results))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
-        print(f"wrote {args.json}")
+        _write_json(results, Path(args.json))
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -162,10 +164,9 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs)
     print(format_experiment(results))
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    _write_json(results, Path(args.json))
     reliability_plot(results, Path(args.json).with_suffix(".png"))
-    print(f"wrote {args.json} and {Path(args.json).with_suffix('.png')}")
+    print(f"wrote {Path(args.json).with_suffix('.png')}")
 
 
 def build_parser() -> argparse.ArgumentParser:

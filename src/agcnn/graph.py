@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 
 KERNELS = ("npa", "npa-literal", "stgcnn")
+_NO_EDGE = -1e9
 NORMALISATIONS = ("symmetric", "laplacian")
 
 
@@ -58,10 +59,9 @@ def edge_weights(positions: torch.Tensor, mask: torch.Tensor | None, kernel: str
     if kernel in ("npa", "npa-literal"):
         dist = _pairwise_distance(pos)
         logits = -dist if kernel == "npa" else dist
-        logits = logits.masked_fill(~valid, float("-inf"))
-        # rows without any neighbour are all -inf: softmax would give NaN, so give them 0
-        has_neighbour = valid.any(dim=-1, keepdim=True)
-        weights = torch.softmax(logits.masked_fill(~has_neighbour, 0.0), dim=-1)
+        # a finite "no edge" logit: exp underflows to exactly 0 beside any real neighbour, and a row
+        # with no neighbour at all (a lone pedestrian) stays finite and is zeroed below
+        weights = torch.softmax(logits.masked_fill(~valid, _NO_EDGE), dim=-1)
         return weights.masked_fill(~valid, 0.0)
     if kernel == "stgcnn":
         vel = displacements(positions).transpose(1, 2)
@@ -78,8 +78,8 @@ def normalise(weights: torch.Tensor, mask: torch.Tensor | None, normalisation: s
     else:
         eye = torch.diag_embed(mask.to(weights.dtype))[:, None]  # (B, 1, N, N), zero on padding
     with_loops = weights + eye
-    degree = with_loops.sum(dim=-1)
-    inv_sqrt = torch.where(degree > 0, degree.clamp(min=1e-12).rsqrt(), torch.zeros_like(degree))
+    degree = with_loops.sum(dim=-1)  # ≥ 1 on real nodes (self-loop), 0 on padding
+    inv_sqrt = degree.rsqrt() if mask is None else torch.where(degree > 0, degree.clamp(min=1e-12).rsqrt(), 0.0)
     adjacency = inv_sqrt[..., :, None] * with_loops * inv_sqrt[..., None, :]
     if normalisation == "symmetric":
         return adjacency

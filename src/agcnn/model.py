@@ -36,7 +36,7 @@ class ModelConfig:
     graph_kernel: str = "npa"
     normalisation: str = "laplacian"  # see graph.py; the paper's Eq. 3 is "symmetric"
     dropout: float = 0.0
-    velocity_prior: bool = False  # add the last observed displacement to every predicted step's mean (not in the paper)
+    velocity_prior: bool = True  # add the last observed displacement to every predicted step's mean (not in the paper)
     layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
 
     def to_dict(self) -> dict:

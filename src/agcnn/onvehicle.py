@@ -97,13 +97,15 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
 
 OBS_LEN, PRED_LEN = 4, 12  # 0.4 s observed, 1.2 s predicted at 10 Hz, as the paper's Table 3
 
+# No velocity prior in this setting: at 10 Hz with sensor noise the last displacement is mostly
+# noise (constant velocity trails the linear fit by a factor of two), so it is a poor starting point.
 EXPERIMENT_MODELS = {
     # name: (training data, head, model overrides)
-    "stgcnn-probabilistic": ("visible", "probabilistic", {"graph_kernel": "stgcnn", "normalisation": "laplacian"}),
-    "probabilistic": ("visible", "probabilistic", {}),
-    # no velocity prior here: at 10 Hz with sensor noise the last displacement is mostly noise (CV trails Linear)
+    "stgcnn-probabilistic": ("visible", "probabilistic",
+                             {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False}),
+    "probabilistic": ("visible", "probabilistic", {"velocity_prior": False}),
     "deterministic": ("visible", "deterministic", {"velocity_prior": False}),
-    "probabilistic-full-view": ("full", "probabilistic", {}),
+    "probabilistic-full-view": ("full", "probabilistic", {"velocity_prior": False}),
 }
 LABELS = {
     "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",

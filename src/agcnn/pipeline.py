@@ -18,7 +18,8 @@ from .train import TrainConfig, train
 VARIANTS = {
     "agcnn": {},
     "equivariant": {"equivariant": True},
-    "stgcnn": {"graph_kernel": "stgcnn", "normalisation": "laplacian"},
+    # the Social-STGCNN baseline as published: its kernel, no velocity prior
+    "stgcnn": {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False},
     "npa-literal": {"graph_kernel": "npa-literal"},
 }
 
@@ -29,9 +30,8 @@ def model_name(head: str, variant: str = "agcnn") -> str:
 
 
 def model_config(head: str, variant: str = "agcnn", **overrides) -> ModelConfig:
-    """The variant's config; the deterministic head predicts the deviation from constant velocity
-    unless overridden (see README, 'Deviations'). ``overrides`` with value None are ignored."""
-    fields = {"velocity_prior": head == "deterministic", **VARIANTS[variant]}
+    """The variant's config; ``overrides`` with value None are ignored."""
+    fields = dict(VARIANTS[variant])
     fields.update({k: v for k, v in overrides.items() if v is not None})
     return ModelConfig(head=head, **fields)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint
 from .data import load_split
-from .evaluate import baseline_forecaster, evaluate, network_forecaster
+from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity
 
 BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
 ANCHOR = "social-stgcnn-official"
@@ -53,16 +53,23 @@ def evaluate_table(
         if anchors is not None:
             model = load_social_stgcnn(Path(anchors) / split / "val_best.pth")
             rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
+            rows[ANCHOR]["permutation"] = permutation_sensitivity(model, scenes)
         for name, path in _model_files(models, split).items():
             model, _ = load_checkpoint(path)
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
+            rows[name]["permutation"] = permutation_sensitivity(model, scenes)
         per_split[split] = rows
         print(f"evaluated {split}: {len(rows)} methods", flush=True)
     methods = [m for m in per_split[splits[0]] if all(m in per_split[s] for s in splits)]
     average = {
-        m: {k: statistics.fmean(per_split[s][m][k] for s in splits) for k in per_split[splits[0]][m]}
+        m: {k: statistics.fmean(per_split[s][m][k] for s in splits)
+            for k, v in per_split[splits[0]][m].items() if isinstance(v, (int, float))}
         for m in methods
     }
+    for m in methods:
+        if "permutation" in per_split[splits[0]][m]:
+            average[m]["perm_mean_shift_m"] = statistics.fmean(
+                per_split[s][m]["permutation"]["mean_shift_m"] for s in splits)
     return {
         "protocol": {"obs_len": 8, "pred_len": 12, "samples": num_samples, "sampler": sampler, "seeds": list(seeds),
                      "note": "bon_ped: min over samples per pedestrian (Social-STGCNN); bon_scene: per-scene "
@@ -121,19 +128,65 @@ def _replace_section(text: str, name: str, body: str) -> str:
     return f"{head}{begin}\n{body.strip()}\n{end}{tail}"
 
 
+def format_permutation(results: dict) -> str:
+    """Faithful (mixes neighbouring pedestrian indices) versus equivariant TXP-CNN."""
+    pairs = [("probabilistic", "equivariant-probabilistic", "bon_ped_ade", "bon_ped_fde", "best of 20"),
+             ("deterministic", "equivariant-deterministic", "ade", "fde", "ADE/FDE")]
+    splits = list(results["splits"])
+    lines = ["| model | metric | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits)
+             + " | Average | mean shift when pedestrians are reordered (m) |", "|" + "---|" * (len(splits) + 4)]
+    for pair in pairs:
+        for name in pair[:2]:
+            if name not in results["average"]:
+                continue
+            cells = [_cell(results["splits"][s].get(name), pair[2], pair[3]) for s in splits]
+            shift = results["average"][name].get("perm_mean_shift_m")
+            lines.append(f"| {LABELS[name]} | {pair[4]} | " + " | ".join(cells)
+                         + f" | {_cell(results['average'][name], pair[2], pair[3])} | "
+                         + (f"{shift:.3f}" if shift is not None else "–") + " |")
+    if ANCHOR in results["average"]:
+        shift = results["average"][ANCHOR]["perm_mean_shift_m"]
+        lines.append(f"| {LABELS[ANCHOR]} | | | | | | | | {shift:.3f} |")
+    return "\n".join(lines)
+
+
+def format_qmc(mc: dict, qmc: dict) -> str:
+    """Best-of-20 with Monte-Carlo versus scrambled-Sobol sampling, same models and seeds."""
+    splits = list(mc["splits"])
+    lines = ["| model | sampler | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |",
+             "|" + "---|" * (len(splits) + 3)]
+    for name in LABELS:
+        if name not in qmc["average"] or "bon_ped_ade" not in qmc["average"][name] or name in BASELINES:
+            continue
+        for label, res in (("MC", mc), ("QMC", qmc)):
+            for protocol, a, f in (("per pedestrian", "bon_ped_ade", "bon_ped_fde"),
+                                   ("per scene", "bon_scene_ade", "bon_scene_fde")):
+                cells = [_cell(res["splits"][s].get(name), a, f) for s in splits]
+                lines.append(f"| {LABELS[name]} | {label}, {protocol} | " + " | ".join(cells)
+                             + f" | {_cell(res['average'].get(name), a, f)} |")
+    return "\n".join(lines)
+
+
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
+    from .onvehicle import format_experiment
 
+    sections = [  # (marker, result files, formatter of their parsed contents)
+        ("table1", ["eth_ucy.json"], format_table),
+        ("permutation", ["eth_ucy.json"], format_permutation),
+        ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
+        ("deploy", ["benchmark.json"], format_benchmark),
+        ("onvehicle", ["on_vehicle.json"], format_experiment),
+    ]
     text, updated = readme.read_text(), []
-    sources = {
-        "table1": (results_dir / "eth_ucy.json", format_table),
-        "deploy": (results_dir / "benchmark.json", format_benchmark),
-    }
-    for name, (path, formatter) in sources.items():
-        if path.exists():
-            body = f"_Generated by `agcnn report` from `{path.as_posix()}`._\n\n" + formatter(json.loads(path.read_text()))
-            text = _replace_section(text, name, body)
-            updated.append(name)
+    for name, files, formatter in sections:
+        paths = [results_dir / f for f in files]
+        if not all(p.exists() for p in paths):
+            continue
+        sources = " and ".join(f"`{p.as_posix()}`" for p in paths)
+        body = f"_Generated by `agcnn report` from {sources}._\n\n" + formatter(*(json.loads(p.read_text()) for p in paths))
+        text = _replace_section(text, name, body)
+        updated.append(name)
     readme.write_text(text)
     return updated
