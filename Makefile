@@ -5,7 +5,7 @@ BIN      = $(VENV)/bin
 DATA    ?= $(if $(AGCNN_DATA),$(AGCNN_DATA),../shared/datasets/eth_ucy)
 ANCHORS ?= $(abspath $(DATA)/../../anchors/social-stgcnn)
 CITR    ?= $(abspath $(DATA)/../citr)
-ALPHAS   = --alpha 0.25 0.5 0.75 1.0 --alpha-epochs 20
+ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 
 .PHONY: setup demo test table benchmark pretrained on-vehicle report
 
@@ -27,7 +27,6 @@ pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run 
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic $(ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant stgcnn --ship
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (and QMC → results/eth_ucy_qmc.json)

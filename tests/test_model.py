@@ -95,3 +95,15 @@ def test_velocity_prior_adds_the_last_displacement_to_the_mean_only():
     last_step = (pos[:, :, -1] - pos[:, :, -2])[:, None]  # (B, 1, N, 2)
     assert torch.allclose(a[..., :2], b[..., :2] + last_step, atol=1e-5)
     assert torch.equal(a[..., 2:], b[..., 2:])
+
+
+def test_coverage_scales_recalibrate_the_fitted_set(data_root):
+    from agcnn.evaluate import coverage_scales
+
+    scenes = load_split(data_root, "zara1", "val")
+    model = _trained_like(ModelConfig())
+    scales = coverage_scales(model, scenes)
+    assert scales.shape == (12,) and (scales > 0).all()
+    result = evaluate(network_forecaster(model, num_samples=0, position_scale=scales), scenes, seeds=(0,))
+    for step in range(1, 13):
+        assert result[f"coverage_2sigma@{step}"] == pytest.approx(0.8647, abs=0.002)

@@ -75,3 +75,33 @@ def test_synthetic_platform_patrols_the_scene():
     assert platform.x.min() == pytest.approx(-5.0) and platform.x.max() == pytest.approx(25.0, abs=0.21)
     assert np.allclose(platform.y, -4.0)
     assert set(np.round(platform.heading, 6)) == {0.0, round(np.pi, 6)}  # drives out and back
+
+
+def test_vehicle_view_cli_builds_split_datasets_from_citr_files(tmp_path):
+    import json
+
+    from agcnn.cli import main
+    from agcnn.data import load_split
+
+    clip = tmp_path / "citr" / "scenario"
+    clip.mkdir(parents=True)
+    frames = np.arange(0, 600)  # 20 s at 29.97 fps
+    lines = ["id,frame,label,x_est,y_est,vx_est,vy_est"]
+    for pid, x0, y in ((1, 10, 0.3), (2, 13, 0.35), (3, 10, -3.0)):  # ped 2 walks behind ped 1 as seen from the cart
+        lines += [f"{pid},{f},ped,{x0 + 0.02 * f:.4f},{y:.4f},0,0" for f in frames]
+    (clip / "demo_01_traj_ped_filtered.csv").write_text("\n".join(lines) + "\n")
+    vehicle = ["id,frame,label,x_est,y_est,psi_est,vel_est"]
+    vehicle += [f"1,{f},veh,{0.02 * f:.4f},0.3,0.0,0.6" for f in frames]  # cart follows 10 m behind
+    (clip / "demo_01_traj_veh_filtered.csv").write_text("\n".join(vehicle) + "\n")
+    out = tmp_path / "onvehicle"
+    assert main(["vehicle-view", "--citr", str(tmp_path / "citr"), "--out", str(out), "--dropout", "0"]) == 0
+    summary = json.loads((out / "citr" / "summary.json").read_text())
+    assert summary["clips"][0]["platform"] == "citr-vehicle"
+    assert summary["fractions"]["pedestrian"] > 0.2  # ped 2 hidden behind ped 1 much of the time
+    hidden = (out / "citr" / "hidden.csv").read_text().splitlines()
+    assert hidden[0] == "clip,frame,ped_id,reason" and any(row.endswith(",pedestrian") for row in hidden[1:])
+    for phase, share in (("train", 0.6), ("test", 0.2)):
+        full = load_split(out, "citr-full", phase, obs_len=4, pred_len=12, min_peds=1)
+        frames_10hz = len(np.unique(np.loadtxt(out / "citr-full" / phase / "demo_01.txt")[:, 0]))
+        assert frames_10hz == pytest.approx(share * 200, abs=2)  # 20 s at 10 Hz, split by time
+        assert len(full) > 0

@@ -81,6 +81,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             ship=args.ship,
             resume=not args.no_resume,
             limit_scenes=args.limit_scenes,
+            augment=args.augment,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
                        "velocity_prior": args.velocity_prior},
         )
@@ -197,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", choices=["transpose", "reference"], help="ablation: ST-GCNN → TXP hand-over")
     p.add_argument("--velocity-prior", action=argparse.BooleanOptionalAction, default=None,
                    help="ablation: add the last displacement to the mean (default: on for the deterministic head)")
+    p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
+                   help="random rotation of each training scene (default on; --no-augment is the paper's recipe)")
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--alpha", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],

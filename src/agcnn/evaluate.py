@@ -33,10 +33,12 @@ class Forecast:
 Forecaster = Callable[[Batch, torch.Generator], Forecast]
 
 
-def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str = "mc") -> Forecaster:
+def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str = "mc",
+                       position_scale: torch.Tensor | None = None) -> Forecaster:
     """Wrap a trained network: deterministic head → point; probabilistic → μ path, samples and NLL.
 
-    ``num_samples=0`` skips sampling (validation during training).
+    ``num_samples=0`` skips sampling (validation during training). ``position_scale`` (T_pred,)
+    multiplies the position covariances (post-hoc recalibration, see ``coverage_scales``).
     """
     model.eval()
     pred_len = model.config.pred_len
@@ -51,6 +53,8 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
             gaussians = StepGaussians.from_raw(raw)
             position_cov = gaussians.covariance().cumsum(dim=1)  # steps are independent: covariances add
+            if position_scale is not None:
+                position_cov = position_cov * position_scale[None, :, None, None, None]
             return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov)
 
     return forecast
@@ -151,3 +155,17 @@ def permutation_sensitivity(model: AttentionalGCNN, scenes: SceneSet, permutatio
                 total, count = total + float(shift.sum()), count + shift.numel()
                 worst = max(worst, float(shift.max()))
     return {"mean_shift_m": total / count, "max_shift_m": worst, "permutations": permutations}
+
+
+def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, level: float = 0.8647, sigmas: float = 2.0,
+                    batch_size: int = 256) -> torch.Tensor:
+    """Per-step factors (T_pred,) for the position covariances so that the ``sigmas``-σ region covers
+    ``level`` of ``scenes`` (fit on validation data, applied to test: post-hoc recalibration)."""
+    forecaster = network_forecaster(model, num_samples=0)
+    values = []
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        out = forecaster(batch, torch.Generator())
+        maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)
+        values.append(maha2.transpose(1, 2)[batch.mask])  # (pedestrians, T)
+    return torch.quantile(torch.cat(values), level, dim=0) / sigmas**2

@@ -70,7 +70,8 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
     counts = np.zeros(len(HIDDEN_REASONS))
     for index, (clip, ped_ids, positions, platform, kind) in enumerate(_clips(citr, eth_ucy, config)):
         view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
-        _write_clip(out, name, clip, view.rows, _full_rows(positions, ped_ids), positions.shape[0])
+        # the full view carries the same sensor noise: the two datasets differ only in who is seen
+        _write_clip(out, name, clip, view.rows, _full_rows(view.noisy, ped_ids), positions.shape[0])
         frame, ped = np.nonzero(view.reason > 0)
         hidden_rows.extend(zip([clip] * len(frame), frame.tolist(), ped_ids[ped].tolist(),
                                [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))
@@ -110,6 +111,7 @@ EXPERIMENT_MODELS = {
 LABELS = {
     "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",
     "probabilistic": "Ours, probabilistic", "deterministic": "Ours, deterministic",
+    "probabilistic-recalibrated": "Ours, probabilistic, covariance rescaled per step on validation",
     "probabilistic-full-view": "Ours, probabilistic, trained on the full view",
 }
 
@@ -119,7 +121,7 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
     from .checkpoint import load_checkpoint
     from .data import load_split
-    from .evaluate import baseline_forecaster, evaluate, network_forecaster
+    from .evaluate import baseline_forecaster, coverage_scales, evaluate, network_forecaster
     from .model import ModelConfig
     from .train import TrainConfig, train
 
@@ -132,6 +134,12 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
         best = train(config, root, out_dir / model_name)
         model, _ = load_checkpoint(best)
         rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
+        if model_name == "probabilistic":  # the same model, covariances rescaled per step on validation
+            val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
+            scales = coverage_scales(model, val)
+            rows["probabilistic-recalibrated"] = {
+                **evaluate(network_forecaster(model, position_scale=scales), test, seeds=seeds),
+                "position_scale": scales.tolist()}
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows}

@@ -64,13 +64,14 @@ def train_and_ship(
     ship: bool = False,
     resume: bool = True,
     limit_scenes: int | None = None,
+    augment: bool = True,
     overrides: dict | None = None,
 ) -> Path:
     """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
     name = model_name(head, variant)
     run_dir = out_dir / f"{split}-{name}"
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
-                         limit_scenes=limit_scenes)
+                         limit_scenes=limit_scenes, augment=augment)
     started = time.perf_counter()
     search = None
     alphas = alphas or [config.alpha]

@@ -24,8 +24,8 @@ def demo_scene(obs_len: int = 8, pred_len: int = 12) -> np.ndarray:
     tracks = {
         1: np.stack([0.5 * t, 1.0 + 0.02 * t], 1),
         2: np.stack([0.5 * t, 1.7 + 0.02 * t], 1),
-        3: np.stack([12.0 - 0.55 * t, 1.5 - swerve], 1),
-        4: np.stack([6.0 + 0.01 * np.sin(t), 3.5 + 0.0 * t], 1),
+        3: np.stack([14.0 - 0.55 * t, 2.8 + swerve], 1),
+        4: np.stack([7.0 + 0.02 * np.sin(t), -0.5 + 0.0 * t], 1),
     }
     rows = [(10.0 * step, float(pid), x, y) for pid, xy in tracks.items() for step, (x, y) in enumerate(xy)]
     return np.asarray(sorted(rows))

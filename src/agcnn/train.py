@@ -30,7 +30,7 @@ class TrainConfig:
     alpha: float = 0.5  # L_cde weight of the average-displacement term
     seed: int = 0
     clip_grad: float | None = 10.0
-    augment: bool = False  # rotate each training scene by a random angle (not in the paper; off by default)
+    augment: bool = True  # rotate each training scene by a random angle (not in the paper; see README)
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
     min_peds: int = 2  # scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader)
 

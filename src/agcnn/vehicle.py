@@ -55,6 +55,7 @@ class VehicleView:
     """Result of the sensor model on F frames and P pedestrians."""
 
     rows: np.ndarray  # (R, 4) frame, track_id, x, y: the on-vehicle tracks (world frame)
+    noisy: np.ndarray  # (F, P, 2) every pedestrian's position with the sensor noise, NaN where absent
     reason: np.ndarray  # (F, P) index into HIDDEN_REASONS, -1 where the pedestrian is not in the recording
     ped_ids: np.ndarray  # (P,)
     interpolated: int = 0
@@ -85,9 +86,23 @@ def _angle_wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def visibility(positions: np.ndarray, platform: Platform, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:
-    """Reason code (F, P) for every pedestrian and frame; positions (F, P, 2) with NaN where absent."""
-    frames, peds = positions.shape[:2]
+def visibility(positions: np.ndarray, platform: Platform, config: SensorConfig, rng: np.random.Generator,
+               chunk: int = 64) -> np.ndarray:
+    """Reason code (F, P) for every pedestrian and frame; positions (F, P, 2) with NaN where absent.
+
+    Frames are processed in chunks so the (frames, P, P) occlusion test fits in memory for long recordings.
+    """
+    dropped = rng.random(positions.shape[:2]) < config.dropout
+    parts = []
+    for begin in range(0, positions.shape[0], chunk):
+        window = slice(begin, begin + chunk)
+        part = Platform(platform.x[window], platform.y[window], platform.heading[window])
+        parts.append(_visibility(positions[window], part, config, dropped[window]))
+    return np.concatenate(parts)
+
+
+def _visibility(positions: np.ndarray, platform: Platform, config: SensorConfig, dropped: np.ndarray) -> np.ndarray:
+    peds = positions.shape[1]
     reason = np.where(np.isnan(positions[..., 0]), -1, 0)
     sensor = np.stack([platform.x + config.mount_offset * np.cos(platform.heading),
                        platform.y + config.mount_offset * np.sin(platform.heading)], -1)  # (F, 2)
@@ -112,7 +127,6 @@ def visibility(positions: np.ndarray, platform: Platform, config: SensorConfig, 
 
     behind_body = _crosses_body(sensor, positions, platform, config)
     reason[(reason == 0) & behind_body] = HIDDEN_REASONS.index("vehicle")
-    dropped = rng.random((frames, peds)) < config.dropout
     reason[(reason == 0) & dropped] = HIDDEN_REASONS.index("dropout")
     return reason
 
@@ -174,8 +188,8 @@ def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform,
     rows, interpolated, tracks = build_tracks(noisy, reason == 0, config.max_gap)
     present = reason >= 0
     summary = {name: float((reason == i).sum() / max(present.sum(), 1)) for i, name in enumerate(HIDDEN_REASONS)}
-    return VehicleView(rows=rows, reason=reason, ped_ids=ped_ids, interpolated=interpolated, tracks=tracks,
-                       summary=summary)
+    return VehicleView(rows=rows, noisy=noisy, reason=reason, ped_ids=ped_ids, interpolated=interpolated,
+                       tracks=tracks, summary=summary)
 
 
 # --- CITR --------------------------------------------------------------------------------------
