@@ -18,7 +18,7 @@ $(BIN)/agcnn: pyproject.toml constraints.txt
 setup: $(BIN)/agcnn
 
 demo: setup        ## the main job: forecast the built-in demo scene with a shipped model
-	$(BIN)/agcnn predict --model zara1-probabilistic --out results/demo
+	$(BIN)/agcnn predict --out results/demo
 
 test: setup        ## the test suite (needs the ETH/UCY data at $(DATA))
 	AGCNN_DATA=$(DATA) $(BIN)/python -m pytest -q

@@ -3,8 +3,8 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from agcnn.gaussian import StepGaussians, sample_displacements, standard_normal
-from agcnn.losses import cde_loss, gaussian_nll_loss
+from agcnn.gaussian import StepGaussians, position_covariance, position_nll, sample_displacements, standard_normal
+from agcnn.losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 
 
 def _gaussians(mx, my, sx, sy, rho):
@@ -59,3 +59,19 @@ def test_losses_average_per_scene_then_over_scenes():
     raw = torch.zeros(2, 1, 2, 5)
     expected = float(np.log(2 * np.pi))  # standard normal at its mean
     assert float(gaussian_nll_loss(raw, truth, mask)) == pytest.approx(expected, rel=1e-6)
+
+
+def test_position_nll_is_the_density_of_the_summed_steps():
+    # two steps of one pedestrian: (T=2, N=1, 5)
+    raw = torch.tensor([[[0.1, -0.2, np.log(0.3), np.log(0.5), np.arctanh(0.4)]],
+                        [[0.3, 0.1, np.log(0.2), np.log(0.1), np.arctanh(-0.6)]]], dtype=torch.float64)
+    g = StepGaussians.from_raw(raw)
+    offsets = torch.tensor([[[0.2, 0.1]], [[0.9, -0.4]]], dtype=torch.float64)  # positions from the last observation
+    cov = g.covariance()[:, 0].numpy()
+    expected = [-multivariate_normal(mean=[0.1, -0.2], cov=cov[0]).logpdf([0.2, 0.1]),
+                -multivariate_normal(mean=[0.4, -0.1], cov=cov[0] + cov[1]).logpdf([0.9, -0.4])]
+    assert np.allclose(position_nll(g, offsets)[:, 0].numpy(), expected, rtol=1e-9)
+    assert np.allclose(position_covariance(g)[1, 0].numpy(), cov[0] + cov[1])
+    # the loss wrapper: one scene, mean over steps
+    loss = gaussian_position_nll_loss(raw[None], offsets[None], torch.tensor([[True]]))
+    assert float(loss) == pytest.approx(np.mean(expected), rel=1e-9)

@@ -40,10 +40,47 @@ def test_linear_and_constant_velocity_extrapolate():
 
 
 def test_coverage_of_a_known_gaussian():
-    from agcnn.evaluate import mahalanobis_squared
+    from agcnn.gaussian import mahalanobis_squared
 
     cov = torch.tensor([[0.5, 0.3], [0.3, 0.8]])
     draws = torch.distributions.MultivariateNormal(torch.zeros(2), cov).sample((200_000,),)
     maha2 = mahalanobis_squared(draws, cov.expand(200_000, 2, 2))
     assert float((maha2 <= 1).float().mean()) == pytest.approx(1 - torch.exp(torch.tensor(-0.5)).item(), abs=0.005)
     assert float((maha2 <= 4).float().mean()) == pytest.approx(0.8647, abs=0.005)
+
+
+def _known_gaussian_forecaster(cov: torch.Tensor, error_cov: torch.Tensor | None = None):
+    """Forecasts claiming covariance ``cov`` whose errors are drawn from N(0, error_cov): calibrated
+    by construction when ``error_cov`` is ``cov`` (the default)."""
+    from agcnn.evaluate import Forecast
+
+    chol = torch.linalg.cholesky(cov if error_cov is None else error_cov)
+
+    def forecast(batch, generator):
+        truth = batch.future.transpose(1, 2)  # (B, T, N, 2)
+        error = torch.randn(truth.shape, generator=generator) @ chol.T
+        return Forecast(point=truth + error, position_cov=cov.expand(*truth.shape[:3], 2, 2))
+
+    return forecast
+
+
+def test_coverage_intervals_of_a_calibrated_forecaster_contain_the_nominal_level(data_root):
+    from agcnn.data import load_split
+    from agcnn.evaluate import coverage_intervals, evaluate
+
+    scenes = load_split(data_root, "hotel", "test")
+    cov = torch.tensor([[0.04, 0.01], [0.01, 0.09]])
+    forecaster = _known_gaussian_forecaster(cov)
+    metrics = evaluate(forecaster, scenes, seeds=(0,))
+    intervals = coverage_intervals(forecaster, scenes, resamples=500)
+    for t in (1, 12):
+        for k, nominal in ((1, 0.3935), (2, 0.8647)):
+            lo, hi = intervals[f"coverage_{k}sigma@{t}_ci"]
+            assert lo <= metrics[f"coverage_{k}sigma@{t}"] <= hi
+            assert lo < nominal < hi and hi - lo < 0.1
+    # an overconfident forecaster (true σ twice the claimed one) is caught: its 2σ region covers
+    # P(χ²₂ ≤ 1) = 39 %, and the interval is far from the nominal level
+    overconfident = coverage_intervals(_known_gaussian_forecaster(cov, 4 * cov), scenes, resamples=500)
+    for t in (1, 12):
+        lo, hi = overconfident[f"coverage_2sigma@{t}_ci"]
+        assert lo < 0.3935 < hi

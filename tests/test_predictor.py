@@ -97,3 +97,13 @@ def test_streaming_rejects_bad_frames():
         predictor.update(2.0, {1: (float("nan"), 0.0)})
     predictor.update(2.0, {1: (0.1, 0.0)})  # a rejected frame changes nothing
     assert len(predictor._tracks[1]) == 2
+
+
+def test_default_predictor_is_the_shipped_equivariant_model(scenes):
+    predictor = Predictor.from_checkpoint(num_samples=20)
+    assert predictor.config.equivariant and predictor.probabilistic
+    assert predictor.metadata["data_fingerprint"]["test"] == scenes.fingerprint()  # trained for zara1, tested on it
+    histories = scenes.scene(5)[:, :8].numpy()
+    order = np.random.default_rng(0).permutation(len(histories))
+    a, b = predictor.predict(histories), predictor.predict(histories[order])
+    assert np.allclose(a.point[order], b.point, atol=1e-5)  # the tracker's order does not matter

@@ -6,7 +6,7 @@ from agcnn.checkpoint import load_checkpoint, save_atomic
 from agcnn.data import load_split, make_batch
 from agcnn.forecast import run_network
 from agcnn.model import ModelConfig
-from agcnn.train import TrainConfig, train
+from agcnn.train import TrainConfig, random_similarity, train
 
 
 def _config(**kw):
@@ -41,3 +41,30 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, data_root):
     with torch.no_grad():
         assert torch.equal(run_network(model, batch.obs, batch.mask), run_network(again, batch.obs, batch.mask))
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_augmentation_is_a_per_scene_similarity(data_root):
+    scenes = load_split(data_root, "zara1", "test")
+    batch = make_batch(scenes, list(range(16)))
+    generator = torch.Generator().manual_seed(0)
+
+    def pairwise(positions):  # every distance between any two points of a scene, (B, M, M)
+        flat = positions.flatten(1, 2)
+        return torch.cdist(flat, flat, compute_mode="donot_use_mm_for_euclid_dist")
+
+    before = pairwise(batch.positions)
+    real = (batch.mask[:, :, None] & torch.ones_like(batch.positions[..., 0], dtype=torch.bool)).flatten(1)
+    real_pairs = real[:, :, None] & real[:, None, :] & (before > 1e-3)
+
+    rotated = random_similarity(batch, generator)
+    assert torch.allclose(pairwise(rotated.positions), before, atol=1e-3)  # rotation only: a rigid motion
+    assert not torch.allclose(rotated.positions, batch.positions)
+
+    scaled = random_similarity(batch, generator, scale=2.0)
+    ratio = torch.where(real_pairs, pairwise(scaled.positions) / before.clamp(min=1e-3), float("nan"))
+    per_scene = ratio.flatten(1).nanmean(1)
+    # one factor per scene, within [1/2, 2], and different between scenes
+    assert torch.allclose(ratio.flatten(1).nan_to_num(0), (per_scene[:, None] * real_pairs.flatten(1)), atol=1e-3)
+    assert ((per_scene >= 0.5 - 1e-4) & (per_scene <= 2.0 + 1e-4)).all()
+    assert per_scene.std() > 0.1
+    assert torch.equal(scaled.mask, batch.mask) and scaled.obs_len == batch.obs_len

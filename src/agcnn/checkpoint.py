@@ -12,6 +12,9 @@ import torch
 from .model import AttentionalGCNN, ModelConfig
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+# the deployment default (``Predictor``, ``agcnn predict``, ``agcnn export``): the permutation-equivariant
+# probabilistic model, so a forecast does not depend on the order a tracker lists pedestrians (README)
+DEFAULT_MODEL = "zara1-equivariant-probabilistic"
 
 
 def save_atomic(obj: Any, path: str | os.PathLike) -> None:

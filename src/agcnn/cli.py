@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from . import __version__
+from .checkpoint import DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, DataError, load_split, resolve_data_root
 
 
@@ -82,6 +83,8 @@ def cmd_train(args: argparse.Namespace) -> None:
             resume=not args.no_resume,
             limit_scenes=args.limit_scenes,
             augment=args.augment,
+            augment_scale=args.augment_scale,
+            nll_on=args.nll_on,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
                        "velocity_prior": args.velocity_prior},
         )
@@ -160,13 +163,13 @@ def cmd_vehicle_view(args: argparse.Namespace) -> None:
 
 
 def cmd_experiment(args: argparse.Namespace) -> None:
-    from .onvehicle import format_experiment, reliability_plot, run_experiment
+    from .onvehicle import format_experiment, plot_reliability, run_experiment
 
     torch.set_num_threads(args.threads)
     results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs)
     print(format_experiment(results))
     _write_json(results, Path(args.json))
-    reliability_plot(results, Path(args.json).with_suffix(".png"))
+    plot_reliability(results, Path(args.json).with_suffix(".png"))
     print(f"wrote {Path(args.json).with_suffix('.png')}")
 
 
@@ -200,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ablation: add the last displacement to the mean (default: on for the deterministic head)")
     p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
                    help="random rotation of each training scene (default on; --no-augment is the paper's recipe)")
+    p.add_argument("--augment-scale", type=float, default=None, metavar="S",
+                   help="with --augment, also scale each training scene by a log-uniform factor in [1/S, S]")
+    p.add_argument("--nll-on", choices=["steps", "positions"], default="steps",
+                   help="probabilistic head: NLL of the step displacements (the paper) or of the positions")
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--alpha", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
@@ -226,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")
     p.add_argument("--input", help="'frame ped_id x y' file; default: the built-in demo scene")
-    p.add_argument("--model", default="zara1-probabilistic", help="checkpoint file or shipped model name")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name")
     p.add_argument("--start-frame", type=float,
                    help="observe the T_obs frames from this one (and score against the following ones); "
                         "default: the file's last T_obs frames")
@@ -238,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="export a model's positions → trajectories path to ONNX")
     p.add_argument("--format", choices=["onnx"], default="onnx")
-    p.add_argument("--model", default="zara1-probabilistic", help="checkpoint file or shipped model name")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name")
     p.add_argument("--samples", type=int, default=20, help="example sample count (the file takes any)")
     p.add_argument("--out", default="model.onnx")
     p.set_defaults(func=cmd_export)

@@ -12,12 +12,13 @@ import statistics
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 import torch
 
 from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
 from .forecast import point_forecast, run_network, sample_forecast
-from .gaussian import StepGaussians
+from .gaussian import StepGaussians, mahalanobis_squared, position_covariance, position_nll
 from .metrics import MetricSums, ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
 from .model import AttentionalGCNN
 
@@ -27,6 +28,7 @@ class Forecast:
     point: torch.Tensor | None = None  # (B, T, N, 2)
     samples: torch.Tensor | None = None  # (K, B, T, N, 2)
     nll: torch.Tensor | None = None  # (B, T, N), displacement NLL of the truth
+    position_nll: torch.Tensor | None = None  # (B, T, N), NLL of the true position
     position_cov: torch.Tensor | None = None  # (B, T, N, 2, 2), covariance of ``point`` (probabilistic head)
 
 
@@ -52,10 +54,11 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             samples = sample_forecast(raw, batch.obs, num_samples, sampler, generator) if num_samples else None
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
             gaussians = StepGaussians.from_raw(raw)
-            position_cov = gaussians.covariance().cumsum(dim=1)  # steps are independent: covariances add
+            position_cov = position_covariance(gaussians)
             if position_scale is not None:
                 position_cov = position_cov * position_scale[None, :, None, None, None]
-            return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov)
+            return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov,
+                            position_nll=position_nll(gaussians, truth_steps.cumsum(dim=1), position_cov))
 
     return forecast
 
@@ -74,13 +77,6 @@ def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20) -> Fore
         raise ValueError(f"unknown baseline {name!r}")
 
     return forecast
-
-
-def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
-    """r^T Σ^-1 r for residuals (..., 2) and covariances (..., 2, 2)."""
-    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    x, y = residual.unbind(-1)
-    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
 
 
 def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: int) -> dict[str, float]:
@@ -106,6 +102,8 @@ def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: i
             sums.add_total("bon_scene_fde", scene_fde.sum())
         if out.nll is not None:
             sums.add_total("nll", (out.nll * mask[:, None, :]).sum())
+        if out.position_nll is not None:
+            sums.add_total("position_nll", (out.position_nll * mask[:, None, :]).sum())
         if out.position_cov is not None:
             maha2 = mahalanobis_squared(truth - out.point, out.position_cov)  # (B, T, N)
             for step in range(maha2.shape[1]):
@@ -169,3 +167,38 @@ def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, level: float = 0.8
         maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)
         values.append(maha2.transpose(1, 2)[batch.mask])  # (pedestrians, T)
     return torch.quantile(torch.cat(values), level, dim=0) / sigmas**2
+
+
+def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int = 2000, seed: int = 0,
+                       confidence: float = 0.95, batch_size: int = 256) -> dict[str, list[float]]:
+    """Bootstrap intervals of the per-step 1σ and 2σ position coverage: ``coverage_{k}sigma@{t}_ci`` → [lo, hi].
+
+    The overlapping windows of one pedestrian are not independent, so whole tracks
+    (source file, pedestrian id) are resampled, not windows: with few tracks the
+    intervals say how far a measured coverage can be trusted.
+    """
+    hits, rows = [], []
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        out = forecaster(batch, torch.Generator().manual_seed(seed))
+        maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)  # (B, T, N)
+        inside = maha2[..., None] <= torch.tensor([1.0, 4.0])  # (B, T, N, 2)
+        hits.append(inside.permute(0, 2, 1, 3)[batch.mask])  # (pedestrians, T, 2), scene by scene
+        sizes = scenes.sizes[indices]
+        first = torch.repeat_interleave(scenes.starts[indices] - (sizes.cumsum(0) - sizes), sizes)
+        rows.append(first + torch.arange(int(sizes.sum())))  # global pedestrian index of each hit row
+    hits_all = torch.cat(hits).numpy()
+    row_index = torch.cat(rows).numpy()
+    scene_of_row = np.searchsorted(scenes.starts.numpy(), row_index, side="right") - 1
+    file_index = np.unique(np.asarray(scenes.scene_files), return_inverse=True)[1][scene_of_row]
+    tracks = np.unique(np.stack([file_index, scenes.ped_ids.numpy()[row_index]]), axis=1, return_inverse=True)[1]
+    groups = int(tracks.max()) + 1
+    hit_sums = np.zeros((groups,) + hits_all.shape[1:])
+    np.add.at(hit_sums, tracks, hits_all)
+    windows = np.bincount(tracks, minlength=groups)
+    counts = np.random.default_rng(seed).multinomial(groups, np.full(groups, 1 / groups), size=resamples)
+    coverage = (counts @ hit_sums.reshape(groups, -1)) / (counts @ windows)[:, None]  # (resamples, T * 2)
+    tail = 100 * (1 - confidence) / 2
+    lo, hi = (np.percentile(coverage, q, axis=0).reshape(hits_all.shape[1:]) for q in (tail, 100 - tail))
+    return {f"coverage_{k}sigma@{t + 1}_ci": [float(lo[t, i]), float(hi[t, i])]
+            for t in range(hits_all.shape[1]) for i, k in enumerate((1, 2))}

@@ -66,6 +66,34 @@ class StepGaussians:
         return self.mean + torch.stack([dx, dy], -1)
 
 
+def position_covariance(gaussians: StepGaussians) -> torch.Tensor:
+    """(..., T_pred, N, 2, 2) covariance of the position at each step: the running sum of the step
+    covariances, as the model draws the steps independently."""
+    return gaussians.covariance().cumsum(dim=-4)
+
+
+def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """r^T Σ^-1 r for residuals (..., 2) and covariances (..., 2, 2)."""
+    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    x, y = residual.unbind(-1)
+    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
+
+
+def gaussian_nll(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """NLL of (..., 2) residuals under zero-mean bivariate Gaussians with (..., 2, 2) covariances."""
+    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    return _LOG_2PI + 0.5 * torch.log(a * d - b * b) + 0.5 * mahalanobis_squared(residual, cov)
+
+
+def position_nll(gaussians: StepGaussians, offsets: torch.Tensor, cov: torch.Tensor | None = None) -> torch.Tensor:
+    """NLL of the true positions, given as (..., T_pred, N, 2) offsets from the last observed position,
+    under N(running sum of the step means, ``cov``), by default ``position_covariance``: what a
+    planner's position uncertainty is judged by. A running sum of positive-definite matrices, so the
+    determinant is at least the first step's."""
+    cov = position_covariance(gaussians) if cov is None else cov
+    return gaussian_nll(offsets - gaussians.mean.cumsum(dim=-3), cov)
+
+
 def standard_normal(
     num_samples: int, shape: tuple[int, ...], sampler: str = "mc", generator: torch.Generator | None = None
 ) -> torch.Tensor:

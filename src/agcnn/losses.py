@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from .gaussian import StepGaussians
+from .gaussian import StepGaussians, position_nll
 
 
 def _scene_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -18,6 +18,12 @@ def _scene_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def gaussian_nll_loss(raw: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """L_lh: NLL of the true displacements (B, T, N, 2) under the head's Gaussians (B, T, N, 5)."""
     return _scene_mean(StepGaussians.from_raw(raw).nll(target), mask)
+
+
+def gaussian_position_nll_loss(raw: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """NLL of the true positions, as (B, T, N, 2) offsets from the last observation, under the running
+    sums of the step Gaussians: fits the position uncertainty a planner uses (not in the paper)."""
+    return _scene_mean(position_nll(StepGaussians.from_raw(raw), target), mask)
 
 
 def cde_loss(

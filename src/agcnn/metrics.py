@@ -57,6 +57,6 @@ class MetricSums:
     def summary(self) -> dict[str, float]:
         out = {}
         for name, total in self.sums.items():
-            denominator = self.steps if name.startswith("nll") else self.pedestrians
+            denominator = self.steps if name.endswith("nll") else self.pedestrians  # NLLs are per step
             out[name] = total / max(denominator, 1)
         return out

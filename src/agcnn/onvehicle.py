@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import PHASES, read_trajectory_file
+from .report import format_coverage
 from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
@@ -101,18 +102,22 @@ OBS_LEN, PRED_LEN = 4, 12  # 0.4 s observed, 1.2 s predicted at 10 Hz, as the pa
 # No velocity prior in this setting: at 10 Hz with sensor noise the last displacement is mostly
 # noise (constant velocity trails the linear fit by a factor of two), so it is a poor starting point.
 EXPERIMENT_MODELS = {
-    # name: (training data, head, model overrides)
-    "stgcnn-probabilistic": ("visible", "probabilistic",
+    # name: (training data, head, NLL on steps or positions, model overrides)
+    "stgcnn-probabilistic": ("visible", "probabilistic", "steps",
                              {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False}),
-    "probabilistic": ("visible", "probabilistic", {"velocity_prior": False}),
-    "deterministic": ("visible", "deterministic", {"velocity_prior": False}),
-    "probabilistic-full-view": ("full", "probabilistic", {"velocity_prior": False}),
+    "probabilistic": ("visible", "probabilistic", "steps", {"velocity_prior": False}),
+    "deterministic": ("visible", "deterministic", "steps", {"velocity_prior": False}),
+    "probabilistic-full-view": ("full", "probabilistic", "steps", {"velocity_prior": False}),
+    "probabilistic-position-nll": ("visible", "probabilistic", "positions", {"velocity_prior": False}),
 }
+RECALIBRATED = ("probabilistic", "probabilistic-position-nll")  # also evaluated with per-step rescaled covariances
 LABELS = {
     "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",
     "probabilistic": "Ours, probabilistic", "deterministic": "Ours, deterministic",
     "probabilistic-recalibrated": "Ours, probabilistic, covariance rescaled per step on validation",
     "probabilistic-full-view": "Ours, probabilistic, trained on the full view",
+    "probabilistic-position-nll": "Ours, probabilistic, trained on position NLL",
+    "probabilistic-position-nll-recalibrated": "Ours, probabilistic, position NLL, rescaled per step on validation",
 }
 
 
@@ -121,25 +126,28 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
     from .checkpoint import load_checkpoint
     from .data import load_split
-    from .evaluate import baseline_forecaster, coverage_scales, evaluate, network_forecaster
+    from .evaluate import baseline_forecaster, coverage_intervals, coverage_scales, evaluate, network_forecaster
     from .model import ModelConfig
     from .train import TrainConfig, train
 
     test = load_split(root, name, "test", OBS_LEN, PRED_LEN, min_peds=1)
     rows = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
-    for model_name, (source, head, overrides) in EXPERIMENT_MODELS.items():
+    val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
+    for model_name, (source, head, nll_on, overrides) in EXPERIMENT_MODELS.items():
         config = TrainConfig(split=name if source == "visible" else f"{name}-full",
                              model=ModelConfig(head=head, obs_len=OBS_LEN, pred_len=PRED_LEN, **overrides),
-                             epochs=epochs, seed=seed, min_peds=1)
+                             epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
         best = train(config, root, out_dir / model_name)
         model, _ = load_checkpoint(best)
         rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
-        if model_name == "probabilistic":  # the same model, covariances rescaled per step on validation
-            val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
+        if model_name in RECALIBRATED:  # the same model, covariances rescaled per step on validation
             scales = coverage_scales(model, val)
-            rows["probabilistic-recalibrated"] = {
-                **evaluate(network_forecaster(model, position_scale=scales), test, seeds=seeds),
-                "position_scale": scales.tolist()}
+            forecaster = network_forecaster(model, position_scale=scales)
+            rows[f"{model_name}-recalibrated"] = {**evaluate(forecaster, test, seeds=seeds),
+                                                   **coverage_intervals(forecaster, test),
+                                                   "position_scale": scales.tolist()}
+        if head == "probabilistic":
+            rows[model_name].update(coverage_intervals(network_forecaster(model), test))
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows}
@@ -149,50 +157,27 @@ def format_experiment(results: dict) -> str:
     """Table 3 layout plus the calibration comparison, markdown."""
     rows = results["rows"]
     lines = [f"| {results['dataset']} on-vehicle (obs {results['obs_len']}, pred {results['pred_len']}, 10 Hz) "
-             "| ADE/FDE | best of 20 per pedestrian | best of 20 per scene | NLL |", "|---|---|---|---|---|"]
+             "| ADE/FDE | best of 20 per pedestrian | best of 20 per scene | NLL steps / positions |",
+             "|---|---|---|---|---|"]
     for name, label in LABELS.items():
         r = rows.get(name)
         if r is None:
             continue
         pair = lambda a, f: f"{r[a]:.2f}/{r[f]:.2f}" if a in r else "–"  # noqa: E731
-        nll = f"{r['nll']:.2f}" if "nll" in r else "–"
+        nll = f"{r['nll']:.2f} / {r['position_nll']:.2f}" if "nll" in r else "–"
         lines.append(f"| {label} | {pair('ade', 'fde')} | {pair('bon_ped_ade', 'bon_ped_fde')} | "
                      f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
-    calibrated = [n for n in LABELS if n in rows and "coverage_2sigma@1" in rows[n]]
-    steps = results["pred_len"]
-    lines += ["", "| 2σ coverage of the position (nominal 86.5 %) | "
-              + " | ".join(f"t{t}" for t in range(1, steps + 1)) + " |", "|---|" + "---|" * steps]
-    for name in calibrated:
-        cells = [f"{100 * rows[name][f'coverage_2sigma@{t}']:.0f}" for t in range(1, steps + 1)]
-        lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
-    lines += ["", "| 1σ coverage (nominal 39.3 %) | " + " | ".join(f"t{t}" for t in range(1, steps + 1)) + " |",
-              "|---|" + "---|" * steps]
-    for name in calibrated:
-        cells = [f"{100 * rows[name][f'coverage_1sigma@{t}']:.0f}" for t in range(1, steps + 1)]
-        lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    calibrated = {LABELS[n]: rows[n] for n in LABELS if n in rows and "coverage_2sigma@1" in rows[n]}
+    lines += ["", format_coverage(calibrated, results["pred_len"])]
     return "\n".join(lines)
 
 
-def reliability_plot(results: dict, path: Path) -> None:
-    """Coverage of the 1σ and 2σ position regions per step against the nominal levels."""
-    import matplotlib
+def plot_reliability(results: dict, path: Path) -> None:
+    """Reliability plot of the calibration comparison (visible- vs full-view-trained, Social-STGCNN kernel)."""
+    from .plot import reliability_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows, steps = results["rows"], np.arange(1, results["pred_len"] + 1)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for level, nominal, style in ((1, 0.393, "--"), (2, 0.865, "-")):
-        ax.axhline(nominal, color="grey", lw=0.8, ls=style)
-        for name, colour in (("probabilistic", "C0"), ("probabilistic-full-view", "C3"), ("stgcnn-probabilistic", "C2")):
-            if name in rows:
-                ax.plot(steps, [rows[name][f"coverage_{level}sigma@{t}"] for t in steps], style, color=colour,
-                        marker="o", ms=3, label=f"{LABELS[name]}, {level}σ")
-    ax.set_xlabel("prediction step (0.1 s)")
-    ax.set_ylabel("empirical coverage")
-    ax.set_ylim(0, 1)
-    ax.set_title("Calibration on visible-only test inputs (grey: nominal)")
-    ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    names = ("probabilistic", "probabilistic-full-view", "probabilistic-position-nll",
+             "probabilistic-position-nll-recalibrated")
+    curves = {LABELS[n]: results["rows"][n] for n in names if n in results["rows"]}
+    reliability_plot(curves, results["pred_len"], path, "Calibration on visible-only test inputs (grey: nominal)",
+                     step_label="prediction step (0.1 s)")

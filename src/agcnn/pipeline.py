@@ -24,9 +24,10 @@ VARIANTS = {
 }
 
 
-def model_name(head: str, variant: str = "agcnn") -> str:
-    """``probabilistic`` for the paper's model, else ``<variant>-<head>``."""
-    return head if variant == "agcnn" else f"{variant}-{head}"
+def model_name(head: str, variant: str = "agcnn", nll_on: str = "steps") -> str:
+    """``probabilistic`` for the paper's model, else ``<variant>-<head>``; ``-position-nll`` when trained on it."""
+    name = head if variant == "agcnn" else f"{variant}-{head}"
+    return f"{name}-position-nll" if nll_on == "positions" else name
 
 
 def model_config(head: str, variant: str = "agcnn", **overrides) -> ModelConfig:
@@ -65,13 +66,15 @@ def train_and_ship(
     resume: bool = True,
     limit_scenes: int | None = None,
     augment: bool = True,
+    augment_scale: float | None = None,
+    nll_on: str = "steps",
     overrides: dict | None = None,
 ) -> Path:
     """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
-    name = model_name(head, variant)
+    name = model_name(head, variant, nll_on)
     run_dir = out_dir / f"{split}-{name}"
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
-                         limit_scenes=limit_scenes, augment=augment)
+                         limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on)
     started = time.perf_counter()
     search = None
     alphas = alphas or [config.alpha]

@@ -57,3 +57,28 @@ def _density(ax, points: np.ndarray, colour) -> None:
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
     density = kde(np.vstack([gx.ravel(), gy.ravel()])).reshape(gx.shape)
     ax.contour(gx, gy, density, levels=4, colors=[colour], linewidths=0.8, alpha=0.8)
+
+
+def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.PathLike, title: str,
+                     step_label: str = "prediction step") -> None:
+    """Empirical coverage of the 1σ and 2σ position regions per step (``coverage_{k}sigma@{t}`` of each
+    metrics dict in ``curves``, keyed by label, with its ``_ci`` band if present) against the nominal
+    39.3 % and 86.5 %."""
+    steps = np.arange(1, pred_len + 1)
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for level, nominal, style in ((1, 0.393, "--"), (2, 0.865, "-")):
+        ax.axhline(nominal, color="grey", lw=0.8, ls=style)
+        for index, (label, metrics) in enumerate(curves.items()):
+            ax.plot(steps, [metrics[f"coverage_{level}sigma@{t}"] for t in steps], style, color=f"C{index}",
+                    marker="o", ms=3, label=f"{label}, {level}σ")
+            if f"coverage_{level}sigma@1_ci" in metrics:  # bootstrap interval
+                lo, hi = np.array([metrics[f"coverage_{level}sigma@{t}_ci"] for t in steps]).T
+                ax.fill_between(steps, lo, hi, color=f"C{index}", alpha=0.12, lw=0)
+    ax.set_xlabel(step_label)
+    ax.set_ylabel("empirical coverage")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -19,7 +19,7 @@ from typing import Hashable, Mapping
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint
+from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import EndToEnd, OnnxForecaster, export_onnx
 from .gaussian import SAMPLERS, StepGaussians, standard_normal
 from .model import AttentionalGCNN
@@ -101,8 +101,8 @@ class Predictor:
         self._last_timestamp: float | None = None
 
     @classmethod
-    def from_checkpoint(cls, name_or_path: str | os.PathLike, **kwargs) -> "Predictor":
-        """Load a checkpoint file, or a shipped model by name (``zara1-probabilistic``)."""
+    def from_checkpoint(cls, name_or_path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> "Predictor":
+        """Load a checkpoint file, or a shipped model by name (``zara1-probabilistic``); default ``DEFAULT_MODEL``."""
         model, metadata = load_checkpoint(name_or_path)
         return cls(model, metadata, **kwargs)
 

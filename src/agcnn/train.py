@@ -16,7 +16,7 @@ from .checkpoint import save_atomic
 from .data import Batch, SceneSet, batch_order, load_split, make_batch
 from .evaluate import evaluate, network_forecaster
 from .forecast import point_forecast, run_network
-from .losses import cde_loss, gaussian_nll_loss
+from .losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 from .model import AttentionalGCNN, ModelConfig, count_parameters
 
 
@@ -28,9 +28,11 @@ class TrainConfig:
     batch_size: int = 128
     lr: float | None = None  # default by head: SGD 0.01 (probabilistic), Adam 0.0015 (deterministic)
     alpha: float = 0.5  # L_cde weight of the average-displacement term
+    nll_on: str = "steps"  # probabilistic head: NLL of the step displacements (the paper) or of the "positions"
     seed: int = 0
     clip_grad: float | None = 10.0
     augment: bool = True  # rotate each training scene by a random angle (not in the paper; see README)
+    augment_scale: float | None = None  # with augment: also scale each scene by a log-uniform factor in [1/s, s]
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
     min_peds: int = 2  # scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader)
 
@@ -57,31 +59,43 @@ def _optimizer(config: TrainConfig, model: AttentionalGCNN) -> torch.optim.Optim
     return torch.optim.Adam(model.parameters(), lr=config.learning_rate)
 
 
-def random_rotation(batch: Batch, generator: torch.Generator) -> Batch:
-    """Rotate every scene of the batch about the origin by its own uniform random angle."""
-    angle = torch.rand(batch.positions.shape[0], generator=generator) * (2 * math.pi)
-    cos, sin = angle.cos(), angle.sin()
+def random_similarity(batch: Batch, generator: torch.Generator, scale: float | None = None) -> Batch:
+    """Rotate every scene of the batch about the origin by its own uniform random angle and, if ``scale``
+    is given, scale it by a log-uniform factor in [1/scale, scale] (faster and slower walkers, wider and
+    tighter crowds)."""
+    count = batch.positions.shape[0]
+    angle = torch.rand(count, generator=generator) * (2 * math.pi)
+    factor = torch.ones(count)
+    if scale is not None:
+        factor = torch.exp((2 * torch.rand(count, generator=generator) - 1) * math.log(scale))
+    cos, sin = angle.cos() * factor, angle.sin() * factor
     rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2)
     positions = torch.einsum("bij,bntj->bnti", rotation, batch.positions)
     return replace(batch, positions=positions)
 
 
-def batch_loss(model: AttentionalGCNN, batch: Batch, alpha: float) -> torch.Tensor:
-    """Training loss of one batch: Gaussian NLL of displacements, or L_cde on positions."""
+def batch_loss(model: AttentionalGCNN, batch: Batch, config: TrainConfig) -> torch.Tensor:
+    """Training loss of one batch: Gaussian NLL of displacements (or positions), or L_cde on positions."""
     raw = run_network(model, batch.obs, batch.mask)
     truth = batch.future.transpose(1, 2)  # (B, T, N, 2)
     if model.config.head == "probabilistic":
         pred_len = model.config.pred_len
         truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
+        if config.nll_on == "positions":
+            return gaussian_position_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
         return gaussian_nll_loss(raw, truth_steps, batch.mask)
-    return cde_loss(point_forecast(raw, batch.obs), truth, batch.mask, alpha)
+    return cde_loss(point_forecast(raw, batch.obs), truth, batch.mask, config.alpha)
 
 
-def validation_score(model: AttentionalGCNN, scenes: SceneSet) -> dict[str, float]:
-    """Validation metrics; ``score`` (lower is better) is NLL (probabilistic) or ADE + FDE (deterministic)."""
+def validation_score(model: AttentionalGCNN, scenes: SceneSet, nll_on: str = "steps") -> dict[str, float]:
+    """Validation metrics; ``score`` (lower is better) is the NLL the model is trained on (probabilistic)
+    or ADE + FDE (deterministic)."""
     metrics = evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,), batch_size=512)
-    score = metrics["nll"] if model.config.head == "probabilistic" else metrics["ade"] + metrics["fde"]
-    return {"score": score, **{k: metrics[k] for k in ("ade", "fde", "nll") if k in metrics}}
+    if model.config.head == "deterministic":
+        score = metrics["ade"] + metrics["fde"]
+    else:
+        score = metrics["position_nll" if nll_on == "positions" else "nll"]
+    return {"score": score, **{k: metrics[k] for k in ("ade", "fde", "nll", "position_nll") if k in metrics}}
 
 
 def _subset(scenes: SceneSet, count: int | None) -> SceneSet:
@@ -123,7 +137,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
 
     if resume and last_path.exists():
         state = torch.load(last_path, map_location="cpu", weights_only=False)
-        if state["train_config"] != config.to_dict():
+        if TrainConfig.from_dict(state["train_config"]) != config:  # fields added since take their defaults
             raise ValueError(f"{last_path} was written with another configuration; use a new --out or --no-resume")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -149,15 +163,15 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         for indices in batch_order(train_set, config.batch_size, shuffle=True, generator=generator):
             batch = make_batch(train_set, indices)
             if config.augment:
-                batch = random_rotation(batch, generator)
-            loss = batch_loss(model, batch, config.alpha)
+                batch = random_similarity(batch, generator, config.augment_scale)
+            loss = batch_loss(model, batch, config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if config.clip_grad is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
             optimizer.step()
             total, batches = total + loss.item(), batches + 1
-        val = validation_score(model, val_set)
+        val = validation_score(model, val_set, config.nll_on)
         if val["score"] < best["score"]:
             best = {"epoch": epoch, **val}
             save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
