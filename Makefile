@@ -28,10 +28,12 @@ pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run 
 	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic $(ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant stgcnn --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --nll-on positions --ship
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (and QMC → results/eth_ucy_qmc.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
-	$(BIN)/agcnn evaluate --data $(DATA) --sampler qmc --json results/eth_ucy_qmc.json
+	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --sampler qmc --json results/eth_ucy_qmc.json
 
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json

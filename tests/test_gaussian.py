@@ -75,3 +75,25 @@ def test_position_nll_is_the_density_of_the_summed_steps():
     # the loss wrapper: one scene, mean over steps
     loss = gaussian_position_nll_loss(raw[None], offsets[None], torch.tensor([[True]]))
     assert float(loss) == pytest.approx(np.mean(expected), rel=1e-9)
+
+
+def test_correlated_steps_keep_each_step_and_widen_the_positions():
+    torch.manual_seed(0)
+    raw = (torch.randn(12, 2, 5) * 0.3).double()  # (T, N, 5)
+    g = StepGaussians.from_raw(raw)
+    assert torch.allclose(g.cholesky() @ g.cholesky().transpose(-1, -2), g.covariance())
+    assert torch.equal(position_covariance(g, 0.0), g.covariance().cumsum(0))
+    correlation = 0.8
+    steps = sample_displacements(g, 100_000, generator=torch.Generator().manual_seed(1), correlation=correlation)
+    # every step keeps its own Gaussian ...
+    for t in (0, 11):
+        assert np.allclose(np.cov(steps[:, t, 1].numpy().T), g.covariance()[t, 1].numpy(), rtol=0.05, atol=1e-3)
+    # ... adjacent steps' noise is correlated c ...
+    z = torch.linalg.solve_triangular(g.cholesky()[None], (steps - g.mean)[..., None], upper=False)[..., 0]
+    assert float(torch.corrcoef(torch.stack([z[:, 4, 0, 0], z[:, 5, 0, 0]]))[0, 1]) == pytest.approx(correlation, abs=0.01)
+    # ... and the positions' covariance is the closed form, wider than with independent steps
+    positions = steps.cumsum(1)
+    closed = position_covariance(g, correlation)
+    for t in (0, 5, 11):
+        assert np.allclose(np.cov(positions[:, t, 0].numpy().T), closed[t, 0].numpy(), rtol=0.05, atol=1e-3)
+    assert (torch.linalg.det(closed[-1]) > torch.linalg.det(position_covariance(g, 0.0)[-1])).all()

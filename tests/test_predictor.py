@@ -13,13 +13,14 @@ def scenes(data_root):
     return load_split(data_root, "zara1", "test")
 
 
-def _model(head="probabilistic"):
+def _model(head="probabilistic", **config):
     torch.manual_seed(2)
-    return AttentionalGCNN(ModelConfig(head=head)).eval()
+    return AttentionalGCNN(ModelConfig(head=head, **config)).eval()
 
 
-def test_predictor_matches_evaluator(scenes):
-    model = _model()
+@pytest.mark.parametrize("correlation", [0.0, 0.7])
+def test_predictor_matches_evaluator(scenes, correlation):
+    model = _model(step_correlation=correlation)
     predictor = Predictor(model, num_samples=20, seed=7)
     for index in (0, 10, 100):
         batch = make_batch(scenes, [index])
@@ -28,6 +29,7 @@ def test_predictor_matches_evaluator(scenes):
         out = predictor.predict(batch.obs[0].numpy())
         assert np.allclose(out.point, reference.point[0].transpose(0, 1).numpy(), atol=1e-5)
         assert np.allclose(out.samples, reference.samples[:, 0].transpose(1, 2).numpy(), atol=1e-5)
+        assert np.allclose(out.position_cov, reference.position_cov[0].transpose(0, 1).numpy(), atol=1e-5)
 
 
 def test_position_covariance_is_running_sum_and_matches_samples(scenes):
@@ -39,8 +41,9 @@ def test_position_covariance_is_running_sum_and_matches_samples(scenes):
     assert np.abs(empirical - out.position_cov[0, -1]).max() < 0.03 * scale  # ~5 sampling σ at K = 20000
 
 
-def test_onnx_backend_matches_torch(scenes, tmp_path):
-    model = _model()
+@pytest.mark.parametrize("correlation", [0.0, 0.7])
+def test_onnx_backend_matches_torch(scenes, tmp_path, correlation):
+    model = _model(step_correlation=correlation)
     torch_predictor = Predictor(model, seed=3)
     onnx_predictor = Predictor(model, seed=3, backend="onnx", onnx_path=None)
     for index in (0, 50, 300):  # different numbers of pedestrians through one dynamic-N file

@@ -133,13 +133,13 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
                   sizes: tuple[int, ...] = (1, 4, 16, 64), num_samples: int = 20, repeats: int = 300) -> dict:
     """Everything ``agcnn benchmark`` reports; single-threaded PyTorch and ONNX Runtime."""
     torch.set_num_threads(1)
-    results: dict = {"threads": 1, "torch": torch.__version__, "heads": {}}
+    results: dict = {"threads": 1, "torch": torch.__version__, "models": {}}
     workdir = Path(tempfile.mkdtemp(prefix="agcnn-bench-"))
-    for head, model in models.items():
-        onnx_path = export_onnx(model, workdir / f"{head}.onnx", num_samples)
+    for name, model in models.items():
+        onnx_path = export_onnx(model, workdir / f"{name}.onnx", num_samples)
         export_network_onnx(model, onnx_path.with_name(onnx_path.stem + "-network.onnx"))
-        print(f"benchmarking {head} …", flush=True)
-        results["heads"][head] = {
+        print(f"benchmarking {name} …", flush=True)
+        results["models"][name] = {
             "parameters": count_parameters(model),
             "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
             "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
@@ -154,8 +154,8 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
 def format_benchmark(results: dict) -> str:
     """Markdown tables of the latency results."""
     lines = []
-    for head, res in results["heads"].items():
-        lines.append(f"**{head}** ({res['parameters']} parameters" +
+    for name, res in results["models"].items():
+        lines.append(f"**{name}** ({res['parameters']} parameters" +
                      (f", {res['latency'][0]['samples']} samples)" if res["latency"][0]["samples"] else ")"))
         lines.append("")
         lines.append("| N | model-only torch | model-only ORT | end-to-end torch | end-to-end ORT |")

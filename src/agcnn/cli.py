@@ -85,6 +85,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             augment=args.augment,
             augment_scale=args.augment_scale,
             nll_on=args.nll_on,
+            fit_correlation=args.fit_step_correlation,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
                        "velocity_prior": args.velocity_prior},
         )
@@ -129,7 +130,7 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     from .checkpoint import load_checkpoint
 
     root = resolve_data_root(args.data)
-    models = {head: load_checkpoint(f"{args.split}-{head}")[0] for head in ("deterministic", "probabilistic")}
+    models = {name: load_checkpoint(f"{args.split}-{name}")[0] for name in args.models}
     results = run_benchmark(models, load_split(root, args.split, "test"), load_split(root, args.throughput_split, "test"),
                             repeats=args.repeats)
     results["split"], results["throughput_split"] = args.split, args.throughput_split
@@ -205,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random rotation of each training scene (default on; --no-augment is the paper's recipe)")
     p.add_argument("--augment-scale", type=float, default=None, metavar="S",
                    help="with --augment, also scale each training scene by a log-uniform factor in [1/S, S]")
+    p.add_argument("--fit-step-correlation", action=argparse.BooleanOptionalAction, default=True,
+                   help="probabilistic head: fit the AR(1) correlation of the steps' sampling noise on validation "
+                        "(default on; --no-fit-step-correlation samples independent steps, as Social-STGCNN)")
     p.add_argument("--nll-on", choices=["steps", "positions"], default="steps",
                    help="probabilistic head: NLL of the step displacements (the paper) or of the positions")
     p.add_argument("--epochs", type=int, default=150)
@@ -253,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("benchmark", help="latency (median/p99) and throughput of the deployment path, one thread")
     _add_data(p)
     p.add_argument("--split", default="zara1", help="shipped models and test scenes to time")
+    p.add_argument("--models", nargs="+", default=["deterministic", "probabilistic", "equivariant-probabilistic"],
+                   help="shipped models <split>-<name> to time (default: both heads and the deployment default)")
     p.add_argument("--throughput-split", default="univ", help="test split for batched throughput")
     p.add_argument("--repeats", type=int, default=500)
     p.add_argument("--json", help="write the results here")

@@ -9,7 +9,7 @@ several sampling seeds and reported as mean and standard deviation.
 from __future__ import annotations
 
 import statistics
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -44,6 +44,7 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
     """
     model.eval()
     pred_len = model.config.pred_len
+    correlation = model.config.step_correlation
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         with torch.inference_mode():
@@ -51,10 +52,11 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             point = point_forecast(raw, batch.obs)
             if model.config.head == "deterministic":
                 return Forecast(point=point)
-            samples = sample_forecast(raw, batch.obs, num_samples, sampler, generator) if num_samples else None
+            samples = (sample_forecast(raw, batch.obs, num_samples, sampler, generator, correlation)
+                       if num_samples else None)
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
             gaussians = StepGaussians.from_raw(raw)
-            position_cov = position_covariance(gaussians)
+            position_cov = position_covariance(gaussians, correlation)
             if position_scale is not None:
                 position_cov = position_cov * position_scale[None, :, None, None, None]
             return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov,
@@ -202,3 +204,35 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
     lo, hi = (np.percentile(coverage, q, axis=0).reshape(hits_all.shape[1:]) for q in (tail, 100 - tail))
     return {f"coverage_{k}sigma@{t + 1}_ci": [float(lo[t, i]), float(hi[t, i])]
             for t in range(hits_all.shape[1]) for i, k in enumerate((1, 2))}
+
+
+def with_step_correlation(model: AttentionalGCNN, correlation: float) -> AttentionalGCNN:
+    """The same trained network whose predictive distribution uses AR(1) step ``correlation`` (eval mode)."""
+    copy = AttentionalGCNN(replace(model.config, step_correlation=correlation))
+    copy.load_state_dict(model.state_dict())
+    return copy.eval()
+
+
+CORRELATION_GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)
+
+
+def fit_step_correlation(model: AttentionalGCNN, scenes: SceneSet, grid: tuple[float, ...] = CORRELATION_GRID,
+                         batch_size: int = 512) -> tuple[float, dict[str, float]]:
+    """The AR(1) step correlation with the lowest position NLL on ``scenes`` (validation), and the NLL of
+    every candidate. The steps' own Gaussians are untouched, only how they combine into positions."""
+    model.eval()
+    totals, steps = dict.fromkeys(grid, 0.0), 0
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        with torch.inference_mode():
+            gaussians = StepGaussians.from_raw(run_network(model, batch.obs, batch.mask))
+        pred_len = model.config.pred_len
+        offsets = (batch.future - batch.obs[:, :, -1:]).transpose(1, 2)  # (B, T, N, 2) from the last observation
+        weights = batch.mask[:, None, :].expand(-1, pred_len, -1)
+        steps += int(weights.sum())
+        for correlation in grid:
+            nll = position_nll(gaussians, offsets, position_covariance(gaussians, correlation))
+            totals[correlation] += float(nll[weights].sum())
+    scores = {f"{c:g}": total / steps for c, total in totals.items()}
+    best = min(grid, key=lambda c: totals[c])
+    return best, scores

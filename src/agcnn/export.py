@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from .forecast import run_network
-from .gaussian import StepGaussians
+from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
 
@@ -25,6 +25,9 @@ class EndToEnd(nn.Module):
     def __init__(self, model: AttentionalGCNN):
         super().__init__()
         self.model = model
+        correlation = model.config.step_correlation
+        # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
+        self.noise_factor = step_noise_factor(model.config.pred_len, correlation) if correlation else None
         self.eval()  # the wrapper too: exporters restore the wrapper's mode, recursively
 
     def forward(self, positions: torch.Tensor, normal: torch.Tensor | None = None):
@@ -34,6 +37,8 @@ class EndToEnd(nn.Module):
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
             return path
+        if self.noise_factor is not None:
+            normal = apply_noise_factor(normal, self.noise_factor)
         steps = StepGaussians.from_raw(raw).transform(normal)  # (K, T, N, 2)
         samples = (last[None] + steps.cumsum(1)).transpose(1, 2)
         return path, samples, raw

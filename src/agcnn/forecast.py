@@ -32,7 +32,9 @@ def sample_forecast(
     num_samples: int,
     sampler: str = "mc",
     generator: torch.Generator | None = None,
+    correlation: float = 0.0,
 ) -> torch.Tensor:
-    """K sampled futures (K, B, T_pred, N, 2) from the probabilistic head."""
+    """K sampled futures (K, B, T_pred, N, 2) from the probabilistic head (steps AR(1)-correlated by ``correlation``)."""
     gaussians = StepGaussians.from_raw(raw)
-    return to_positions(sample_displacements(gaussians, num_samples, sampler, generator), obs[:, :, -1])
+    displacements = sample_displacements(gaussians, num_samples, sampler, generator, correlation)
+    return to_positions(displacements, obs[:, :, -1])

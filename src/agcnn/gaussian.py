@@ -49,6 +49,13 @@ class StepGaussians:
         cross = self.rho * sx * sy
         return torch.stack([torch.stack([sx * sx, cross], -1), torch.stack([cross, sy * sy], -1)], -2)
 
+    def cholesky(self) -> torch.Tensor:
+        """(..., 2, 2) lower Cholesky factors of the covariances, as ``transform`` applies them."""
+        sx, sy = self.sigma.unbind(-1)
+        zero = torch.zeros_like(sx)
+        return torch.stack([torch.stack([sx, zero], -1),
+                            torch.stack([sy * self.rho, sy * torch.exp(0.5 * self.log_one_minus_rho2())], -1)], -2)
+
     def nll(self, target: torch.Tensor) -> torch.Tensor:
         """Negative log-density of (..., 2) displacements; finite for tiny σ and |ρ| → 1."""
         a, b = ((target - self.mean) / self.sigma).unbind(-1)
@@ -66,10 +73,44 @@ class StepGaussians:
         return self.mean + torch.stack([dx, dy], -1)
 
 
-def position_covariance(gaussians: StepGaussians) -> torch.Tensor:
-    """(..., T_pred, N, 2, 2) covariance of the position at each step: the running sum of the step
-    covariances, as the model draws the steps independently."""
-    return gaussians.covariance().cumsum(dim=-4)
+def step_correlation_matrix(steps: int, correlation: float) -> torch.Tensor:
+    """(T, T) correlation c^|s-r| of the standard normals behind the steps (an AR(1) process; 0: independent)."""
+    index = torch.arange(steps, dtype=torch.float64)
+    return (correlation ** (index[:, None] - index[None, :]).abs()).float()
+
+
+def step_noise_factor(steps: int, correlation: float) -> torch.Tensor:
+    """(T, T) lower Cholesky factor of ``step_correlation_matrix``: maps independent normals to correlated ones."""
+    return torch.linalg.cholesky(step_correlation_matrix(steps, correlation).double()).float()
+
+
+def apply_noise_factor(normal: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """Mix standard normals (..., T, N, 2) over T with a (T, T) ``step_noise_factor``."""
+    return torch.einsum("ts,...snd->...tnd", factor, normal)
+
+
+def correlate_steps(normal: torch.Tensor, correlation: float) -> torch.Tensor:
+    """Standard normals (..., T, N, 2), independent over T, made AR(1)-correlated over T with the same
+    standard-normal marginals, so every step keeps its Gaussian and only the joint changes."""
+    if correlation == 0.0:
+        return normal
+    return apply_noise_factor(normal, step_noise_factor(normal.shape[-3], correlation))
+
+
+def position_covariance(gaussians: StepGaussians, correlation: float = 0.0) -> torch.Tensor:
+    """(..., T_pred, N, 2, 2) covariance of the position at each step, the sum of the steps so far.
+
+    With independent steps (``correlation`` 0, as Social-STGCNN samples) it is the running sum of
+    the step covariances; with AR(1)-correlated normals it is Σ_{s,r≤t} c^|s-r| A_s A_rᵀ, A the
+    steps' Cholesky factors.
+    """
+    if correlation == 0.0:
+        return gaussians.covariance().cumsum(dim=-4)
+    factor = gaussians.cholesky()  # (..., T, N, 2, 2)
+    weights = step_correlation_matrix(factor.shape[-4], correlation).to(factor.dtype)
+    pairs = torch.einsum("ts,...tnij,...snkj->...tsnik", weights, factor, factor)  # (..., T, T, N, 2, 2)
+    prefix = pairs.cumsum(dim=-5).cumsum(dim=-4)
+    return torch.diagonal(prefix, dim1=-5, dim2=-4).movedim(-1, -4)
 
 
 def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
@@ -118,8 +159,10 @@ def standard_normal(
 
 
 def sample_displacements(
-    gaussians: StepGaussians, num_samples: int, sampler: str = "mc", generator: torch.Generator | None = None
+    gaussians: StepGaussians, num_samples: int, sampler: str = "mc", generator: torch.Generator | None = None,
+    correlation: float = 0.0,
 ) -> torch.Tensor:
-    """(K, ..., T_pred, N, 2) displacement samples, independent per step and pedestrian."""
+    """(K, ..., T_pred, N, 2) displacement samples, independent per pedestrian; over steps independent
+    or AR(1)-correlated (``correlation``)."""
     normal = standard_normal(num_samples, tuple(gaussians.mean.shape), sampler, generator)
-    return gaussians.transform(normal)
+    return gaussians.transform(correlate_steps(normal, correlation))

@@ -38,6 +38,9 @@ class ModelConfig:
     dropout: float = 0.0
     velocity_prior: bool = True  # add the last observed displacement to every predicted step's mean (not in the paper)
     layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
+    # probabilistic head: AR(1) correlation of the sampling noise across steps, fit on validation after
+    # training (gaussian.correlate_steps; 0: independent steps, as Social-STGCNN samples); not a weight
+    step_correlation: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)

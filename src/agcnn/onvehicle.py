@@ -126,7 +126,8 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
     from .checkpoint import load_checkpoint
     from .data import load_split
-    from .evaluate import baseline_forecaster, coverage_intervals, coverage_scales, evaluate, network_forecaster
+    from .evaluate import (baseline_forecaster, coverage_intervals, coverage_scales, evaluate, fit_step_correlation,
+                           network_forecaster, with_step_correlation)
     from .model import ModelConfig
     from .train import TrainConfig, train
 
@@ -139,7 +140,11 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
                              epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
         best = train(config, root, out_dir / model_name)
         model, _ = load_checkpoint(best)
-        rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
+        fit = {}
+        if head == "probabilistic":  # as agcnn train does: the steps' noise correlation, fit on validation
+            correlation, _ = fit_step_correlation(model, val)
+            model, fit = with_step_correlation(model, correlation), {"step_correlation": correlation}
+        rows[model_name] = {**evaluate(network_forecaster(model), test, seeds=seeds), **fit}
         if model_name in RECALIBRATED:  # the same model, covariances rescaled per step on validation
             scales = coverage_scales(model, val)
             forecaster = network_forecaster(model, position_scale=scales)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import json
 import shutil
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,7 +11,7 @@ import torch
 
 from .checkpoint import PRETRAINED_DIR, load_checkpoint, save_atomic
 from .data import load_split
-from .evaluate import evaluate, network_forecaster
+from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_step_correlation
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -52,6 +52,11 @@ def search_alpha(
     return best["alpha"], trials
 
 
+def _logged_seconds(run_dir: Path) -> float:
+    """Training time of every epoch under ``run_dir`` (α trials included), from the logs: survives resumes."""
+    return sum(json.loads(line)["seconds"] for log in run_dir.rglob("log.jsonl") for line in log.read_text().splitlines())
+
+
 def train_and_ship(
     root: Path,
     split: str,
@@ -68,6 +73,7 @@ def train_and_ship(
     augment: bool = True,
     augment_scale: float | None = None,
     nll_on: str = "steps",
+    fit_correlation: bool = True,
     overrides: dict | None = None,
 ) -> Path:
     """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
@@ -75,7 +81,6 @@ def train_and_ship(
     run_dir = out_dir / f"{split}-{name}"
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on)
-    started = time.perf_counter()
     search = None
     alphas = alphas or [config.alpha]
     if head == "deterministic":
@@ -86,15 +91,23 @@ def train_and_ship(
             alpha = alphas[0]
         config = replace(config, alpha=alpha)
     best_path = train(config, root, run_dir / "main", resume=resume)
-    train_seconds = time.perf_counter() - started
-
     blob = torch.load(best_path, map_location="cpu", weights_only=False)
-    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len)
-
+    train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
     model, _ = load_checkpoint(best_path)
+    correlation_fit = None
+    if head == "probabilistic" and fit_correlation:
+        val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len)
+        correlation, scores = fit_step_correlation(model, val_set)
+        correlation_fit = {"chosen": correlation, "val_position_nll": scores}
+        model = with_step_correlation(model, correlation)
+        print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
+              f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
+    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
-        **{k: blob[k] for k in ("train_config", "model_config", "parameters", "library_version", "epoch", "val")},
+        **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
+        "model_config": model.config.to_dict(),
+        "step_correlation_fit": correlation_fit,
         "model": blob["model"],
         "name": f"{split}-{name}",
         "seed": seed,

@@ -21,7 +21,7 @@ import torch
 
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import EndToEnd, OnnxForecaster, export_onnx
-from .gaussian import SAMPLERS, StepGaussians, standard_normal
+from .gaussian import SAMPLERS, StepGaussians, position_covariance, standard_normal
 from .model import AttentionalGCNN
 
 BACKENDS = ("torch", "onnx")
@@ -35,13 +35,15 @@ class Prediction:
     Probabilistic head only: ``samples`` (K, N, T_pred, 2) and ``raw`` (T_pred, N, 5)
     Gaussian parameters of each step's displacement, from which ``step_cov`` and
     ``position_cov`` (N, T_pred, 2, 2) are derived on first use. The position at
-    step t is the sum of the step displacements, independent under the model, so
-    its covariance is the running sum of the step covariances.
+    step t is the sum of the step displacements, so its covariance is the running sum
+    of the step covariances when the steps are independent, and includes their
+    cross terms when the model's ``step_correlation`` is not 0 (as the samples do).
     """
 
     point: np.ndarray
     samples: np.ndarray | None = None
     raw: np.ndarray | None = None
+    step_correlation: float = 0.0  # the model's AR(1) correlation of the steps (``ModelConfig.step_correlation``)
 
     @cached_property
     def step_mean(self) -> np.ndarray | None:
@@ -55,7 +57,10 @@ class Prediction:
 
     @cached_property
     def position_cov(self) -> np.ndarray | None:
-        return None if self.raw is None else np.cumsum(self.step_cov, axis=1)
+        if self.raw is None:
+            return None
+        gaussians = StepGaussians.from_raw(torch.from_numpy(self.raw))
+        return position_covariance(gaussians, self.step_correlation).numpy().swapaxes(0, 1)
 
     def track(self, index: int) -> "Prediction":
         """The part of a scene prediction that belongs to pedestrian ``index``."""
@@ -63,6 +68,7 @@ class Prediction:
             point=self.point[index : index + 1],
             samples=None if self.samples is None else self.samples[:, index : index + 1],
             raw=None if self.raw is None else self.raw[:, index : index + 1],
+            step_correlation=self.step_correlation,
         )
 
 
@@ -133,7 +139,7 @@ class Predictor:
         if not self.probabilistic:
             return Prediction(point=outputs[0])
         point, samples, raw = outputs
-        return Prediction(point=point, samples=samples, raw=raw)
+        return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation)
 
     # --- streaming -------------------------------------------------------------------------
 

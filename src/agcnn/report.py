@@ -9,21 +9,28 @@ from pathlib import Path
 from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint
 from .data import load_split
-from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity
+from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_step_correlation
 
 BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
 ANCHOR = "social-stgcnn-official"
+INDEPENDENT = "-independent"  # a model with fitted step correlation, evaluated with independent steps instead
 LABELS = {
     **BASELINES,
     ANCHOR: "Social-STGCNN (official weights)",
     "stgcnn-probabilistic": "Social-STGCNN (trained here)",
+    "stgcnn-probabilistic" + INDEPENDENT: "Social-STGCNN (trained here), independent steps",
     "probabilistic": "Ours, probabilistic",
+    "probabilistic" + INDEPENDENT: "Ours, probabilistic, independent steps",
     "deterministic": "Ours, deterministic",
     "equivariant-probabilistic": "Ours, probabilistic, equivariant TXP",
+    "equivariant-probabilistic" + INDEPENDENT: "Ours, probabilistic, equivariant TXP, independent steps",
     "equivariant-deterministic": "Ours, deterministic, equivariant TXP",
     "equivariant-probabilistic-position-nll": "Ours, probabilistic, equivariant TXP, trained on position NLL",
     "npa-literal-probabilistic": "Ours, probabilistic, NPA as printed (ablation)",
 }
+PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
+           "equivariant-probabilistic-position-nll")  # the reliability plot's curves
+QMC_MODELS = (ANCHOR, "probabilistic", "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT)
 SPLIT_LABELS = {"eth": "ETH", "hotel": "Hotel", "univ": "Univ", "zara1": "Zara1", "zara2": "Zara2"}
 
 
@@ -59,6 +66,9 @@ def evaluate_table(
             model, _ = load_checkpoint(path)
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
+            if model.config.step_correlation:  # what the fitted step correlation changes
+                independent = with_step_correlation(model, 0.0)
+                rows[name + INDEPENDENT] = evaluate(network_forecaster(independent, num_samples, sampler), scenes, seeds)
         per_split[split] = rows
         print(f"evaluated {split}: {len(rows)} methods", flush=True)
     methods = [m for m in per_split[splits[0]] if all(m in per_split[s] for s in splits)]
@@ -143,9 +153,11 @@ def format_coverage(curves: dict[str, dict], pred_len: int) -> str:
     return "\n\n".join(blocks)
 
 
-def calibration_curves(results: dict) -> dict[str, dict]:
-    """Five-split averages of every probabilistic method's coverage, keyed by its label."""
-    return {LABELS.get(m, m): metrics for m, metrics in results["average"].items() if "coverage_2sigma@1" in metrics}
+def calibration_curves(results: dict, methods: tuple[str, ...] | None = None) -> dict[str, dict]:
+    """Five-split averages of the coverage of every probabilistic method (or of ``methods``), keyed by label."""
+    average = results["average"]
+    return {label: average[m] for m, label in LABELS.items()
+            if m in average and "coverage_2sigma@1" in average[m] and (methods is None or m in methods)}
 
 
 def format_calibration(results: dict) -> str:
@@ -193,8 +205,8 @@ def format_qmc(mc: dict, qmc: dict) -> str:
     splits = list(mc["splits"])
     lines = ["| model | sampler | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |",
              "|" + "---|" * (len(splits) + 3)]
-    for name in LABELS:
-        if name not in qmc["average"] or "bon_ped_ade" not in qmc["average"][name] or name in BASELINES:
+    for name in QMC_MODELS:
+        if name not in qmc["average"] or name not in mc["average"]:
             continue
         for label, res in (("MC", mc), ("QMC", qmc)):
             for protocol, a, f in (("per pedestrian", "bon_ped_ade", "bon_ped_fde"),
@@ -231,7 +243,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         from .plot import reliability_plot
 
         results = json.loads((results_dir / "eth_ucy.json").read_text())
-        reliability_plot(calibration_curves(results), results["protocol"]["pred_len"],
+        reliability_plot(calibration_curves(results, PLOTTED), results["protocol"]["pred_len"],
                          results_dir / "eth_ucy_calibration.png",
                          "ETH/UCY test, five-split average (grey: nominal)", step_label="prediction step (0.4 s)")
     readme.write_text(text)
