@@ -138,23 +138,25 @@ def position_nll(gaussians: StepGaussians, offsets: torch.Tensor, cov: torch.Ten
 def standard_normal(
     num_samples: int, shape: tuple[int, ...], sampler: str = "mc", generator: torch.Generator | None = None
 ) -> torch.Tensor:
-    """(num_samples, *shape) standard normal draws, Monte-Carlo or scrambled-Sobol quasi-Monte-Carlo.
+    """(num_samples, *shape) standard normal draws for ``shape`` (..., T, N, 2), Monte-Carlo or
+    randomised quasi-Monte-Carlo.
 
-    For ``qmc`` each of the ``num_samples`` draws is one point of a scrambled
-    Sobol sequence over all of ``shape`` (so the K samples of a scene are spread
-    jointly), mapped through the inverse normal CDF.
+    For ``qmc`` the K draws of each pedestrian are the K points of one scrambled Sobol
+    sequence over its T × 2 dimensions, moved by a random shift (mod 1) of that
+    pedestrian's own (Cranley–Patterson rotation: unbiased, and pedestrians stay
+    independent), mapped through the inverse normal CDF.
     """
     if sampler == "mc":
         return torch.randn((num_samples, *shape), generator=generator)
     if sampler == "qmc":
-        dim = math.prod(shape)
+        *lead, steps, peds, two = shape
+        dim = steps * two
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
-        chunks = []
-        for begin in range(0, dim, 21201):  # SobolEngine's maximum dimension
-            engine = torch.quasirandom.SobolEngine(min(21201, dim - begin), scramble=True, seed=seed + begin)
-            chunks.append(engine.draw(num_samples, dtype=torch.float64))
-        uniform = torch.cat(chunks, dim=1).clamp(1e-7, 1 - 1e-7)
-        return (math.sqrt(2.0) * torch.erfinv(2.0 * uniform - 1.0)).float().reshape(num_samples, *shape)
+        points = torch.quasirandom.SobolEngine(dim, scramble=True, seed=seed).draw(num_samples, dtype=torch.float64)
+        shift = torch.rand((*lead, peds, dim), generator=generator, dtype=torch.float64)
+        uniform = ((points.reshape(num_samples, *([1] * (len(lead) + 1)), dim) + shift) % 1.0).clamp(1e-7, 1 - 1e-7)
+        normal = (math.sqrt(2.0) * torch.erfinv(2.0 * uniform - 1.0)).float()  # (K, ..., N, T * 2)
+        return normal.reshape(num_samples, *lead, peds, steps, two).transpose(-3, -2)
     raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
 
 
