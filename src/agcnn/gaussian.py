@@ -3,6 +3,9 @@
 The probabilistic head emits, per pedestrian and step, a Gaussian over the
 *displacement* of that step: (μx, μy, log σx, log σy, r) with ρ = tanh(r).
 Positions are the running sum of displacements from the last observed position.
+Samples draw each step from its Gaussian; the standard normals behind them are
+independent over steps or AR(1)-correlated (``correlate_steps``), which leaves every
+step's Gaussian as it is and changes only how the steps add up to positions.
 """
 
 from __future__ import annotations
