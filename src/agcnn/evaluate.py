@@ -108,9 +108,10 @@ def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: i
             sums.add_total("position_nll", (out.position_nll * mask[:, None, :]).sum())
         if out.position_cov is not None:
             maha2 = mahalanobis_squared(truth - out.point, out.position_cov)  # (B, T, N)
-            for step in range(maha2.shape[1]):
-                for k in (1, 2):
-                    sums.add_per_pedestrian(f"coverage_{k}sigma@{step + 1}", (maha2[:, step] <= k * k).float(), mask)
+            for k in (1, 2):
+                covered = ((maha2 <= k * k) & mask[:, None, :]).sum(dim=(0, 2))  # (T,) real pedestrians inside
+                for step, count in enumerate(covered.tolist(), start=1):
+                    sums.add_total(f"coverage_{k}sigma@{step}", count)
     return sums.summary()
 
 
