@@ -38,9 +38,11 @@ table: setup       ## Table 1 with every shipped model → results/eth_ucy.json 
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
 
-on-vehicle: setup  ## the paper's on-vehicle setting from CITR → results/on_vehicle.{json,png}
-	$(BIN)/agcnn vehicle-view --citr $(CITR) --out data/onvehicle
+on-vehicle: setup  ## the paper's on-vehicle setting from CITR (and ETH/UCY) → results/on_vehicle*.{json,png}
+	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle
 	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --json results/on_vehicle.json
+	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --dataset eth_ucy --out runs/on-vehicle-eth-ucy \
+		--json results/on_vehicle_eth_ucy.json
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

@@ -14,8 +14,8 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     assert final.exists()
     assert main(["info", "--checkpoint", str(final)]) == 0
     out = capsys.readouterr().out
-    assert "parameters      7563" in out
-    assert '"alpha_search"' not in out and "alpha_search    [" in out  # the α search is recorded
+    assert "parameters           7563" in out
+    assert "alpha_search         [" in out  # the α search is recorded
 
     table = tmp_path / "table.json"
     assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(runs),

@@ -38,12 +38,12 @@ def cmd_info(args: argparse.Namespace) -> None:
         from .model import count_parameters
 
         model, meta = load_checkpoint(args.checkpoint)
-        print(f"checkpoint      {args.checkpoint}")
-        print(f"parameters      {count_parameters(model)}")
-        for key in ("model_config", "train_config", "epoch", "val", "test", "alpha_search", "data_fingerprint",
-                    "library_version"):
+        print(f"{'checkpoint':<20} {args.checkpoint}")
+        print(f"{'parameters':<20} {count_parameters(model)}")
+        for key in ("model_config", "train_config", "epoch", "val", "test", "alpha_search", "step_correlation_fit",
+                    "data_fingerprint", "seed", "train_seconds", "library_version"):
             if key in meta:
-                print(f"{key:<15} {json.dumps(meta[key])}")
+                print(f"{key:<20} {json.dumps(meta[key])}")
         return
     root = resolve_data_root(args.data)
     print(f"data root {root}  (obs {args.obs_len}, pred {args.pred_len})")

@@ -246,6 +246,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
         ("deploy", ["benchmark.json"], format_benchmark),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
+        ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
     ]
     text, updated = readme.read_text(), []
     for name, files, formatter in sections:
