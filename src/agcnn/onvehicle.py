@@ -181,7 +181,7 @@ def plot_reliability(results: dict, path: Path) -> None:
     """Reliability plot of the calibration comparison (visible- vs full-view-trained, Social-STGCNN kernel)."""
     from .plot import reliability_plot
 
-    names = ("probabilistic", "probabilistic-full-view", "probabilistic-position-nll",
+    names = ("probabilistic", "probabilistic-recalibrated", "probabilistic-full-view", "probabilistic-position-nll",
              "probabilistic-position-nll-recalibrated")
     curves = {LABELS[n]: results["rows"][n] for n in names if n in results["rows"]}
     reliability_plot(curves, results["pred_len"], path, "Calibration on visible-only test inputs (grey: nominal)",

@@ -65,7 +65,7 @@ def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.Path
     metrics dict in ``curves``, keyed by label, with its ``_ci`` band if present) against the nominal
     39.3 % and 86.5 %."""
     steps = np.arange(1, pred_len + 1)
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = plt.subplots(figsize=(6.5, 5.2))
     for level, nominal, style in ((1, 0.393, "--"), (2, 0.865, "-")):
         ax.axhline(nominal, color="grey", lw=0.8, ls=style)
         for index, (label, metrics) in enumerate(curves.items()):
@@ -78,7 +78,6 @@ def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.Path
     ax.set_ylabel("empirical coverage")
     ax.set_ylim(0, 1)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
