@@ -158,18 +158,26 @@ def permutation_sensitivity(model: AttentionalGCNN, scenes: SceneSet, permutatio
     return {"mean_shift_m": total / count, "max_shift_m": worst, "permutations": permutations}
 
 
+def _position_mahalanobis(forecaster: Forecaster, scenes: SceneSet, batch_size: int = 256,
+                          seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Squared Mahalanobis distance of every true position under the forecast's position Gaussian,
+    (pedestrian windows, T_pred), and the index of each row's pedestrian in ``scenes``."""
+    values, rows = [], []
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        out = forecaster(batch, torch.Generator().manual_seed(seed))
+        maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)  # (B, T, N)
+        values.append(maha2.transpose(1, 2)[batch.mask])  # real pedestrians, scene by scene
+        rows.extend(torch.arange(int(scenes.starts[i]), int(scenes.starts[i + 1])) for i in indices.tolist())
+    return torch.cat(values), torch.cat(rows)
+
+
 def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, level: float = 0.8647, sigmas: float = 2.0,
                     batch_size: int = 256) -> torch.Tensor:
     """Per-step factors (T_pred,) for the position covariances so that the ``sigmas``-σ region covers
     ``level`` of ``scenes`` (fit on validation data, applied to test: post-hoc recalibration)."""
-    forecaster = network_forecaster(model, num_samples=0)
-    values = []
-    for indices in batch_order(scenes, batch_size, shuffle=False):
-        batch = make_batch(scenes, indices)
-        out = forecaster(batch, torch.Generator())
-        maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)
-        values.append(maha2.transpose(1, 2)[batch.mask])  # (pedestrians, T)
-    return torch.quantile(torch.cat(values), level, dim=0) / sigmas**2
+    maha2, _ = _position_mahalanobis(network_forecaster(model, num_samples=0), scenes, batch_size)
+    return torch.quantile(maha2, level, dim=0) / sigmas**2
 
 
 def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int = 2000, seed: int = 0,
@@ -180,31 +188,22 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
     (source file, pedestrian id) are resampled, not windows: with few tracks the
     intervals say how far a measured coverage can be trusted.
     """
-    hits, rows = [], []
-    for indices in batch_order(scenes, batch_size, shuffle=False):
-        batch = make_batch(scenes, indices)
-        out = forecaster(batch, torch.Generator().manual_seed(seed))
-        maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)  # (B, T, N)
-        inside = maha2[..., None] <= torch.tensor([1.0, 4.0])  # (B, T, N, 2)
-        hits.append(inside.permute(0, 2, 1, 3)[batch.mask])  # (pedestrians, T, 2), scene by scene
-        sizes = scenes.sizes[indices]
-        first = torch.repeat_interleave(scenes.starts[indices] - (sizes.cumsum(0) - sizes), sizes)
-        rows.append(first + torch.arange(int(sizes.sum())))  # global pedestrian index of each hit row
-    hits_all = torch.cat(hits).numpy()
-    row_index = torch.cat(rows).numpy()
+    maha2, rows = _position_mahalanobis(forecaster, scenes, batch_size, seed)
+    hits = (maha2[..., None] <= torch.tensor([1.0, 4.0])).numpy()  # (windows, T, 2): inside 1σ, 2σ
+    row_index = rows.numpy()
     scene_of_row = np.searchsorted(scenes.starts.numpy(), row_index, side="right") - 1
     file_index = np.unique(np.asarray(scenes.scene_files), return_inverse=True)[1][scene_of_row]
     tracks = np.unique(np.stack([file_index, scenes.ped_ids.numpy()[row_index]]), axis=1, return_inverse=True)[1]
     groups = int(tracks.max()) + 1
-    hit_sums = np.zeros((groups,) + hits_all.shape[1:])
-    np.add.at(hit_sums, tracks, hits_all)
+    hit_sums = np.zeros((groups,) + hits.shape[1:])
+    np.add.at(hit_sums, tracks, hits)
     windows = np.bincount(tracks, minlength=groups)
     counts = np.random.default_rng(seed).multinomial(groups, np.full(groups, 1 / groups), size=resamples)
     coverage = (counts @ hit_sums.reshape(groups, -1)) / (counts @ windows)[:, None]  # (resamples, T * 2)
     tail = 100 * (1 - confidence) / 2
-    lo, hi = (np.percentile(coverage, q, axis=0).reshape(hits_all.shape[1:]) for q in (tail, 100 - tail))
+    lo, hi = (np.percentile(coverage, q, axis=0).reshape(hits.shape[1:]) for q in (tail, 100 - tail))
     return {f"coverage_{k}sigma@{t + 1}_ci": [float(lo[t, i]), float(hi[t, i])]
-            for t in range(hits_all.shape[1]) for i, k in enumerate((1, 2))}
+            for t in range(hits.shape[1]) for i, k in enumerate((1, 2))}
 
 
 def with_step_correlation(model: AttentionalGCNN, correlation: float) -> AttentionalGCNN:
@@ -222,12 +221,12 @@ def fit_step_correlation(model: AttentionalGCNN, scenes: SceneSet, grid: tuple[f
     """The AR(1) step correlation with the lowest position NLL on ``scenes`` (validation), and the NLL of
     every candidate. The steps' own Gaussians are untouched, only how they combine into positions."""
     model.eval()
+    pred_len = model.config.pred_len
     totals, steps = dict.fromkeys(grid, 0.0), 0
     for indices in batch_order(scenes, batch_size, shuffle=False):
         batch = make_batch(scenes, indices)
         with torch.inference_mode():
             gaussians = StepGaussians.from_raw(run_network(model, batch.obs, batch.mask))
-        pred_len = model.config.pred_len
         offsets = (batch.future - batch.obs[:, :, -1:]).transpose(1, 2)  # (B, T, N, 2) from the last observation
         weights = batch.mask[:, None, :].expand(-1, pred_len, -1)
         steps += int(weights.sum())
