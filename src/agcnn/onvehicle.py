@@ -140,19 +140,19 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
                              epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
         best = train(config, root, out_dir / model_name)
         model, _ = load_checkpoint(best)
-        fit = {}
         if head == "probabilistic":  # as agcnn train does: the steps' noise correlation, fit on validation
             correlation, _ = fit_step_correlation(model, val)
-            model, fit = with_step_correlation(model, correlation), {"step_correlation": correlation}
-        rows[model_name] = {**evaluate(network_forecaster(model), test, seeds=seeds), **fit}
+            model = with_step_correlation(model, correlation)
+            rows[model_name] = {**evaluate(network_forecaster(model), test, seeds=seeds),
+                                **coverage_intervals(network_forecaster(model), test), "step_correlation": correlation}
+        else:
+            rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
         if model_name in RECALIBRATED:  # the same model, covariances rescaled per step on validation
             scales = coverage_scales(model, val)
             forecaster = network_forecaster(model, position_scale=scales)
             rows[f"{model_name}-recalibrated"] = {**evaluate(forecaster, test, seeds=seeds),
                                                    **coverage_intervals(forecaster, test),
                                                    "position_scale": scales.tolist()}
-        if head == "probabilistic":
-            rows[model_name].update(coverage_intervals(network_forecaster(model), test))
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows}
@@ -178,7 +178,7 @@ def format_experiment(results: dict) -> str:
 
 
 def plot_reliability(results: dict, path: Path) -> None:
-    """Reliability plot of the calibration comparison (visible- vs full-view-trained, Social-STGCNN kernel)."""
+    """Reliability plot of the calibration comparison: visible- vs full-view-trained, recalibrated, position NLL."""
     from .plot import reliability_plot
 
     names = ("probabilistic", "probabilistic-recalibrated", "probabilistic-full-view", "probabilistic-position-nll",
