@@ -1,5 +1,6 @@
 import json
 
+import pytest
 import torch
 
 from agcnn.checkpoint import load_checkpoint, save_atomic
@@ -68,3 +69,12 @@ def test_augmentation_is_a_per_scene_similarity(data_root):
     assert ((per_scene >= 0.5 - 1e-4) & (per_scene <= 2.0 + 1e-4)).all()
     assert per_scene.std() > 0.1
     assert torch.equal(scaled.mask, batch.mask) and scaled.obs_len == batch.obs_len
+
+
+def test_train_config_rejects_bad_fields():
+    with pytest.raises(ValueError, match="nll_on must be one of"):
+        TrainConfig(nll_on="position")
+    with pytest.raises(ValueError, match=r"alpha must lie in \[0, 1\]"):
+        TrainConfig(alpha=1.5)
+    with pytest.raises(ValueError, match="augment_scale must be at least 1"):
+        TrainConfig(augment_scale=0.5)

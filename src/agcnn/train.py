@@ -20,6 +20,9 @@ from .losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 from .model import AttentionalGCNN, ModelConfig, count_parameters
 
 
+NLL_TARGETS = ("steps", "positions")
+
+
 @dataclass
 class TrainConfig:
     split: str = "zara1"
@@ -35,6 +38,14 @@ class TrainConfig:
     augment_scale: float | None = None  # with augment: also scale each scene by a log-uniform factor in [1/s, s]
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
     min_peds: int = 2  # scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader)
+
+    def __post_init__(self) -> None:
+        if self.nll_on not in NLL_TARGETS:
+            raise ValueError(f"nll_on must be one of {NLL_TARGETS}, got {self.nll_on!r}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must lie in [0, 1], got {self.alpha}")
+        if self.augment_scale is not None and self.augment_scale < 1.0:
+            raise ValueError(f"augment_scale must be at least 1 (factors in [1/s, s]), got {self.augment_scale}")
 
     @property
     def learning_rate(self) -> float:
