@@ -50,17 +50,18 @@ class Prediction:
         return None if self.raw is None else self.raw[..., :2].swapaxes(0, 1)
 
     @cached_property
+    def _gaussians(self) -> StepGaussians | None:
+        return None if self.raw is None else StepGaussians.from_raw(torch.from_numpy(self.raw))
+
+    @cached_property
     def step_cov(self) -> np.ndarray | None:
-        if self.raw is None:
-            return None
-        return StepGaussians.from_raw(torch.from_numpy(self.raw)).covariance().numpy().swapaxes(0, 1)
+        return None if self.raw is None else self._gaussians.covariance().numpy().swapaxes(0, 1)
 
     @cached_property
     def position_cov(self) -> np.ndarray | None:
         if self.raw is None:
             return None
-        gaussians = StepGaussians.from_raw(torch.from_numpy(self.raw))
-        return position_covariance(gaussians, self.step_correlation).numpy().swapaxes(0, 1)
+        return position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
 
     def track(self, index: int) -> "Prediction":
         """The part of a scene prediction that belongs to pedestrian ``index``."""
