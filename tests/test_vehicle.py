@@ -77,31 +77,57 @@ def test_synthetic_platform_patrols_the_scene():
     assert set(np.round(platform.heading, 6)) == {0.0, round(np.pi, 6)}  # drives out and back
 
 
+def _write_citr_clip(folder, name: str, frames: np.ndarray) -> None:
+    lines = ["id,frame,label,x_est,y_est,vx_est,vy_est"]
+    for pid, x0, y in ((1, 10, 0.3), (2, 13, 0.35), (3, 10, -3.0)):  # ped 2 walks behind ped 1 as seen from the cart
+        lines += [f"{pid},{f},ped,{x0 + 0.02 * f:.4f},{y:.4f},0,0" for f in frames]
+    (folder / f"{name}_traj_ped_filtered.csv").write_text("\n".join(lines) + "\n")
+    vehicle = ["id,frame,label,x_est,y_est,psi_est,vel_est"]
+    vehicle += [f"1,{f},veh,{0.02 * f:.4f},0.3,0.0,0.6" for f in frames]  # cart follows 10 m behind
+    (folder / f"{name}_traj_veh_filtered.csv").write_text("\n".join(vehicle) + "\n")
+
+
+def _frames_10hz(path) -> int:
+    return len(np.unique(np.loadtxt(path)[:, 0])) if path.exists() else 0
+
+
 def test_vehicle_view_cli_builds_split_datasets_from_citr_files(tmp_path):
     import json
 
     from agcnn.cli import main
     from agcnn.data import load_split
 
-    clip = tmp_path / "citr" / "scenario"
-    clip.mkdir(parents=True)
-    frames = np.arange(0, 600)  # 20 s at 29.97 fps
-    lines = ["id,frame,label,x_est,y_est,vx_est,vy_est"]
-    for pid, x0, y in ((1, 10, 0.3), (2, 13, 0.35), (3, 10, -3.0)):  # ped 2 walks behind ped 1 as seen from the cart
-        lines += [f"{pid},{f},ped,{x0 + 0.02 * f:.4f},{y:.4f},0,0" for f in frames]
-    (clip / "demo_01_traj_ped_filtered.csv").write_text("\n".join(lines) + "\n")
-    vehicle = ["id,frame,label,x_est,y_est,psi_est,vel_est"]
-    vehicle += [f"1,{f},veh,{0.02 * f:.4f},0.3,0.0,0.6" for f in frames]  # cart follows 10 m behind
-    (clip / "demo_01_traj_veh_filtered.csv").write_text("\n".join(vehicle) + "\n")
+    scenario = tmp_path / "citr" / "scenario"
+    scenario.mkdir(parents=True)
+    for name in ("demo_01", "demo_02"):  # two 20 s clips of one session, recorded one after the other
+        _write_citr_clip(scenario, name, np.arange(0, 600))
     out = tmp_path / "onvehicle"
     assert main(["vehicle-view", "--citr", str(tmp_path / "citr"), "--out", str(out), "--dropout", "0"]) == 0
     summary = json.loads((out / "citr" / "summary.json").read_text())
-    assert summary["clips"][0]["platform"] == "citr-vehicle"
+    assert [c["platform"] for c in summary["clips"]] == ["citr-vehicle"] * 2
     assert summary["fractions"]["pedestrian"] > 0.2  # ped 2 hidden behind ped 1 much of the time
     hidden = (out / "citr" / "hidden.csv").read_text().splitlines()
     assert hidden[0] == "clip,frame,ped_id,reason" and any(row.endswith(",pedestrian") for row in hidden[1:])
-    for phase, share in (("train", 0.6), ("test", 0.2)):
-        full = load_split(out, "citr-full", phase, obs_len=4, pred_len=12, min_peds=1)
-        frames_10hz = len(np.unique(np.loadtxt(out / "citr-full" / phase / "demo_01.txt")[:, 0]))
-        assert frames_10hz == pytest.approx(share * 200, abs=2)  # 20 s at 10 Hz, split by time
-        assert len(full) > 0
+    # 400 frames at 10 Hz split by time over the session: demo_01 is all train, demo_02 has
+    # 40 train, 80 val and 80 test frames
+    expected = {"demo_01": (200, 0, 0), "demo_02": (40, 80, 80)}
+    for clip in summary["clips"]:
+        assert tuple(clip["phase_frames"]) == expected[clip["clip"]]
+    for clip, counts in expected.items():
+        for phase, count in zip(("train", "val", "test"), counts):
+            assert _frames_10hz(out / "citr-full" / phase / f"{clip}.txt") == pytest.approx(count, abs=1)
+    for phase in ("train", "val", "test"):
+        assert len(load_split(out, "citr-full", phase, obs_len=4, pred_len=12, min_peds=1)) > 0
+    # rebuilt from demo_01 alone, it is all of its session again and nothing of demo_02 remains
+    for path in scenario.glob("demo_02_*"):
+        path.unlink()
+    assert main(["vehicle-view", "--citr", str(tmp_path / "citr"), "--out", str(out), "--dropout", "0"]) == 0
+    assert not list(out.glob("*/*/demo_02.txt"))
+    assert _frames_10hz(out / "citr" / "test" / "demo_01.txt") == pytest.approx(40, abs=1)
+
+
+def test_session_offsets_put_clips_one_after_another():
+    from agcnn.onvehicle import session_offsets
+
+    offsets, totals = session_offsets(["a", "a", "b", "a"], [10, 5, 7, 5])
+    assert offsets == [0, 10, 0, 15] and totals == [20, 20, 7, 20]

@@ -1,7 +1,8 @@
 """On-vehicle datasets (the paper's USyd setting) built from public top-down data, and the Table 3 experiment.
 
 ``build_dataset`` writes, for every source clip, the visible-only tracks and the full
-top-down tracks at 10 Hz, split by time 3/5 : 1/5 : 1/5, in the 4-column format:
+top-down tracks at 10 Hz in the 4-column format, split by time 3/5 : 1/5 : 1/5 over each
+recording session (a CITR scenario folder, its clips in recording order; an ETH/UCY file):
 
     <out>/<name>/{train,val,test}/<clip>.txt        what the vehicle sees (visible only)
     <out>/<name>-full/{train,val,test}/<clip>.txt   every pedestrian (full observability)
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,9 +28,24 @@ SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
 
 
 def _phase_of(frames: np.ndarray, total: int) -> np.ndarray:
-    """Phase index (0 train, 1 val, 2 test) of each frame by time."""
+    """Phase index (0 train, 1 val, 2 test) of each frame of a session of ``total`` frames, by time."""
     edges = np.cumsum(SPLIT_FRACTIONS)[:-1] * total
     return np.searchsorted(edges, frames, side="right")
+
+
+def session_offsets(sessions: list[str], frames: list[int]) -> tuple[list[int], list[int]]:
+    """Each clip's first frame on its session's time axis, and its session's length in frames.
+
+    Clips of one session follow one another in the given (recording) order. Splitting the
+    session rather than every clip leaves whole clips in the test phase: a short clip cut
+    3/5 : 1/5 : 1/5 on its own has a test part barely longer than one window, and the same
+    walk would sit in train and test.
+    """
+    offsets, ends = [], {}
+    for session, length in zip(sessions, frames):
+        offsets.append(ends.get(session, 0))
+        ends[session] = offsets[-1] + length
+    return offsets, [ends[s] for s in sessions]
 
 
 def _write_rows(path: Path, rows: np.ndarray) -> None:
@@ -41,9 +58,10 @@ def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
     return np.column_stack([frame, ped_ids[ped], positions[frame, ped]])
 
 
-def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_full: np.ndarray, frames: int) -> None:
+def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_full: np.ndarray,
+                offset: int, total: int) -> None:
     for rows, folder in ((rows_visible, name), (rows_full, f"{name}-full")):
-        phases = _phase_of(rows[:, 0], frames)
+        phases = _phase_of(offset + rows[:, 0], total)
         for index, phase in enumerate(PHASES):
             part = rows[phases == index]
             if len(part):
@@ -51,17 +69,18 @@ def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_
 
 
 def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
-    """(clip name, ped ids, (F, P, 2) positions at 10 Hz, platform, platform kind) for every source clip."""
+    """(session, clip name, ped ids, (F, P, 2) positions at 10 Hz, platform, platform kind) per source clip."""
     if citr is not None:
         for ped_csv in sorted(citr.glob("*/*_traj_ped_filtered.csv")):
             ped_ids, positions, platform, kind = citr_clip(ped_csv, config)
-            yield ped_csv.name.replace("_traj_ped_filtered.csv", ""), ped_ids, positions, platform, kind
+            clip = ped_csv.name.replace("_traj_ped_filtered.csv", "")
+            yield ped_csv.parent.name, clip, ped_ids, positions, platform, kind
     if eth_ucy is not None:
         for path in sorted(eth_ucy.glob("*.txt")):
             data = read_trajectory_file(path)
             # ETH/UCY: annotations every 10 video frames = 0.4 s, i.e. 25 frames per second
             ped_ids, positions, _ = resample(data[:, 0] / 25.0, data[:, 1], data[:, 2:4], config.rate_hz)
-            yield path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
+            yield path.stem, path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
 
 
 def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None = None,
@@ -69,20 +88,26 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
     """Run the sensor model over every clip and write the visible-only and full datasets."""
     hidden_rows, per_clip = [], []
     counts = np.zeros(len(HIDDEN_REASONS))
-    for index, (clip, ped_ids, positions, platform, kind) in enumerate(_clips(citr, eth_ucy, config)):
+    clips = list(_clips(citr, eth_ucy, config))
+    if not clips:
+        raise ValueError("no source clips found (CITR: <dir>/*/*_traj_ped_filtered.csv; ETH/UCY: <dir>/*.txt)")
+    for folder in (out / name, out / f"{name}-full"):  # a rebuild must not keep clips of an earlier split
+        shutil.rmtree(folder, ignore_errors=True)
+    offsets, totals = session_offsets([c[0] for c in clips], [c[3].shape[0] for c in clips])
+    for index, (session, clip, ped_ids, positions, platform, kind) in enumerate(clips):
         view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
         # the full view carries the same sensor noise: the two datasets differ only in who is seen
-        _write_clip(out, name, clip, view.rows, _full_rows(view.noisy, ped_ids), positions.shape[0])
+        _write_clip(out, name, clip, view.rows, _full_rows(view.noisy, ped_ids), offsets[index], totals[index])
         frame, ped = np.nonzero(view.reason > 0)
         hidden_rows.extend(zip([clip] * len(frame), frame.tolist(), ped_ids[ped].tolist(),
                                [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))
         counts += np.bincount(view.reason[view.reason >= 0], minlength=len(HIDDEN_REASONS))
-        per_clip.append({"clip": clip, "platform": kind, "frames": int(positions.shape[0]),
+        per_clip.append({"session": session, "clip": clip, "platform": kind, "frames": int(positions.shape[0]),
+                         "phase_frames": np.bincount(_phase_of(offsets[index] + np.arange(positions.shape[0]),
+                                                               totals[index]), minlength=3).tolist(),
                          "pedestrians": len(ped_ids), "tracks": view.tracks, "interpolated": view.interpolated})
         print(f"{clip}: {kind} platform, {len(ped_ids)} pedestrians → {view.tracks} tracks, "
               f"{view.summary['visible']:.0%} visible", flush=True)
-    if not per_clip:
-        raise ValueError("no source clips found (CITR: <dir>/*/*_traj_ped_filtered.csv; ETH/UCY: <dir>/*.txt)")
     with open(out / name / "hidden.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["clip", "frame", "ped_id", "reason"])
