@@ -70,14 +70,14 @@ def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.Path
         ax.axhline(nominal, color="grey", lw=0.8, ls=style)
         for index, (label, metrics) in enumerate(curves.items()):
             ax.plot(steps, [metrics[f"coverage_{level}sigma@{t}"] for t in steps], style, color=f"C{index}",
-                    marker="o", ms=3, label=f"{label}, {level}σ")
+                    marker="o", ms=3, label=label if level == 2 else None)
             if f"coverage_{level}sigma@1_ci" in metrics:  # bootstrap interval
                 lo, hi = np.array([metrics[f"coverage_{level}sigma@{t}_ci"] for t in steps]).T
                 ax.fill_between(steps, lo, hi, color=f"C{index}", alpha=0.12, lw=0)
     ax.set_xlabel(step_label)
     ax.set_ylabel("empirical coverage")
     ax.set_ylim(0, 1)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(f"{title}\nsolid: 2σ region, dashed: 1σ region", fontsize=10)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1)
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
