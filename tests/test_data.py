@@ -36,6 +36,15 @@ def test_tiny_file_scene_counts(tmp_path):
     assert torch.allclose(scenes.scene(1)[1, :, 1], torch.tensor([1.0, 1.5, 2.0, 2.5]))
 
 
+def test_median_step_ignores_standing_pedestrians(tmp_path):
+    # peds 1 and 2 walk 0.6 m per step, ped 3 0.3 m, ped 4 stands: median of the walkers' steps is 0.6
+    rows = [(f * 10, pid, f * pace, float(pid)) for f in range(4) for pid, pace in ((1, 0.6), (2, 0.6), (3, 0.3), (4, 0.0))]
+    scenes = load_files([write_rows(tmp_path / "pace.txt", rows)], obs_len=2, pred_len=2)
+    assert scenes.median_step() == pytest.approx(0.6, abs=1e-5)
+    assert np.isnan(load_files([write_rows(tmp_path / "still.txt", [(f * 10, p, 0.0, float(p)) for f in range(4)
+                                                                    for p in (1, 2)])], 2, 2).median_step())
+
+
 def test_windows_walk_unique_frames_not_frame_ids():
     # a jump in frame ids (0, 10, 500, 510) is ignored: the 4 rows form one consecutive window
     data = np.array([[f, p, f / 10.0, p] for f in (0, 10, 500, 510) for p in (1, 2)], dtype=float)

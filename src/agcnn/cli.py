@@ -47,13 +47,15 @@ def cmd_info(args: argparse.Namespace) -> None:
         return
     root = resolve_data_root(args.data)
     print(f"data root {root}  (obs {args.obs_len}, pred {args.pred_len})")
-    print(f"{'split':<7}" + "".join(f"{p + ' scenes/peds':>22}" for p in PHASES))
+    print(f"{'split':<7}" + "".join(f"{p + ' scenes/peds':>22}" for p in PHASES)
+          + "   median step, m (" + "/".join(PHASES) + ")")
     for split in args.splits:
-        cells = []
+        cells, paces = [], []
         for phase in PHASES:
             scenes = load_split(root, split, phase, args.obs_len, args.pred_len)
             cells.append(f"{len(scenes):>10}/{scenes.num_peds:<11}")
-        print(f"{split:<7}" + "".join(cells))
+            paces.append(f"{scenes.median_step():.2f}")
+        print(f"{split:<7}" + "".join(cells) + "   " + "/".join(paces))
 
 
 def cmd_download(args: argparse.Namespace) -> None:
@@ -167,7 +169,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     from .onvehicle import format_experiment, plot_reliability, run_experiment
 
     torch.set_num_threads(args.threads)
-    results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs)
+    results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs, seed=args.seed)
     print(format_experiment(results))
     _write_json(results, Path(args.json))
     plot_reliability(results, Path(args.json).with_suffix(".png"))
@@ -281,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/onvehicle", help="output folder of 'agcnn vehicle-view'")
     p.add_argument("--dataset", default="citr")
     p.add_argument("--epochs", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0, help="training seed of every model")
     p.add_argument("--out", default="runs/on-vehicle")
     p.add_argument("--json", default="results/on_vehicle.json")
     p.add_argument("--threads", type=int, default=1)

@@ -101,6 +101,16 @@ class SceneSet:
         """Positions (N, T, 2) of one scene."""
         return self.positions[self.starts[index] : self.starts[index + 1]]
 
+    def median_step(self, moving: float = 0.1) -> float:
+        """Median length (m) of the per-step displacements longer than ``moving`` meters.
+
+        A walking pace check: at 2.5 Hz people walk about 0.5 m per step, so a split far
+        off that was recorded (or resampled) at another rate.
+        """
+        steps = torch.linalg.vector_norm(self.positions.diff(dim=1), dim=-1)
+        steps = steps[steps > moving]
+        return float(steps.median()) if steps.numel() else float("nan")
+
     def fingerprint(self) -> str:
         """Short content hash, recorded in checkpoints to tie them to their data."""
         digest = hashlib.sha256()
