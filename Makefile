@@ -41,6 +41,8 @@ benchmark: setup   ## latency / throughput of the deployment path → results/be
 on-vehicle: setup  ## the paper's on-vehicle setting from CITR (and ETH/UCY) → results/on_vehicle*.{json,png}
 	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle
 	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --json results/on_vehicle.json
+	for seed in 1 2; do $(BIN)/agcnn experiment on-vehicle --data data/onvehicle --seed $$seed \
+		--out runs/on-vehicle-seed$$seed --json results/on_vehicle_seed$$seed.json || exit 1; done
 	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --dataset eth_ucy --out runs/on-vehicle-eth-ucy \
 		--json results/on_vehicle_eth_ucy.json
 

@@ -6,7 +6,8 @@ from conftest import REPO
 
 from agcnn.report import format_table, update_readme
 
-SECTIONS = ("table1", "permutation", "calibration", "qmc", "deploy", "onvehicle", "onvehicle_eth_ucy", "training")
+SECTIONS = ("table1", "permutation", "calibration", "qmc", "deploy", "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds",
+            "training")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
@@ -35,3 +36,15 @@ def test_readme_without_markers_is_an_error(tmp_path):
     readme.write_text("# no generated sections here\n")
     with pytest.raises(ValueError, match="no section markers <!-- BEGIN deploy -->"):
         update_readme(readme, results)
+
+
+def test_seed_check_counts_the_steps_within_five_points():
+    from agcnn.onvehicle import format_seed_check
+
+    coverage = {f"coverage_2sigma@{t}": c for t, c in enumerate((0.865, 0.92, 0.80, 0.83), start=1)}
+    results = {"seed": 3, "pred_len": 4, "rows": {
+        "probabilistic": {"ade": 0.3, "fde": 0.5, "position_nll": -0.25, **coverage},
+        "deterministic": {"ade": 0.2, "fde": 0.4}}}
+    rows = format_seed_check(results).splitlines()[2:]
+    assert rows == ["| 3 | Ours, probabilistic | 0.30/0.50 | -0.25 | 80–92 | 2/4 |",
+                    "| 3 | Ours, deterministic | 0.20/0.40 | – | – | – |"]

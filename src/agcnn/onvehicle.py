@@ -180,7 +180,8 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
                                                    "position_scale": scales.tolist()}
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
-            "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows}
+            "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seed": seed,
+            "rows": rows}
 
 
 def format_experiment(results: dict) -> str:
@@ -199,6 +200,34 @@ def format_experiment(results: dict) -> str:
                      f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
     calibrated = {LABELS[n]: rows[n] for n in LABELS if n in rows and "coverage_2sigma@1" in rows[n]}
     lines += ["", format_coverage(calibrated, results["pred_len"])]
+    return "\n".join(lines)
+
+
+SEED_CHECK = ("probabilistic", "probabilistic-full-view", "probabilistic-recalibrated",
+              "probabilistic-position-nll-recalibrated", "deterministic")
+NOMINAL_2SIGMA = 0.865
+
+
+def format_seed_check(*experiments: dict) -> str:
+    """One row per training seed and model: how much of the comparison survives a new seed.
+
+    Columns: the most-likely path, the position NLL, the range of the 2σ coverage over the
+    prediction steps and at how many steps it is within ±5 points of nominal.
+    """
+    lines = ["| training seed | model | ADE/FDE, single path | NLL of the positions | 2σ coverage over the steps, % "
+             "| steps within ±5 points |", "|---|---|---|---|---|---|"]
+    for results in experiments:
+        for name in SEED_CHECK:
+            r = results["rows"].get(name)
+            if r is None:
+                continue
+            steps = range(1, results["pred_len"] + 1)
+            coverage = np.array([r[f"coverage_2sigma@{t}"] for t in steps]) if "coverage_2sigma@1" in r else None
+            cells = [f"{r['ade']:.2f}/{r['fde']:.2f}", f"{r['position_nll']:.2f}" if "position_nll" in r else "–",
+                     f"{100 * coverage.min():.0f}–{100 * coverage.max():.0f}" if coverage is not None else "–",
+                     f"{int((np.abs(coverage - NOMINAL_2SIGMA) <= 0.05).sum())}/{len(coverage)}"
+                     if coverage is not None else "–"]
+            lines.append(f"| {results['seed']} | {LABELS[name]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
