@@ -107,3 +107,19 @@ def test_coverage_scales_recalibrate_the_fitted_set(data_root):
     result = evaluate(network_forecaster(model, num_samples=0, position_scale=scales), scenes, seeds=(0,))
     for step in range(1, 13):
         assert result[f"coverage_2sigma@{step}"] == pytest.approx(0.8647, abs=0.002)
+
+
+def test_rescaled_samples_spread_as_the_rescaled_covariance(data_root):
+    scenes = load_split(data_root, "zara1", "test")
+    batch = make_batch(scenes, list(range(4)))
+    model = _trained_like(ModelConfig())
+    scale = torch.linspace(0.25, 4.0, 12)
+    plain = network_forecaster(model, num_samples=4000)(batch, torch.Generator().manual_seed(0))
+    scaled = network_forecaster(model, num_samples=4000, position_scale=scale)(batch, torch.Generator().manual_seed(0))
+    assert torch.equal(plain.point, scaled.point)
+    assert torch.allclose(scaled.position_cov, plain.position_cov * scale[None, :, None, None, None])
+    deviation = scaled.samples - scaled.point  # the same draws, each step's spread scaled by √scale
+    assert torch.allclose(deviation, scale.sqrt()[:, None, None] * (plain.samples - plain.point), atol=1e-5)
+    variance = deviation.square().mean(dim=0)  # (B, T, N, 2) against the diagonal of the scaled covariance
+    valid = batch.mask[:, None, :].expand(-1, 12, -1)
+    assert torch.allclose(variance[valid], scaled.position_cov.diagonal(dim1=-2, dim2=-1)[valid], rtol=0.15)

@@ -40,7 +40,8 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
     """Wrap a trained network: deterministic head → point; probabilistic → μ path, samples and NLL.
 
     ``num_samples=0`` skips sampling (validation during training). ``position_scale`` (T_pred,)
-    multiplies the position covariances (post-hoc recalibration, see ``coverage_scales``).
+    multiplies the position covariances (post-hoc recalibration, see ``coverage_scales``); the
+    samples' deviations from the μ path are scaled by its square root to match.
     """
     model.eval()
     pred_len = model.config.pred_len
@@ -59,6 +60,8 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             position_cov = position_covariance(gaussians, correlation)
             if position_scale is not None:
                 position_cov = position_cov * position_scale[None, :, None, None, None]
+                if samples is not None:
+                    samples = point + position_scale.sqrt()[:, None, None] * (samples - point)
             return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov,
                             position_nll=position_nll(gaussians, truth_steps.cumsum(dim=1), position_cov))
 
