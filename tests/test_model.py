@@ -3,7 +3,7 @@ import torch
 
 from agcnn.anchors import load_social_stgcnn
 from agcnn.data import load_split, make_batch
-from agcnn.evaluate import evaluate, network_forecaster
+from agcnn.evaluate import evaluate, network_forecaster, with_calibration
 from agcnn.forecast import run_network
 from agcnn.model import AttentionalGCNN, ModelConfig, count_parameters
 
@@ -104,7 +104,8 @@ def test_coverage_scales_recalibrate_the_fitted_set(data_root):
     model = _trained_like(ModelConfig())
     scales = coverage_scales(model, scenes)
     assert scales.shape == (12,) and (scales > 0).all()
-    result = evaluate(network_forecaster(model, num_samples=0, position_scale=scales), scenes, seeds=(0,))
+    recalibrated = with_calibration(model, position_scale=tuple(scales.tolist()))
+    result = evaluate(network_forecaster(recalibrated, num_samples=0), scenes, seeds=(0,))
     for step in range(1, 13):
         assert result[f"coverage_2sigma@{step}"] == pytest.approx(0.8647, abs=0.002)
 
@@ -115,7 +116,8 @@ def test_rescaled_samples_spread_as_the_rescaled_covariance(data_root):
     model = _trained_like(ModelConfig())
     scale = torch.linspace(0.25, 4.0, 12)
     plain = network_forecaster(model, num_samples=4000)(batch, torch.Generator().manual_seed(0))
-    scaled = network_forecaster(model, num_samples=4000, position_scale=scale)(batch, torch.Generator().manual_seed(0))
+    recalibrated = with_calibration(model, position_scale=tuple(scale.tolist()))
+    scaled = network_forecaster(recalibrated, num_samples=4000)(batch, torch.Generator().manual_seed(0))
     assert torch.equal(plain.point, scaled.point)
     assert torch.allclose(scaled.position_cov, plain.position_cov * scale[None, :, None, None, None])
     deviation = scaled.samples - scaled.point  # the same draws, each step's spread scaled by √scale
@@ -123,3 +125,18 @@ def test_rescaled_samples_spread_as_the_rescaled_covariance(data_root):
     variance = deviation.square().mean(dim=0)  # (B, T, N, 2) against the diagonal of the scaled covariance
     valid = batch.mask[:, None, :].expand(-1, 12, -1)
     assert torch.allclose(variance[valid], scaled.position_cov.diagonal(dim1=-2, dim2=-1)[valid], rtol=0.15)
+
+
+def test_calibrated_checkpoint_round_trip(tmp_path):
+    from agcnn.checkpoint import load_checkpoint, save_atomic, save_calibrated
+
+    model = _trained_like(ModelConfig())
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict(), "epoch": 7}, tmp_path / "best.pt")
+    scale = tuple(float(s) for s in torch.linspace(0.5, 1.5, 12))
+    save_calibrated(with_calibration(model, step_correlation=0.8, position_scale=scale), tmp_path / "best.pt",
+                    tmp_path / "recalibrated.pt")
+    loaded, meta = load_checkpoint(tmp_path / "recalibrated.pt")
+    assert loaded.config.position_scale == scale and loaded.config.step_correlation == 0.8 and meta["epoch"] == 7
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(ValueError, match="only step_correlation and position_scale"):
+        with_calibration(model, head="deterministic")

@@ -13,14 +13,18 @@ def scenes(data_root):
     return load_split(data_root, "zara1", "test")
 
 
+CALIBRATIONS = [{}, {"step_correlation": 0.7},  # independent steps, AR(1) steps, AR(1) steps recalibrated
+                {"step_correlation": 0.7, "position_scale": tuple(np.linspace(0.5, 2.0, 12))}]
+
+
 def _model(head="probabilistic", **config):
     torch.manual_seed(2)
     return AttentionalGCNN(ModelConfig(head=head, **config)).eval()
 
 
-@pytest.mark.parametrize("correlation", [0.0, 0.7])
-def test_predictor_matches_evaluator(scenes, correlation):
-    model = _model(step_correlation=correlation)
+@pytest.mark.parametrize("calibration", CALIBRATIONS)
+def test_predictor_matches_evaluator(scenes, calibration):
+    model = _model(**calibration)
     predictor = Predictor(model, num_samples=20, seed=7)
     for index in (0, 10, 100):
         batch = make_batch(scenes, [index])
@@ -41,9 +45,9 @@ def test_position_covariance_is_running_sum_and_matches_samples(scenes):
     assert np.abs(empirical - out.position_cov[0, -1]).max() < 0.03 * scale  # ~5 sampling σ at K = 20000
 
 
-@pytest.mark.parametrize("correlation", [0.0, 0.7])
-def test_onnx_backend_matches_torch(scenes, tmp_path, correlation):
-    model = _model(step_correlation=correlation)
+@pytest.mark.parametrize("calibration", CALIBRATIONS)
+def test_onnx_backend_matches_torch(scenes, tmp_path, calibration):
+    model = _model(**calibration)
     torch_predictor = Predictor(model, seed=3)
     onnx_predictor = Predictor(model, seed=3, backend="onnx", onnx_path=None)
     for index in (0, 50, 300):  # different numbers of pedestrians through one dynamic-N file
@@ -54,6 +58,21 @@ def test_onnx_backend_matches_torch(scenes, tmp_path, correlation):
     det = _model("deterministic")
     one = np.array([[[0.4 * t, 0.0] for t in range(8)]])  # a single pedestrian: the graph's edge case
     assert np.abs(Predictor(det).predict(one).point - Predictor(det, backend="onnx").predict(one).point).max() < 1e-5
+
+
+def test_recalibrated_prediction_scales_covariances_and_spread(scenes):
+    history = scenes.scene(3)[:, :8].numpy()
+    scale = np.linspace(0.5, 2.0, 12)
+    plain = Predictor(_model(), seed=1).predict(history)
+    scaled = Predictor(_model(position_scale=tuple(scale)), seed=1).predict(history)
+    assert np.allclose(scaled.point, plain.point)
+    assert np.allclose(scaled.position_cov, plain.position_cov * scale[:, None, None], atol=1e-6)
+    assert np.allclose(scaled.samples - scaled.point, np.sqrt(scale)[:, None] * (plain.samples - plain.point), atol=1e-5)
+    assert scaled.track(1).position_scale == scaled.position_scale
+    with pytest.raises(ValueError, match="position_scale needs 12 positive factors"):
+        ModelConfig(position_scale=(1.0,) * 11)
+    with pytest.raises(ValueError, match="position_scale needs 12 positive factors"):
+        ModelConfig(position_scale=(1.0,) * 11 + (0.0,))
 
 
 def test_deterministic_predictor_has_no_samples(scenes):

@@ -31,6 +31,13 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> None:
         raise
 
 
+def save_calibrated(model: AttentionalGCNN, source: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Checkpoint ``source`` written to ``path`` with ``model``'s config: the same weights, the calibration
+    (``step_correlation``, ``position_scale``) fitted after training."""
+    blob = torch.load(source, map_location="cpu", weights_only=False)
+    save_atomic({**blob, "model_config": model.config.to_dict()}, path)
+
+
 def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
     """A checkpoint path, or the name of a shipped model such as ``zara1-probabilistic``."""
     path = Path(name_or_path)

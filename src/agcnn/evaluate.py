@@ -35,17 +35,18 @@ class Forecast:
 Forecaster = Callable[[Batch, torch.Generator], Forecast]
 
 
-def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str = "mc",
-                       position_scale: torch.Tensor | None = None) -> Forecaster:
+def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str = "mc") -> Forecaster:
     """Wrap a trained network: deterministic head → point; probabilistic → μ path, samples and NLL.
 
-    ``num_samples=0`` skips sampling (validation during training). ``position_scale`` (T_pred,)
-    multiplies the position covariances (post-hoc recalibration, see ``coverage_scales``); the
-    samples' deviations from the μ path are scaled by its square root to match.
+    ``num_samples=0`` skips sampling (validation during training). The model's
+    ``position_scale`` (post-hoc recalibration, see ``coverage_scales``) multiplies the
+    position covariances, and its square root the samples' deviations from the μ path.
     """
     model.eval()
     pred_len = model.config.pred_len
     correlation = model.config.step_correlation
+    scale = model.config.position_scale
+    position_scale = None if scale is None else torch.tensor(scale)
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         with torch.inference_mode():
@@ -209,9 +210,12 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
             for t in range(hits.shape[1]) for i, k in enumerate((1, 2))}
 
 
-def with_step_correlation(model: AttentionalGCNN, correlation: float) -> AttentionalGCNN:
-    """The same trained network whose predictive distribution uses AR(1) step ``correlation`` (eval mode)."""
-    copy = AttentionalGCNN(replace(model.config, step_correlation=correlation))
+def with_calibration(model: AttentionalGCNN, **changes) -> AttentionalGCNN:
+    """The same trained network with other ``step_correlation`` / ``position_scale`` (eval mode): how its
+    Gaussians combine into positions and how wide they are drawn, not its weights."""
+    if not set(changes) <= {"step_correlation", "position_scale"}:
+        raise ValueError(f"only step_correlation and position_scale are calibration, got {sorted(changes)}")
+    copy = AttentionalGCNN(replace(model.config, **changes))
     copy.load_state_dict(model.state_dict())
     return copy.eval()
 

@@ -28,6 +28,8 @@ class EndToEnd(nn.Module):
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
         self.noise_factor = step_noise_factor(model.config.pred_len, correlation) if correlation else None
+        scale = model.config.position_scale  # recalibration: samples spread √scale around the μ path
+        self.sample_spread = None if scale is None else torch.tensor(scale).sqrt()[:, None]  # (T, 1)
         self.eval()  # the wrapper too: exporters restore the wrapper's mode, recursively
 
     def forward(self, positions: torch.Tensor, normal: torch.Tensor | None = None):
@@ -41,6 +43,8 @@ class EndToEnd(nn.Module):
             normal = apply_noise_factor(normal, self.noise_factor)
         steps = StepGaussians.from_raw(raw).transform(normal)  # (K, T, N, 2)
         samples = (last[None] + steps.cumsum(1)).transpose(1, 2)
+        if self.sample_spread is not None:
+            samples = path + self.sample_spread * (samples - path)
         return path, samples, raw
 
 

@@ -41,6 +41,16 @@ class ModelConfig:
     # probabilistic head: AR(1) correlation of the sampling noise across steps, fit on validation after
     # training (gaussian.correlate_steps; 0: independent steps, as Social-STGCNN samples); not a weight
     step_correlation: float = 0.0
+    # probabilistic head: per-step factors (T_pred,) of the position covariances, fit on validation
+    # (evaluate.coverage_scales: post-hoc recalibration); samples spread by their square root. None: 1
+    position_scale: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if self.position_scale is not None:
+            scale = tuple(float(s) for s in self.position_scale)  # a checkpoint's JSON-like dict holds a list
+            if len(scale) != self.pred_len or not all(s > 0 for s in scale):
+                raise ValueError(f"position_scale needs {self.pred_len} positive factors, got {self.position_scale}")
+            object.__setattr__(self, "position_scale", scale)
 
     def to_dict(self) -> dict:
         return asdict(self)

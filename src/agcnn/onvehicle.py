@@ -149,10 +149,10 @@ LABELS = {
 def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed: int = 0,
                    seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
-    from .checkpoint import load_checkpoint
+    from .checkpoint import load_checkpoint, save_calibrated
     from .data import load_split
     from .evaluate import (baseline_forecaster, coverage_intervals, coverage_scales, evaluate, fit_step_correlation,
-                           network_forecaster, with_step_correlation)
+                           network_forecaster, with_calibration)
     from .model import ModelConfig
     from .train import TrainConfig, train
 
@@ -167,17 +167,18 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
         model, _ = load_checkpoint(best)
         if head == "probabilistic":  # as agcnn train does: the steps' noise correlation, fit on validation
             correlation, _ = fit_step_correlation(model, val)
-            model = with_step_correlation(model, correlation)
+            model = with_calibration(model, step_correlation=correlation)
             rows[model_name] = {**evaluate(network_forecaster(model), test, seeds=seeds),
                                 **coverage_intervals(network_forecaster(model), test), "step_correlation": correlation}
         else:
             rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
         if model_name in RECALIBRATED:  # the same model, covariances rescaled per step on validation
-            scales = coverage_scales(model, val)
-            forecaster = network_forecaster(model, position_scale=scales)
+            recalibrated = with_calibration(model, position_scale=tuple(coverage_scales(model, val).tolist()))
+            save_calibrated(recalibrated, best, out_dir / model_name / "recalibrated.pt")
+            forecaster = network_forecaster(recalibrated)
             rows[f"{model_name}-recalibrated"] = {**evaluate(forecaster, test, seeds=seeds),
                                                    **coverage_intervals(forecaster, test),
-                                                   "position_scale": scales.tolist()}
+                                                   "position_scale": list(recalibrated.config.position_scale)}
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seed": seed,

@@ -11,7 +11,7 @@ import torch
 
 from .checkpoint import PRETRAINED_DIR, load_checkpoint, save_atomic
 from .data import load_split
-from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_step_correlation
+from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_calibration
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -99,7 +99,7 @@ def train_and_ship(
         val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len)
         correlation, scores = fit_step_correlation(model, val_set)
         correlation_fit = {"chosen": correlation, "val_position_nll": scores}
-        model = with_step_correlation(model, correlation)
+        model = with_calibration(model, step_correlation=correlation)
         print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
               f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len)

@@ -37,13 +37,15 @@ class Prediction:
     ``position_cov`` (N, T_pred, 2, 2) are derived on first use. The position at
     step t is the sum of the step displacements, so its covariance is the running sum
     of the step covariances when the steps are independent, and includes their
-    cross terms when the model's ``step_correlation`` is not 0 (as the samples do).
+    cross terms when the model's ``step_correlation`` is not 0 (as the samples do);
+    a recalibrated model's ``position_scale`` multiplies it per step.
     """
 
     point: np.ndarray
     samples: np.ndarray | None = None
     raw: np.ndarray | None = None
     step_correlation: float = 0.0  # the model's AR(1) correlation of the steps (``ModelConfig.step_correlation``)
+    position_scale: tuple[float, ...] | None = None  # per-step factors of position_cov (``ModelConfig.position_scale``)
 
     @cached_property
     def step_mean(self) -> np.ndarray | None:
@@ -61,7 +63,8 @@ class Prediction:
     def position_cov(self) -> np.ndarray | None:
         if self.raw is None:
             return None
-        return position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
+        cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
+        return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
 
     def track(self, index: int) -> "Prediction":
         """The part of a scene prediction that belongs to pedestrian ``index``."""
@@ -70,6 +73,7 @@ class Prediction:
             samples=None if self.samples is None else self.samples[:, index : index + 1],
             raw=None if self.raw is None else self.raw[:, index : index + 1],
             step_correlation=self.step_correlation,
+            position_scale=self.position_scale,
         )
 
 
@@ -140,7 +144,8 @@ class Predictor:
         if not self.probabilistic:
             return Prediction(point=outputs[0])
         point, samples, raw = outputs
-        return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation)
+        return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation,
+                          position_scale=self.config.position_scale)
 
     # --- streaming -------------------------------------------------------------------------
 

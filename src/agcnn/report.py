@@ -11,7 +11,7 @@ import torch
 from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint
 from .data import load_split
-from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_step_correlation
+from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_calibration
 
 BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
 ANCHOR = "social-stgcnn-official"
@@ -69,7 +69,7 @@ def evaluate_table(
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
             if model.config.step_correlation:  # what the fitted step correlation changes
-                independent = with_step_correlation(model, 0.0)
+                independent = with_calibration(model, step_correlation=0.0)
                 rows[name + INDEPENDENT] = evaluate(network_forecaster(independent, num_samples, sampler), scenes, seeds)
         per_split[split] = rows
         print(f"evaluated {split}: {len(rows)} methods", flush=True)
