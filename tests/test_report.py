@@ -39,7 +39,7 @@ def test_readme_without_markers_is_an_error(tmp_path):
 
 
 def test_seed_check_counts_the_steps_within_five_points():
-    from agcnn.onvehicle import format_seed_check
+    from agcnn.report import format_seed_check
 
     coverage = {f"coverage_2sigma@{t}": c for t, c in enumerate((0.865, 0.92, 0.80, 0.83), start=1)}
     results = {"seed": 3, "pred_len": 4, "rows": {

@@ -166,7 +166,8 @@ def cmd_vehicle_view(args: argparse.Namespace) -> None:
 
 
 def cmd_experiment(args: argparse.Namespace) -> None:
-    from .onvehicle import format_experiment, plot_reliability, run_experiment
+    from .onvehicle import run_experiment
+    from .report import format_experiment, plot_reliability
 
     torch.set_num_threads(args.threads)
     results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs, seed=args.seed)

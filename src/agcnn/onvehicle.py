@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from .data import PHASES, read_trajectory_file
-from .report import format_coverage
 from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
@@ -136,14 +135,6 @@ EXPERIMENT_MODELS = {
     "probabilistic-position-nll": ("visible", "probabilistic", "positions", {"velocity_prior": False}),
 }
 RECALIBRATED = ("probabilistic", "probabilistic-position-nll")  # also evaluated with per-step rescaled covariances
-LABELS = {
-    "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",
-    "probabilistic": "Ours, probabilistic", "deterministic": "Ours, deterministic",
-    "probabilistic-recalibrated": "Ours, probabilistic, covariance rescaled per step on validation",
-    "probabilistic-full-view": "Ours, probabilistic, trained on the full view",
-    "probabilistic-position-nll": "Ours, probabilistic, trained on position NLL",
-    "probabilistic-position-nll-recalibrated": "Ours, probabilistic, position NLL, rescaled per step on validation",
-}
 
 
 def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed: int = 0,
@@ -183,61 +174,3 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seed": seed,
             "rows": rows}
-
-
-def format_experiment(results: dict) -> str:
-    """Table 3 layout plus the calibration comparison, markdown."""
-    rows = results["rows"]
-    lines = [f"| {results['dataset']} on-vehicle (obs {results['obs_len']}, pred {results['pred_len']}, 10 Hz) "
-             "| ADE/FDE | best of 20 per pedestrian | best of 20 per scene | NLL steps / positions |",
-             "|---|---|---|---|---|"]
-    for name, label in LABELS.items():
-        r = rows.get(name)
-        if r is None:
-            continue
-        pair = lambda a, f: f"{r[a]:.2f}/{r[f]:.2f}" if a in r else "–"  # noqa: E731
-        nll = f"{r['nll']:.2f} / {r['position_nll']:.2f}" if "nll" in r else "–"
-        lines.append(f"| {label} | {pair('ade', 'fde')} | {pair('bon_ped_ade', 'bon_ped_fde')} | "
-                     f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
-    calibrated = {LABELS[n]: rows[n] for n in LABELS if n in rows and "coverage_2sigma@1" in rows[n]}
-    lines += ["", format_coverage(calibrated, results["pred_len"])]
-    return "\n".join(lines)
-
-
-SEED_CHECK = ("probabilistic", "probabilistic-full-view", "probabilistic-recalibrated",
-              "probabilistic-position-nll-recalibrated", "deterministic")
-NOMINAL_2SIGMA = 0.865
-
-
-def format_seed_check(*experiments: dict) -> str:
-    """One row per training seed and model: how much of the comparison survives a new seed.
-
-    Columns: the most-likely path, the position NLL, the range of the 2σ coverage over the
-    prediction steps and at how many steps it is within ±5 points of nominal.
-    """
-    lines = ["| training seed | model | ADE/FDE, single path | NLL of the positions | 2σ coverage over the steps, % "
-             "| steps within ±5 points |", "|---|---|---|---|---|---|"]
-    for results in experiments:
-        for name in SEED_CHECK:
-            r = results["rows"].get(name)
-            if r is None:
-                continue
-            steps = range(1, results["pred_len"] + 1)
-            coverage = np.array([r[f"coverage_2sigma@{t}"] for t in steps]) if "coverage_2sigma@1" in r else None
-            cells = [f"{r['ade']:.2f}/{r['fde']:.2f}", f"{r['position_nll']:.2f}" if "position_nll" in r else "–",
-                     f"{100 * coverage.min():.0f}–{100 * coverage.max():.0f}" if coverage is not None else "–",
-                     f"{int((np.abs(coverage - NOMINAL_2SIGMA) <= 0.05).sum())}/{len(coverage)}"
-                     if coverage is not None else "–"]
-            lines.append(f"| {results['seed']} | {LABELS[name]} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def plot_reliability(results: dict, path: Path) -> None:
-    """Reliability plot of the calibration comparison: visible- vs full-view-trained, recalibrated, position NLL."""
-    from .plot import reliability_plot
-
-    names = ("probabilistic", "probabilistic-recalibrated", "probabilistic-full-view", "probabilistic-position-nll",
-             "probabilistic-position-nll-recalibrated")
-    curves = {LABELS[n]: results["rows"][n] for n in names if n in results["rows"]}
-    reliability_plot(curves, results["pred_len"], path, "Calibration on visible-only test inputs (grey: nominal)",
-                     step_label="prediction step (0.1 s)")

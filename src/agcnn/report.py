@@ -1,4 +1,5 @@
-"""The paper's Table 1 on ETH/UCY: every method through one evaluator, as JSON and markdown."""
+"""Results as tables and plots: the paper's Table 1 on ETH/UCY (every method through one evaluator, JSON and
+markdown), the on-vehicle experiment, and the README sections generated from both."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import json
 import statistics
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .anchors import load_social_stgcnn
@@ -237,7 +239,6 @@ def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
-    from .onvehicle import format_experiment, format_seed_check, plot_reliability
 
     sections = [  # (marker, result files, formatter of their parsed contents)
         ("table1", ["eth_ucy.json"], format_table),
@@ -274,3 +275,73 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
                          "ETH/UCY test, five-split average (grey: nominal)", step_label="prediction step (0.4 s)")
     readme.write_text(text)
     return updated
+
+
+# --- the on-vehicle experiment (onvehicle.run_experiment) ------------------------------------------
+
+ONVEHICLE_LABELS = {  # rows of the on-vehicle experiment (onvehicle.EXPERIMENT_MODELS and baselines)
+    "linear": "Linear", "cv": "Constant velocity", "stgcnn-probabilistic": "Social-STGCNN kernel, probabilistic",
+    "probabilistic": "Ours, probabilistic", "deterministic": "Ours, deterministic",
+    "probabilistic-recalibrated": "Ours, probabilistic, covariance rescaled per step on validation",
+    "probabilistic-full-view": "Ours, probabilistic, trained on the full view",
+    "probabilistic-position-nll": "Ours, probabilistic, trained on position NLL",
+    "probabilistic-position-nll-recalibrated": "Ours, probabilistic, position NLL, rescaled per step on validation",
+}
+
+
+def format_experiment(results: dict) -> str:
+    """Table 3 layout plus the calibration comparison, markdown."""
+    rows = results["rows"]
+    lines = [f"| {results['dataset']} on-vehicle (obs {results['obs_len']}, pred {results['pred_len']}, 10 Hz) "
+             "| ADE/FDE | best of 20 per pedestrian | best of 20 per scene | NLL steps / positions |",
+             "|---|---|---|---|---|"]
+    for name, label in ONVEHICLE_LABELS.items():
+        r = rows.get(name)
+        if r is None:
+            continue
+        pair = lambda a, f: f"{r[a]:.2f}/{r[f]:.2f}" if a in r else "–"  # noqa: E731
+        nll = f"{r['nll']:.2f} / {r['position_nll']:.2f}" if "nll" in r else "–"
+        lines.append(f"| {label} | {pair('ade', 'fde')} | {pair('bon_ped_ade', 'bon_ped_fde')} | "
+                     f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
+    calibrated = {ONVEHICLE_LABELS[n]: rows[n] for n in ONVEHICLE_LABELS if n in rows and "coverage_2sigma@1" in rows[n]}
+    lines += ["", format_coverage(calibrated, results["pred_len"])]
+    return "\n".join(lines)
+
+
+SEED_CHECK = ("probabilistic", "probabilistic-full-view", "probabilistic-recalibrated",
+              "probabilistic-position-nll-recalibrated", "deterministic")
+NOMINAL_2SIGMA = 0.865
+
+
+def format_seed_check(*experiments: dict) -> str:
+    """One row per training seed and model: how much of the comparison survives a new seed.
+
+    Columns: the most-likely path, the position NLL, the range of the 2σ coverage over the
+    prediction steps and at how many steps it is within ±5 points of nominal.
+    """
+    lines = ["| training seed | model | ADE/FDE, single path | NLL of the positions | 2σ coverage over the steps, % "
+             "| steps within ±5 points |", "|---|---|---|---|---|---|"]
+    for results in experiments:
+        for name in SEED_CHECK:
+            r = results["rows"].get(name)
+            if r is None:
+                continue
+            steps = range(1, results["pred_len"] + 1)
+            coverage = np.array([r[f"coverage_2sigma@{t}"] for t in steps]) if "coverage_2sigma@1" in r else None
+            cells = [f"{r['ade']:.2f}/{r['fde']:.2f}", f"{r['position_nll']:.2f}" if "position_nll" in r else "–",
+                     f"{100 * coverage.min():.0f}–{100 * coverage.max():.0f}" if coverage is not None else "–",
+                     f"{int((np.abs(coverage - NOMINAL_2SIGMA) <= 0.05).sum())}/{len(coverage)}"
+                     if coverage is not None else "–"]
+            lines.append(f"| {results['seed']} | {ONVEHICLE_LABELS[name]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_reliability(results: dict, path: Path) -> None:
+    """Reliability plot of the calibration comparison: visible- vs full-view-trained, recalibrated, position NLL."""
+    from .plot import reliability_plot
+
+    names = ("probabilistic", "probabilistic-recalibrated", "probabilistic-full-view", "probabilistic-position-nll",
+             "probabilistic-position-nll-recalibrated")
+    curves = {ONVEHICLE_LABELS[n]: results["rows"][n] for n in names if n in results["rows"]}
+    reliability_plot(curves, results["pred_len"], path, "Calibration on visible-only test inputs (grey: nominal)",
+                     step_label="prediction step (0.1 s)")
