@@ -97,3 +97,12 @@ def test_correlated_steps_keep_each_step_and_widen_the_positions():
     for t in (0, 5, 11):
         assert np.allclose(np.cov(positions[:, t, 0].numpy().T), closed[t, 0].numpy(), rtol=0.05, atol=1e-3)
     assert (torch.linalg.det(closed[-1]) > torch.linalg.det(position_covariance(g, 0.0)[-1])).all()
+
+
+def test_region_probability_is_the_chi_square_2_cdf():
+    from scipy.stats import chi2
+
+    from agcnn.gaussian import region_probability
+
+    for sigmas in (0.5, 1.0, 2.0, 3.0):
+        assert region_probability(sigmas) == pytest.approx(chi2.cdf(sigmas**2, df=2), abs=1e-12)

@@ -108,6 +108,7 @@ def test_coverage_scales_recalibrate_the_fitted_set(data_root):
     result = evaluate(network_forecaster(recalibrated, num_samples=0), scenes, seeds=(0,))
     for step in range(1, 13):
         assert result[f"coverage_2sigma@{step}"] == pytest.approx(0.8647, abs=0.002)
+    assert torch.allclose(coverage_scales(recalibrated, scenes), scales)  # relative to the unscaled model, not stacked
 
 
 def test_rescaled_samples_spread_as_the_rescaled_covariance(data_root):

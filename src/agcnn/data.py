@@ -104,8 +104,8 @@ class SceneSet:
     def median_step(self, moving: float = 0.1) -> float:
         """Median length (m) of the per-step displacements longer than ``moving`` meters.
 
-        A walking pace check: at 2.5 Hz people walk about 0.5 m per step, so a split far
-        off that was recorded (or resampled) at another rate.
+        A walking pace check: at 2.5 Hz people walk about 0.5 m per step; a split far from
+        that was probably recorded (or resampled) at another rate.
         """
         steps = torch.linalg.vector_norm(self.positions.diff(dim=1), dim=-1)
         steps = steps[steps > moving]

@@ -18,7 +18,7 @@ import torch
 from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
 from .forecast import point_forecast, run_network, sample_forecast
-from .gaussian import StepGaussians, mahalanobis_squared, position_covariance, position_nll
+from .gaussian import StepGaussians, mahalanobis_squared, position_covariance, position_nll, region_probability
 from .metrics import MetricSums, ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
 from .model import AttentionalGCNN
 
@@ -176,12 +176,14 @@ def _position_mahalanobis(forecaster: Forecaster, scenes: SceneSet, batch_size: 
     return torch.cat(values), torch.cat(rows)
 
 
-def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, level: float = 0.8647, sigmas: float = 2.0,
+def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, sigmas: float = 2.0,
                     batch_size: int = 256) -> torch.Tensor:
-    """Per-step factors (T_pred,) for the position covariances so that the ``sigmas``-σ region covers
-    ``level`` of ``scenes`` (fit on validation data, applied to test: post-hoc recalibration)."""
-    maha2, _ = _position_mahalanobis(network_forecaster(model, num_samples=0), scenes, batch_size)
-    return torch.quantile(maha2, level, dim=0) / sigmas**2
+    """Per-step factors (T_pred,) for the model's unscaled position covariances so that the ``sigmas``-σ
+    region covers its nominal share of ``scenes`` (fit on validation data, applied to test: post-hoc
+    recalibration)."""
+    unscaled = with_calibration(model, position_scale=None)
+    maha2, _ = _position_mahalanobis(network_forecaster(unscaled, num_samples=0), scenes, batch_size)
+    return torch.quantile(maha2, region_probability(sigmas), dim=0) / sigmas**2
 
 
 def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int = 2000, seed: int = 0,

@@ -20,6 +20,11 @@ SAMPLERS = ("mc", "qmc")
 _LOG_2PI = math.log(2 * math.pi)
 
 
+def region_probability(sigmas: float) -> float:
+    """Probability that a bivariate Gaussian's ``sigmas``-σ Mahalanobis region holds a draw: 39.3 % (1σ), 86.5 % (2σ)."""
+    return 1.0 - math.exp(-(sigmas**2) / 2)
+
+
 @dataclass
 class StepGaussians:
     """Per-step displacement Gaussians, each field (..., T_pred, N) or (..., T_pred, N, 2)."""

@@ -11,6 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.stats import gaussian_kde  # noqa: E402
 
+from .gaussian import region_probability  # noqa: E402
+
 
 def plot_scene(
     observed: np.ndarray,
@@ -66,8 +68,8 @@ def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.Path
     39.3 % and 86.5 %."""
     steps = np.arange(1, pred_len + 1)
     fig, ax = plt.subplots(figsize=(6.5, 5.2))
-    for level, nominal, style in ((1, 0.393, "--"), (2, 0.865, "-")):
-        ax.axhline(nominal, color="grey", lw=0.8, ls=style)
+    for level, style in ((1, "--"), (2, "-")):
+        ax.axhline(region_probability(level), color="grey", lw=0.8, ls=style)
         for index, (label, metrics) in enumerate(curves.items()):
             ax.plot(steps, [metrics[f"coverage_{level}sigma@{t}"] for t in steps], style, color=f"C{index}",
                     marker="o", ms=3, label=label if level == 2 else None)

@@ -14,6 +14,7 @@ from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint
 from .data import load_split
 from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_calibration
+from .gaussian import region_probability
 
 BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
 ANCHOR = "social-stgcnn-official"
@@ -310,7 +311,6 @@ def format_experiment(results: dict) -> str:
 
 SEED_CHECK = ("probabilistic", "probabilistic-full-view", "probabilistic-recalibrated",
               "probabilistic-position-nll-recalibrated", "deterministic")
-NOMINAL_2SIGMA = 0.865
 
 
 def format_seed_check(*experiments: dict) -> str:
@@ -330,7 +330,7 @@ def format_seed_check(*experiments: dict) -> str:
             coverage = np.array([r[f"coverage_2sigma@{t}"] for t in steps]) if "coverage_2sigma@1" in r else None
             cells = [f"{r['ade']:.2f}/{r['fde']:.2f}", f"{r['position_nll']:.2f}" if "position_nll" in r else "–",
                      f"{100 * coverage.min():.0f}–{100 * coverage.max():.0f}" if coverage is not None else "–",
-                     f"{int((np.abs(coverage - NOMINAL_2SIGMA) <= 0.05).sum())}/{len(coverage)}"
+                     f"{int((np.abs(coverage - region_probability(2)) <= 0.05).sum())}/{len(coverage)}"
                      if coverage is not None else "–"]
             lines.append(f"| {results['seed']} | {ONVEHICLE_LABELS[name]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
