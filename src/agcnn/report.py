@@ -148,8 +148,8 @@ def format_coverage(curves: dict[str, dict], pred_len: int) -> str:
     """Markdown: 2σ and 1σ coverage of the position per prediction step, one row per labelled metrics dict."""
     steps = range(1, pred_len + 1)
     blocks = []
-    for level, nominal in ((2, "86.5"), (1, "39.3")):
-        lines = [f"| {level}σ coverage of the position, % (nominal {nominal}) | "
+    for level in (2, 1):
+        lines = [f"| {level}σ coverage of the position, % (nominal {100 * region_probability(level):.1f}) | "
                  + " | ".join(f"t{t}" for t in steps) + " |", "|---|" + "---|" * pred_len]
         for label, metrics in curves.items():
             lines.append(f"| {label} | " + " | ".join(_coverage_cell(metrics, f"coverage_{level}sigma@{t}")
