@@ -31,9 +31,10 @@ pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run 
 	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --nll-on positions --ship
 
-table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (and QMC → results/eth_ucy_qmc.json)
+table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --sampler qmc --json results/eth_ucy_qmc.json
+	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
 
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json

@@ -70,3 +70,18 @@ def test_export_onnx_cli_runs_with_any_number_of_pedestrians(tmp_path, data_root
         assert path.shape == (n, 12, 2) and samples.shape == (5, n, 12, 2) and raw.shape == (12, n, 5)
         assert np.isfinite(samples).all()
         assert torch.allclose(torch.from_numpy(samples[0]), torch.from_numpy(path), atol=1e-5)  # zero noise = mean
+
+
+def test_velocity_window_experiment_writes_the_study(tmp_path, data_root, capsys):
+    from conftest import REPO
+
+    out = tmp_path / "velocity_window.json"
+    assert main(["experiment", "velocity-window", "--data", str(data_root), "--json", str(out)]) == 0
+    study = json.loads(out.read_text())
+    assert "| k chosen on validation |" in capsys.readouterr().out
+    # window 1 is the constant-velocity baseline of Table 1 (the committed results)
+    table_cv = json.loads((REPO / "results" / "eth_ucy.json").read_text())["average"]["cv"]
+    assert study["average"]["window 1"] == pytest.approx({"ade": table_cv["ade"], "fde": table_cv["fde"]})
+    # the README's reading: validation picks the last step on every split; only the test oracle does better
+    assert {s: r["chosen_on_val"] for s, r in study["splits"].items()} == dict.fromkeys(study["splits"], 1)
+    assert study["average"]["best on test"]["fde"] < study["average"]["window 1"]["fde"]

@@ -39,6 +39,17 @@ def test_linear_and_constant_velocity_extrapolate():
     assert samples.shape == (7, 1, 12, 1, 2)
 
 
+def test_windowed_constant_velocity_averages_the_last_displacements():
+    x = torch.tensor([0.0, 1.0, 3.0, 4.0, 6.0, 7.0, 9.0, 10.0])  # steps alternate 1, 2, ..., 1
+    obs = torch.stack([x, torch.zeros(8)], -1)[None, None]
+    for window, speed in ((1, 1.0), (2, 1.5), (7, 10.0 / 7)):
+        future = baselines.constant_velocity(obs, 12, window)[0, :, 0, 0]
+        assert torch.allclose(future, 10.0 + speed * torch.arange(1.0, 13.0)), window
+    for window in (0, 8):
+        with pytest.raises(ValueError, match="window must be 1..7"):
+            baselines.constant_velocity(obs, 12, window)
+
+
 def test_coverage_of_a_known_gaussian():
     from agcnn.gaussian import mahalanobis_squared
 

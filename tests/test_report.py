@@ -6,7 +6,7 @@ from conftest import REPO
 
 from agcnn.report import format_table, update_readme
 
-SECTIONS = ("table1", "permutation", "calibration", "qmc", "deploy", "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds",
+SECTIONS = ("table1", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds",
             "training")
 
 
@@ -48,3 +48,24 @@ def test_seed_check_counts_the_steps_within_five_points():
     rows = format_seed_check(results).splitlines()[2:]
     assert rows == ["| 3 | Ours, probabilistic | 0.30/0.50 | -0.25 | 80–92 | 2/4 |",
                     "| 3 | Ours, deterministic | 0.20/0.40 | – | – | – |"]
+
+
+def test_velocity_window_study_selects_on_validation_and_agrees_with_the_evaluator(data_root):
+    from agcnn.data import load_split
+    from agcnn.evaluate import baseline_forecaster, evaluate
+    from agcnn.report import format_velocity_window, velocity_window_table
+
+    study = velocity_window_table(data_root, ["hotel"], windows=(1, 3, 7))
+    hotel = study["splits"]["hotel"]
+    test = load_split(data_root, "hotel", "test")
+    cv = evaluate(baseline_forecaster("cv", 12), test, seeds=(0,))
+    assert hotel["test"]["1"] == pytest.approx({"ade": cv["ade"], "fde": cv["fde"]})
+    score = {phase: {k: v["ade"] + v["fde"] for k, v in hotel[phase].items()} for phase in ("val", "test")}
+    assert str(hotel["chosen_on_val"]) == min(score["val"], key=score["val"].get)
+    assert str(hotel["best_on_test"]) == min(score["test"], key=score["test"].get)
+    # what the README says of hotel: validation, from the other recordings, wants the last step; hotel test a smoother one
+    assert (hotel["chosen_on_val"], hotel["best_on_test"]) == (1, 7)
+    assert study["average"]["best on test"] == hotel["test"]["7"]
+    rows = format_velocity_window(study).splitlines()
+    assert rows[-1] == f"| best k on each test split (oracle) | {hotel['test']['7']['ade']:.2f}/{hotel['test']['7']['fde']:.2f}" \
+                       f" (k = 7) | {hotel['test']['7']['ade']:.2f}/{hotel['test']['7']['fde']:.2f} |"

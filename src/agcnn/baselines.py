@@ -18,9 +18,12 @@ def linear(obs: torch.Tensor, pred_len: int) -> torch.Tensor:
     return future.transpose(1, 2)
 
 
-def constant_velocity(obs: torch.Tensor, pred_len: int) -> torch.Tensor:
-    """Repeat the last observed displacement."""
-    velocity = obs[:, :, -1:] - obs[:, :, -2:-1]
+def constant_velocity(obs: torch.Tensor, pred_len: int, window: int = 1) -> torch.Tensor:
+    """Repeat the mean of the last ``window`` observed displacements (1: the last one)."""
+    if not 1 <= window < obs.shape[2]:
+        raise ValueError(f"window must be 1..{obs.shape[2] - 1} displacements of the {obs.shape[2]} observed steps, "
+                         f"got {window}")
+    velocity = (obs[:, :, -1:] - obs[:, :, -1 - window : -window]) / window
     steps = torch.arange(1, pred_len + 1, dtype=obs.dtype)
     return (obs[:, :, -1:] + velocity * steps[None, None, :, None]).transpose(1, 2)
 

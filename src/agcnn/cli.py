@@ -166,15 +166,24 @@ def cmd_vehicle_view(args: argparse.Namespace) -> None:
 
 
 def cmd_experiment(args: argparse.Namespace) -> None:
+    torch.set_num_threads(args.threads)
+    if args.name == "velocity-window":
+        from .report import format_velocity_window, velocity_window_table
+
+        study = velocity_window_table(resolve_data_root(args.data), list(SPLITS))
+        print(format_velocity_window(study))
+        _write_json(study, Path(args.json or "results/velocity_window.json"))
+        return
     from .onvehicle import run_experiment
     from .report import format_experiment, plot_reliability
 
-    torch.set_num_threads(args.threads)
-    results = run_experiment(Path(args.data), args.dataset, Path(args.out), epochs=args.epochs, seed=args.seed)
+    json_path = Path(args.json or "results/on_vehicle.json")
+    results = run_experiment(Path(args.data or "data/onvehicle"), args.dataset, Path(args.out), epochs=args.epochs,
+                             seed=args.seed)
     print(format_experiment(results))
-    _write_json(results, Path(args.json))
-    plot_reliability(results, Path(args.json).with_suffix(".png"))
-    print(f"wrote {Path(args.json).with_suffix('.png')}")
+    _write_json(results, json_path)
+    plot_reliability(results, json_path.with_suffix(".png"))
+    print(f"wrote {json_path.with_suffix('.png')}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -279,14 +288,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_vehicle_view)
 
-    p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study")
-    p.add_argument("name", choices=["on-vehicle"])
-    p.add_argument("--data", default="data/onvehicle", help="output folder of 'agcnn vehicle-view'")
+    p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study; "
+                                          "'velocity-window' bounds what a constant-velocity-like path reaches on ETH/UCY")
+    p.add_argument("name", choices=["on-vehicle", "velocity-window"])
+    p.add_argument("--data", help="on-vehicle: output folder of 'agcnn vehicle-view' (default data/onvehicle); "
+                                  f"velocity-window: the ETH/UCY root (default ${DATA_ENV})")
     p.add_argument("--dataset", default="citr")
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
     p.add_argument("--out", default="runs/on-vehicle")
-    p.add_argument("--json", default="results/on_vehicle.json")
+    p.add_argument("--json", help="default results/on_vehicle.json or results/velocity_window.json")
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(func=cmd_experiment)
 

@@ -69,14 +69,15 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
     return forecast
 
 
-def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20) -> Forecaster:
-    """``linear``, ``cv`` (constant velocity) or ``cv-sampled`` (K scaled-velocity futures)."""
+def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20, window: int = 1) -> Forecaster:
+    """``linear``, ``cv`` (constant velocity: the mean of the last ``window`` displacements) or ``cv-sampled``
+    (K scaled-velocity futures)."""
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         if name == "linear":
             return Forecast(point=baselines.linear(batch.obs, pred_len))
         if name == "cv":
-            return Forecast(point=baselines.constant_velocity(batch.obs, pred_len))
+            return Forecast(point=baselines.constant_velocity(batch.obs, pred_len, window))
         if name == "cv-sampled":
             samples = baselines.sampled_constant_velocity(batch.obs, pred_len, num_samples, generator=generator)
             return Forecast(point=baselines.constant_velocity(batch.obs, pred_len), samples=samples)

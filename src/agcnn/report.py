@@ -95,6 +95,58 @@ def evaluate_table(
     }
 
 
+VELOCITY_WINDOWS = (1, 2, 3, 4, 7)
+
+
+def velocity_window_table(root: Path, splits: list[str], windows: tuple[int, ...] = VELOCITY_WINDOWS) -> dict:
+    """How far a better velocity estimate takes a single path: constant velocity from the mean of the last k
+    displacements, on validation and test of every split. The window a user could pick (lowest validation
+    ADE + FDE, as the deterministic model is selected) and the one that is best on test (an oracle) bound
+    what a CV-like single path reaches on these splits."""
+    per_split: dict[str, dict] = {}
+    for split in splits:
+        row: dict = {}
+        for phase in ("val", "test"):
+            scenes = load_split(root, split, phase)
+            row[phase] = {str(k): {m: v for m, v in evaluate(baseline_forecaster("cv", scenes.pred_len, window=k),
+                                                             scenes, seeds=(0,)).items() if m in ("ade", "fde")}
+                          for k in windows}
+        score = lambda phase: lambda k: row[phase][str(k)]["ade"] + row[phase][str(k)]["fde"]  # noqa: E731
+        row["chosen_on_val"], row["best_on_test"] = min(windows, key=score("val")), min(windows, key=score("test"))
+        per_split[split] = row
+        print(f"{split}: window chosen on validation {row['chosen_on_val']}, best on test {row['best_on_test']}",
+              flush=True)
+    average = {
+        name: {m: statistics.fmean(per_split[s]["test"][str(pick(s))][m] for s in splits) for m in ("ade", "fde")}
+        for name, pick in [*((f"window {k}", lambda s, k=k: k) for k in windows),
+                           ("chosen on validation", lambda s: per_split[s]["chosen_on_val"]),
+                           ("best on test", lambda s: per_split[s]["best_on_test"])]
+    }
+    return {"windows": list(windows), "selection": "lowest ADE + FDE", "splits": per_split, "average": average}
+
+
+def format_velocity_window(study: dict, table: dict | None = None) -> str:
+    """Test ADE/FDE of windowed constant velocity per split, the validation-chosen and the best window, and
+    (from Table 1's results) our deterministic model beside them."""
+    splits = list(study["splits"])
+    lines = ["| constant velocity, mean of the last k steps (test) | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits)
+             + " | Average |", "|" + "---|" * (len(splits) + 2)]
+    for k in study["windows"]:
+        cells = [_cell(study["splits"][s]["test"][str(k)], "ade", "fde") for s in splits]
+        lines.append(f"| k = {k} | " + " | ".join(cells) + f" | {_cell(study['average'][f'window {k}'], 'ade', 'fde')} |")
+    for label, key, average in (("k chosen on validation", "chosen_on_val", "chosen on validation"),
+                                ("best k on each test split (oracle)", "best_on_test", "best on test")):
+        cells = [f"{_cell(study['splits'][s]['test'][str(study['splits'][s][key])], 'ade', 'fde')} "
+                 f"(k = {study['splits'][s][key]})" for s in splits]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_cell(study['average'][average], 'ade', 'fde')} |")
+    if table is not None:
+        for name in ("deterministic", "equivariant-deterministic"):
+            if name in table["average"]:
+                cells = [_cell(table["splits"][s].get(name), "ade", "fde") for s in splits]
+                lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + f" | {_cell(table['average'][name], 'ade', 'fde')} |")
+    return "\n".join(lines)
+
+
 def _cell(metrics: dict | None, ade: str, fde: str) -> str:
     if metrics is None or ade not in metrics:
         return "–"
@@ -246,6 +298,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
+        ("velocity_window", ["velocity_window.json", "eth_ucy.json"], format_velocity_window),
         ("deploy", ["benchmark.json"], format_benchmark),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
