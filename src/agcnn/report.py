@@ -111,17 +111,18 @@ def velocity_window_table(root: Path, splits: list[str], windows: tuple[int, ...
             row[phase] = {str(k): {m: v for m, v in evaluate(baseline_forecaster("cv", scenes.pred_len, window=k),
                                                              scenes, seeds=(0,)).items() if m in ("ade", "fde")}
                           for k in windows}
-        score = lambda phase: lambda k: row[phase][str(k)]["ade"] + row[phase][str(k)]["fde"]  # noqa: E731
-        row["chosen_on_val"], row["best_on_test"] = min(windows, key=score("val")), min(windows, key=score("test"))
+        score = {phase: {k: row[phase][str(k)]["ade"] + row[phase][str(k)]["fde"] for k in windows}
+                 for phase in ("val", "test")}
+        row["chosen_on_val"] = min(windows, key=score["val"].get)
+        row["best_on_test"] = min(windows, key=score["test"].get)
         per_split[split] = row
         print(f"{split}: window chosen on validation {row['chosen_on_val']}, best on test {row['best_on_test']}",
               flush=True)
-    average = {
-        name: {m: statistics.fmean(per_split[s]["test"][str(pick(s))][m] for s in splits) for m in ("ade", "fde")}
-        for name, pick in [*((f"window {k}", lambda s, k=k: k) for k in windows),
-                           ("chosen on validation", lambda s: per_split[s]["chosen_on_val"]),
-                           ("best on test", lambda s: per_split[s]["best_on_test"])]
-    }
+    picks = {f"window {k}": dict.fromkeys(splits, k) for k in windows}  # average name → window per split
+    picks["chosen on validation"] = {s: per_split[s]["chosen_on_val"] for s in splits}
+    picks["best on test"] = {s: per_split[s]["best_on_test"] for s in splits}
+    average = {name: {m: statistics.fmean(per_split[s]["test"][str(pick[s])][m] for s in splits) for m in ("ade", "fde")}
+               for name, pick in picks.items()}
     return {"windows": list(windows), "selection": "lowest ADE + FDE", "splits": per_split, "average": average}
 
 
