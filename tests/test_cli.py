@@ -83,5 +83,5 @@ def test_velocity_window_experiment_writes_the_study(tmp_path, data_root, capsys
     table_cv = json.loads((REPO / "results" / "eth_ucy.json").read_text())["average"]["cv"]
     assert study["average"]["window 1"] == pytest.approx({"ade": table_cv["ade"], "fde": table_cv["fde"]})
     # the README's reading: validation picks the last step on every split; only the test oracle does better
-    assert {s: r["chosen_on_val"] for s, r in study["splits"].items()} == dict.fromkeys(study["splits"], 1)
+    assert {s: r["window"]["chosen on validation"] for s, r in study["splits"].items()} == dict.fromkeys(study["splits"], 1)
     assert study["average"]["best on test"]["fde"] < study["average"]["window 1"]["fde"]

@@ -61,10 +61,10 @@ def test_velocity_window_study_selects_on_validation_and_agrees_with_the_evaluat
     cv = evaluate(baseline_forecaster("cv", 12), test, seeds=(0,))
     assert hotel["test"]["1"] == pytest.approx({"ade": cv["ade"], "fde": cv["fde"]})
     score = {phase: {k: v["ade"] + v["fde"] for k, v in hotel[phase].items()} for phase in ("val", "test")}
-    assert str(hotel["chosen_on_val"]) == min(score["val"], key=score["val"].get)
-    assert str(hotel["best_on_test"]) == min(score["test"], key=score["test"].get)
+    assert str(hotel["window"]["chosen on validation"]) == min(score["val"], key=score["val"].get)
+    assert str(hotel["window"]["best on test"]) == min(score["test"], key=score["test"].get)
     # what the README says of hotel: validation, from the other recordings, wants the last step; hotel test a smoother one
-    assert (hotel["chosen_on_val"], hotel["best_on_test"]) == (1, 7)
+    assert (hotel["window"]["chosen on validation"], hotel["window"]["best on test"]) == (1, 7)
     assert study["average"]["best on test"] == hotel["test"]["7"]
     rows = format_velocity_window(study).splitlines()
     assert rows[-1] == f"| best k on each test split (oracle) | {hotel['test']['7']['ade']:.2f}/{hotel['test']['7']['fde']:.2f}" \

@@ -96,6 +96,7 @@ def evaluate_table(
 
 
 VELOCITY_WINDOWS = (1, 2, 3, 4, 7)
+SELECTED_WINDOWS = {"chosen on validation": "k chosen on validation", "best on test": "best k on each test split (oracle)"}
 
 
 def velocity_window_table(root: Path, splits: list[str], windows: tuple[int, ...] = VELOCITY_WINDOWS) -> dict:
@@ -113,14 +114,13 @@ def velocity_window_table(root: Path, splits: list[str], windows: tuple[int, ...
                           for k in windows}
         score = {phase: {k: row[phase][str(k)]["ade"] + row[phase][str(k)]["fde"] for k in windows}
                  for phase in ("val", "test")}
-        row["chosen_on_val"] = min(windows, key=score["val"].get)
-        row["best_on_test"] = min(windows, key=score["test"].get)
+        row["window"] = {"chosen on validation": min(windows, key=score["val"].get),
+                         "best on test": min(windows, key=score["test"].get)}
         per_split[split] = row
-        print(f"{split}: window chosen on validation {row['chosen_on_val']}, best on test {row['best_on_test']}",
-              flush=True)
+        print(f"{split}: window chosen on validation {row['window']['chosen on validation']}, "
+              f"best on test {row['window']['best on test']}", flush=True)
     picks = {f"window {k}": dict.fromkeys(splits, k) for k in windows}  # average name → window per split
-    picks["chosen on validation"] = {s: per_split[s]["chosen_on_val"] for s in splits}
-    picks["best on test"] = {s: per_split[s]["best_on_test"] for s in splits}
+    picks.update({name: {s: per_split[s]["window"][name] for s in splits} for name in SELECTED_WINDOWS})
     average = {name: {m: statistics.fmean(per_split[s]["test"][str(pick[s])][m] for s in splits) for m in ("ade", "fde")}
                for name, pick in picks.items()}
     return {"windows": list(windows), "selection": "lowest ADE + FDE", "splits": per_split, "average": average}
@@ -130,21 +130,17 @@ def format_velocity_window(study: dict, table: dict | None = None) -> str:
     """Test ADE/FDE of windowed constant velocity per split, the validation-chosen and the best window, and
     (from Table 1's results) our deterministic model beside them."""
     splits = list(study["splits"])
-    lines = ["| constant velocity, mean of the last k steps (test) | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits)
-             + " | Average |", "|" + "---|" * (len(splits) + 2)]
+    lines = _header("constant velocity, mean of the last k steps (test)", splits)
     for k in study["windows"]:
         cells = [_cell(study["splits"][s]["test"][str(k)], "ade", "fde") for s in splits]
         lines.append(f"| k = {k} | " + " | ".join(cells) + f" | {_cell(study['average'][f'window {k}'], 'ade', 'fde')} |")
-    for label, key, average in (("k chosen on validation", "chosen_on_val", "chosen on validation"),
-                                ("best k on each test split (oracle)", "best_on_test", "best on test")):
-        cells = [f"{_cell(study['splits'][s]['test'][str(study['splits'][s][key])], 'ade', 'fde')} "
-                 f"(k = {study['splits'][s][key]})" for s in splits]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_cell(study['average'][average], 'ade', 'fde')} |")
+    for name, label in SELECTED_WINDOWS.items():
+        picked = {s: study["splits"][s]["window"][name] for s in splits}
+        cells = [f"{_cell(study['splits'][s]['test'][str(picked[s])], 'ade', 'fde')} (k = {picked[s]})" for s in splits]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_cell(study['average'][name], 'ade', 'fde')} |")
     if table is not None:
-        for name in ("deterministic", "equivariant-deterministic"):
-            if name in table["average"]:
-                cells = [_cell(table["splits"][s].get(name), "ade", "fde") for s in splits]
-                lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + f" | {_cell(table['average'][name], 'ade', 'fde')} |")
+        lines += [_method_row(table, name, "ade", "fde") for name in ("deterministic", "equivariant-deterministic")
+                  if name in table["average"]]
     return "\n".join(lines)
 
 
@@ -154,14 +150,19 @@ def _cell(metrics: dict | None, ade: str, fde: str) -> str:
     return f"{metrics[ade]:.2f}/{metrics[fde]:.2f}"
 
 
+def _header(title: str, splits: list[str]) -> list[str]:
+    return [f"| {title} | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |",
+            "|" + "---|" * (len(splits) + 2)]
+
+
+def _method_row(results: dict, method: str, ade: str, fde: str) -> str:
+    """One method of ``evaluate_table``'s results: its label, a cell per split and the average."""
+    cells = [_cell(results["splits"][s].get(method), ade, fde) for s in results["splits"]]
+    return f"| {LABELS.get(method, method)} | " + " | ".join(cells) + f" | {_cell(results['average'].get(method), ade, fde)} |"
+
+
 def _table(results: dict, title: str, ade: str, fde: str, methods: list[str]) -> list[str]:
-    splits = list(results["splits"])
-    header = f"| {title} | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |"
-    lines = [header, "|" + "---|" * (len(splits) + 2)]
-    for m in methods:
-        cells = [_cell(results["splits"][s].get(m), ade, fde) for s in splits]
-        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + f" | {_cell(results['average'].get(m), ade, fde)} |")
-    return lines
+    return _header(title, list(results["splits"])) + [_method_row(results, m, ade, fde) for m in methods]
 
 
 def format_table(results: dict) -> str:
