@@ -7,7 +7,7 @@ ANCHORS ?= $(abspath $(DATA)/../../anchors/social-stgcnn)
 CITR    ?= $(abspath $(DATA)/../citr)
 ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 
-.PHONY: setup demo test table benchmark pretrained on-vehicle report
+.PHONY: setup demo test lint table benchmark pretrained on-vehicle report
 
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ demo: setup        ## the main job: forecast the built-in demo scene with a ship
 
 test: setup        ## the test suite (needs the ETH/UCY data at $(DATA))
 	AGCNN_DATA=$(DATA) $(BIN)/python -m pytest -q
+
+lint: setup        ## ruff and mypy (what CI runs before the tests)
+	$(BIN)/ruff check src tests
+	$(BIN)/mypy
 
 pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run two of these lines in parallel)
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --ship

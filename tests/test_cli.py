@@ -1,9 +1,9 @@
 import json
 
 import pytest
+from conftest import write_rows
 
 from agcnn.cli import main
-from conftest import write_rows
 
 
 def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import write_rows
 
 from agcnn.data import (
     DataError,
@@ -12,7 +13,6 @@ from agcnn.data import (
     read_trajectory_file,
     resolve_data_root,
 )
-from conftest import write_rows
 
 
 def test_tiny_file_scene_counts(tmp_path):
@@ -81,14 +81,14 @@ def test_missing_and_empty_splits(tmp_path):
     with pytest.raises(DataError, match="missing split folder"):
         load_split(tmp_path, "zara1", "test")
     (tmp_path / "zara1" / "test").mkdir(parents=True)
-    with pytest.raises(DataError, match="holds no .txt files"):
+    with pytest.raises(DataError, match=r"holds no \.txt files"):
         load_split(tmp_path, "zara1", "test")
     write_rows(tmp_path / "zara1" / "test" / "short.txt", [(0, 1, 0.0, 0.0), (10, 1, 1.0, 0.0)])
     with pytest.raises(DataError, match="no scene with 2\\+ pedestrians"):
         load_split(tmp_path, "zara1", "test")
     empty = tmp_path / "empty.txt"
     empty.write_text("\n")
-    with pytest.raises(DataError, match="empty.txt: file holds no trajectory rows"):
+    with pytest.raises(DataError, match=r"empty\.txt: file holds no trajectory rows"):
         read_trajectory_file(empty)
 
 

@@ -46,7 +46,7 @@ def test_windowed_constant_velocity_averages_the_last_displacements():
         future = baselines.constant_velocity(obs, 12, window)[0, :, 0, 0]
         assert torch.allclose(future, 10.0 + speed * torch.arange(1.0, 13.0)), window
     for window in (0, 8):
-        with pytest.raises(ValueError, match="window must be 1..7"):
+        with pytest.raises(ValueError, match=r"window must be 1\.\.7"):
             baselines.constant_velocity(obs, 12, window)
 
 

@@ -6,8 +6,8 @@ from conftest import REPO
 
 from agcnn.report import format_table, update_readme
 
-SECTIONS = ("table1", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds",
-            "training")
+SECTIONS = ("table1", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy",
+            "onvehicle_seeds", "training")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):

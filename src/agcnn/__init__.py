@@ -2,6 +2,6 @@
 
 __version__ = "0.1.0"
 
-from .predictor import Prediction, Predictor  # noqa: E402
+from .predictor import Prediction, Predictor
 
 __all__ = ["Prediction", "Predictor", "__version__"]

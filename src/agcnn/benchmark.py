@@ -13,8 +13,8 @@ import resource
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -63,16 +63,16 @@ def latency_table(model: AttentionalGCNN, onnx_path: Path, sizes: tuple[int, ...
         with torch.inference_mode():
             nodes, adjacency = build_graph(obs, None, config.graph_kernel, config.normalisation)
 
-        def torch_model_only():
+        def torch_model_only(nodes=nodes, adjacency=adjacency):
             with torch.inference_mode():
                 return model(nodes, adjacency)
 
         feeds = {"nodes": nodes.numpy(), "adjacency": adjacency.numpy()}
         timings = {
             ("model-only", "torch"): _time(torch_model_only, repeats),
-            ("model-only", "onnxruntime"): _time(lambda: network_session.session.run(None, feeds), repeats),
-            ("end-to-end", "torch"): _time(lambda: torch_predictor.predict(history), repeats),
-            ("end-to-end", "onnxruntime"): _time(lambda: onnx_predictor.predict(history), repeats),
+            ("model-only", "onnxruntime"): _time(lambda feeds=feeds: network_session.session.run(None, feeds), repeats),
+            ("end-to-end", "torch"): _time(lambda history=history: torch_predictor.predict(history), repeats),
+            ("end-to-end", "onnxruntime"): _time(lambda history=history: onnx_predictor.predict(history), repeats),
         }
         for (path, backend), timing in timings.items():
             rows.append({"head": config.head, "pedestrians": count, "path": path, "backend": backend,

@@ -9,8 +9,8 @@ several sampling seeds and reported as mean and standard deviation.
 from __future__ import annotations
 
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 import numpy as np
 import torch

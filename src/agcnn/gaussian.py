@@ -34,7 +34,7 @@ class StepGaussians:
     rho_raw: torch.Tensor  # (...), ρ = tanh(rho_raw)
 
     @classmethod
-    def from_raw(cls, raw: torch.Tensor) -> "StepGaussians":
+    def from_raw(cls, raw: torch.Tensor) -> StepGaussians:
         """Split the probabilistic head's (..., 5) output."""
         return cls(raw[..., 0:2], raw[..., 2:4], raw[..., 4])
 

@@ -16,6 +16,7 @@ for the official weights.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 
 import torch
 from torch import nn
@@ -126,7 +127,7 @@ class TXPCNN(nn.Module):
         k = config.kernel_size
         kernel, padding = ((k, 1), ((k - 1) // 2, 0)) if config.equivariant else ((k, k), ((k - 1) // 2,) * 2)
         steps = [config.obs_len] + [config.pred_len] * config.txp_layers
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, kernel, padding=padding) for a, b in zip(steps, steps[1:]))
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, kernel, padding=padding) for a, b in pairwise(steps))
         self.acts = nn.ModuleList(nn.PReLU() for _ in self.convs)
         self.output = nn.Conv2d(config.pred_len, config.pred_len, kernel, padding=padding)
 

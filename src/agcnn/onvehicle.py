@@ -142,8 +142,15 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
     from .checkpoint import load_checkpoint, save_calibrated
     from .data import load_split
-    from .evaluate import (baseline_forecaster, coverage_intervals, coverage_scales, evaluate, fit_step_correlation,
-                           network_forecaster, with_calibration)
+    from .evaluate import (
+        baseline_forecaster,
+        coverage_intervals,
+        coverage_scales,
+        evaluate,
+        fit_step_correlation,
+        network_forecaster,
+        with_calibration,
+    )
     from .model import ModelConfig
     from .train import TrainConfig, train
 

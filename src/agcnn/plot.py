@@ -7,11 +7,11 @@ import os
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy.stats import gaussian_kde  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from scipy.stats import gaussian_kde
 
-from .gaussian import region_probability  # noqa: E402
+from .gaussian import region_probability
 
 
 def plot_scene(

@@ -11,10 +11,10 @@ import math
 import os
 import tempfile
 from collections import deque
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Hashable, Mapping
 
 import numpy as np
 import torch
@@ -66,7 +66,7 @@ class Prediction:
         cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
         return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
 
-    def track(self, index: int) -> "Prediction":
+    def track(self, index: int) -> Prediction:
         """The part of a scene prediction that belongs to pedestrian ``index``."""
         return Prediction(
             point=self.point[index : index + 1],
@@ -112,7 +112,7 @@ class Predictor:
         self._last_timestamp: float | None = None
 
     @classmethod
-    def from_checkpoint(cls, name_or_path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> "Predictor":
+    def from_checkpoint(cls, name_or_path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> Predictor:
         """Load a checkpoint file, or a shipped model by name (``zara1-probabilistic``); default ``DEFAULT_MODEL``."""
         model, metadata = load_checkpoint(name_or_path)
         return cls(model, metadata, **kwargs)

@@ -345,6 +345,10 @@ ONVEHICLE_LABELS = {  # rows of the on-vehicle experiment (onvehicle.EXPERIMENT_
 }
 
 
+def _pair(row: dict, ade: str, fde: str) -> str:
+    return f"{row[ade]:.2f}/{row[fde]:.2f}" if ade in row else "–"
+
+
 def format_experiment(results: dict) -> str:
     """Table 3 layout plus the calibration comparison, markdown."""
     rows = results["rows"]
@@ -355,10 +359,9 @@ def format_experiment(results: dict) -> str:
         r = rows.get(name)
         if r is None:
             continue
-        pair = lambda a, f: f"{r[a]:.2f}/{r[f]:.2f}" if a in r else "–"  # noqa: E731
         nll = f"{r['nll']:.2f} / {r['position_nll']:.2f}" if "nll" in r else "–"
-        lines.append(f"| {label} | {pair('ade', 'fde')} | {pair('bon_ped_ade', 'bon_ped_fde')} | "
-                     f"{pair('bon_scene_ade', 'bon_scene_fde')} | {nll} |")
+        lines.append(f"| {label} | {_pair(r, 'ade', 'fde')} | {_pair(r, 'bon_ped_ade', 'bon_ped_fde')} | "
+                     f"{_pair(r, 'bon_scene_ade', 'bon_scene_fde')} | {nll} |")
     calibrated = {ONVEHICLE_LABELS[n]: rows[n] for n in ONVEHICLE_LABELS if n in rows and "coverage_2sigma@1" in rows[n]}
     lines += ["", format_coverage(calibrated, results["pred_len"])]
     return "\n".join(lines)

@@ -19,7 +19,6 @@ from .forecast import point_forecast, run_network
 from .losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 from .model import AttentionalGCNN, ModelConfig, count_parameters
 
-
 NLL_TARGETS = ("steps", "positions")
 
 
@@ -59,7 +58,7 @@ class TrainConfig:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "TrainConfig":
+    def from_dict(cls, data: dict) -> TrainConfig:
         data = {k: v for k, v in data.items() if k != "learning_rate"}
         return cls(**{**data, "model": ModelConfig(**data["model"])})
 
