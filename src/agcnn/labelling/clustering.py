@@ -1,0 +1,66 @@
+"""The lidar cluster that explains a 2D detection: DBSCAN on the frustum's points, matched to the box's foot point.
+
+A pedestrian stands on the ground, so the ray through the bottom centre of its box meets the
+ground plane near its feet. That foot point is precise in bearing and loose in range (a few
+pixels at the bottom of a far box move it metres), so clusters are compared with it in polar
+coordinates around the sensor: lateral offset in metres and range offset relative to the range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.cluster import DBSCAN
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    eps: float = 0.3  # DBSCAN neighbourhood on the ground plane (m)
+    min_samples: int = 3
+    min_points: int = 4  # smaller clusters cannot be classified
+    lateral_tolerance: float = 0.5  # m, sideways offset of a cluster from the foot point at one σ
+    range_tolerance: float = 0.15  # fraction of the range, at one σ
+    gate: float = 9.0  # largest accepted normalised squared offset
+
+
+def cluster_labels(xy: np.ndarray, config: ClusterConfig) -> np.ndarray:
+    """DBSCAN labels (M,) of ground-plane points (M, 2); -1 is noise."""
+    if len(xy) < config.min_samples:
+        return np.full(len(xy), -1)
+    return DBSCAN(eps=config.eps, min_samples=config.min_samples).fit_predict(xy)
+
+
+def foot_cost(centres: np.ndarray, foot: np.ndarray, sensor: np.ndarray, config: ClusterConfig) -> np.ndarray:
+    """Normalised squared offset (C,) of cluster centres (C, 2) from the foot point (2,), polar about ``sensor``."""
+    ray = foot - sensor
+    distance = np.linalg.norm(ray)
+    unit = ray / distance
+    rel = centres - sensor
+    along = rel @ unit
+    lateral = rel[:, 0] * unit[1] - rel[:, 1] * unit[0]
+    return (lateral / config.lateral_tolerance) ** 2 + ((along - distance) / (config.range_tolerance * distance)) ** 2
+
+
+def best_cluster(points: np.ndarray, foot: np.ndarray, sensor: np.ndarray,
+                 config: ClusterConfig) -> tuple[np.ndarray | None, str]:
+    """Indices into ``points`` (M, 3) of the cluster that best explains a box, or None and the reason.
+
+    Without a foot point (the box's bottom above the horizon) the largest cluster is taken.
+    """
+    if len(points) == 0:
+        return None, "no_lidar_points"
+    labels = cluster_labels(points[:, :2], config)
+    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+    ids = ids[counts >= config.min_points]
+    if len(ids) == 0:
+        return None, "no_cluster"
+    member = labels[None, :] == ids[:, None]  # (C, M)
+    centres = np.stack([np.median(points[m, :2], axis=0) for m in member])
+    if not np.all(np.isfinite(foot)):
+        return np.nonzero(member[np.argmax(member.sum(1))])[0], ""
+    cost = foot_cost(centres, foot, sensor, config)
+    best = int(np.argmin(cost))
+    if cost[best] > config.gate:
+        return None, "no_cluster_at_box"
+    return np.nonzero(member[best])[0], ""

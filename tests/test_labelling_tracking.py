@@ -1,0 +1,94 @@
+"""Tracker on a hand-made crossing scene, gap interpolation, and the pose interpolated to any time."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from agcnn.data import DataError
+from agcnn.labelling.tracking import Tracker, TrackerConfig
+from agcnn.labelling.world import PoseTrack, fill_gaps, subsample, to_world
+
+
+def run(tracker: Tracker, detections: list[np.ndarray], dt: float = 0.1) -> list[np.ndarray]:
+    return [tracker.step(frame, frame * dt, z) for frame, z in enumerate(detections)]
+
+
+def crossing(frames: int = 40, noise: float = 0.05, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Two pedestrians at 1.7 m/s on crossing paths (X shape), 0.5 m apart when they pass each other at frame 20."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[:, None] * 0.1
+    a = np.column_stack([-2.8 + 1.4 * t[:, 0], -2.0 + 1.0 * t[:, 0]])
+    b = np.column_stack([-2.3 + 1.4 * t[:, 0], 2.0 - 1.0 * t[:, 0]])
+    truth = np.stack([a, b], 1)
+    return truth, truth + rng.normal(0, noise, truth.shape)
+
+
+def test_crossing_pedestrians_keep_their_ids():
+    truth, measured = crossing()
+    # detections come in a shuffled order each frame
+    order = [np.random.default_rng(f).permutation(2) for f in range(len(measured))]
+    tracker = Tracker(TrackerConfig(n_init=3))
+    ids = run(tracker, [measured[f][o] for f, o in enumerate(order)])
+    per_person = np.stack([ids[f][np.argsort(o)] for f, o in enumerate(order)])  # (F, 2) track id of each person
+    assert (per_person[:3] == [1, 2]).all()
+    assert len(set(per_person[:, 0].tolist())) == 1 and len(set(per_person[:, 1].tolist())) == 1  # no ID switch
+    rows = tracker.rows()
+    assert len(rows) == 2 * len(measured)  # the tentative hits before confirmation are kept
+    error = np.abs(rows[rows[:, 1] == 1][:, 2:4] - truth[:, 0]).max()
+    assert error < 0.2
+
+
+def test_tracks_are_born_after_n_hits_and_die_after_m_misses():
+    tracker = Tracker(TrackerConfig(n_init=3, max_misses=2))
+    point = np.array([[1.0, 1.0]])
+    empty = np.zeros((0, 2))
+    run(tracker, [point, point, empty])  # two hits then a miss: a tentative track dies
+    assert len(tracker.rows()) == 0 and len(tracker.ids) == 0
+    tracker = Tracker(TrackerConfig(n_init=3, max_misses=2))
+    ids = run(tracker, [point, point, point, empty, empty, point])
+    assert ids[5].tolist() == [1]  # two misses survived
+    ids = run(tracker, [point, point, point, empty, empty, empty, point])
+    assert ids[6].tolist() != [1]
+
+
+def test_gate_rejects_a_far_detection_and_starts_a_new_track():
+    tracker = Tracker(TrackerConfig(n_init=1))
+    ids = run(tracker, [np.array([[0.0, 0.0]]), np.array([[0.1, 0.0]]), np.array([[5.0, 0.0]])])
+    assert ids[1].tolist() == [1] and ids[2].tolist() == [2]
+
+
+def test_appearance_separates_two_tracks_the_positions_cannot():
+    tracker = Tracker(TrackerConfig(n_init=1, appearance_weight=0.9))
+    emb = np.eye(2)
+    tracker.step(0, 0.0, np.array([[0.0, 0.0], [0.3, 0.0]]), emb)
+    ids = tracker.step(1, 0.1, np.array([[0.15, 0.0], [0.16, 0.0]]), emb[::-1])  # positions ambiguous, swapped
+    assert ids.tolist() == [2, 1]
+
+
+def test_fill_gaps_interpolates_short_gaps_and_splits_long_ones():
+    rows = np.array([[0, 7, 0.0, 0.0], [1, 7, 1.0, 0.0], [4, 7, 4.0, 2.0],  # gap of 2 frames
+                     [10, 7, 10.0, 0.0], [11, 7, 11.0, 0.0]])  # gap of 5 frames: a new track
+    filled, interpolated, tracks = fill_gaps(rows, max_gap=3)
+    assert tracks == 2 and interpolated == 2
+    first = filled[filled[:, 1] == 1]
+    np.testing.assert_allclose(first[:, 0], [0, 1, 2, 3, 4])
+    np.testing.assert_allclose(first[2:4, 2:4], [[2.0, 2 / 3], [3.0, 4 / 3]])
+    assert filled[filled[:, 1] == 2][:, 0].tolist() == [10, 11]
+    assert subsample(filled, 4)[:, 0].tolist() == [0, 4]
+
+
+def test_pose_interpolation_linear_position_and_slerp_yaw():
+    times = np.array([0, 1_000_000_000])
+    poses = PoseTrack(times, np.array([[0.0, 0, 0], [2.0, 0, 0]]), Rotation.from_euler("z", [[0.0], [90.0]], degrees=True))
+    # half way: 1 m along x, heading 45°; a point 1 m ahead of the vehicle
+    world = to_world(np.array([[1.0, 0.0, 0.0]]), np.array([500_000_000]), poses)
+    np.testing.assert_allclose(world[0], [1 + np.sqrt(0.5), np.sqrt(0.5), 0.0], atol=1e-9)
+    # yaw interpolation takes the short way across ±180°
+    poses = PoseTrack(times, np.zeros((2, 3)), Rotation.from_euler("z", [[170.0], [-170.0]], degrees=True))
+    world = to_world(np.array([[1.0, 0.0, 0.0]]), np.array([500_000_000]), poses)
+    np.testing.assert_allclose(world[0], [-1.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_pose_track_rejects_backwards_time():
+    with pytest.raises(DataError, match=r"/odom.*backwards"):
+        PoseTrack(np.array([0, 2, 1]), np.zeros((3, 3)), Rotation.identity(3))
