@@ -1,0 +1,100 @@
+"""Vectorised ray casting against the world's primitives: the ground plane z = 0, vertical cylinders
+(pedestrians, poles) with a top cap, and vertical rectangles (walls, poster boards).
+
+Every ray is tested against every primitive at once with numpy broadcasting, (rays, objects);
+the nearest hit wins, so occlusion follows from geometry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NONE, GROUND, PERSON, POLE, POSTER, WALL = range(6)
+KINDS = ("none", "ground", "person", "pole", "poster", "wall")
+EPS = 1e-6
+
+
+@dataclass
+class Cylinders:
+    """Vertical cylinders standing on z0: centres (C, 2), radii, bottoms and tops (C,), kind and index (C,)."""
+
+    xy: np.ndarray
+    radius: np.ndarray
+    z0: np.ndarray
+    z1: np.ndarray
+    kind: np.ndarray
+    index: np.ndarray
+
+
+@dataclass
+class Boards:
+    """Vertical rectangles: centres (B, 2), normal headings yaw (B,), widths, bottoms and tops, kind and index."""
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    width: np.ndarray
+    z0: np.ndarray
+    z1: np.ndarray
+    kind: np.ndarray
+    index: np.ndarray
+
+
+@dataclass
+class Hits:
+    """Nearest hit of each ray: distance along the unit direction (inf where none), kind and index per ray."""
+
+    t: np.ndarray
+    kind: np.ndarray
+    index: np.ndarray
+
+
+def _cylinder_t(o: np.ndarray, d: np.ndarray, c: Cylinders) -> np.ndarray:
+    """(R, C) distance to each cylinder's side or top cap, inf where missed."""
+    ox, oy = o[:, None, 0] - c.xy[None, :, 0], o[:, None, 1] - c.xy[None, :, 1]
+    dx, dy, dz, oz = d[:, None, 0], d[:, None, 1], d[:, None, 2], o[:, None, 2]
+    a = dx * dx + dy * dy
+    b = 2.0 * (dx * ox + dy * oy)
+    cc = ox * ox + oy * oy - c.radius**2
+    disc = b * b - 4.0 * a * cc
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (-b - np.sqrt(disc)) / (2.0 * a)
+        z_side = oz + t_side * dz
+        side = (disc >= 0) & (a > EPS) & (t_side > EPS) & (z_side >= c.z0) & (z_side <= c.z1)
+        t_cap = (c.z1 - oz) / dz
+        cx, cy = ox + t_cap * dx, oy + t_cap * dy
+        cap = (dz < -EPS) & (oz > c.z1) & (t_cap > EPS) & (cx * cx + cy * cy <= c.radius**2)
+    return np.minimum(np.where(side, t_side, np.inf), np.where(cap, t_cap, np.inf))
+
+
+def _board_t(o: np.ndarray, d: np.ndarray, b: Boards) -> np.ndarray:
+    """(R, B) distance to each (two-sided) rectangle, inf where missed."""
+    nx, ny = np.cos(b.yaw), np.sin(b.yaw)
+    denom = d[:, None, 0] * nx + d[:, None, 1] * ny
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = ((b.xy[:, 0] - o[:, None, 0]) * nx + (b.xy[:, 1] - o[:, None, 1]) * ny) / denom
+        px, py = o[:, None, 0] + t * d[:, None, 0] - b.xy[:, 0], o[:, None, 1] + t * d[:, None, 1] - b.xy[:, 1]
+        pz = o[:, None, 2] + t * d[:, None, 2]
+        lateral = -px * ny + py * nx
+        hit = (np.abs(denom) > EPS) & (t > EPS) & (np.abs(lateral) <= b.width / 2) & (pz >= b.z0) & (pz <= b.z1)
+    return np.where(hit, t, np.inf)
+
+
+def cast(origins: np.ndarray, directions: np.ndarray, cylinders: Cylinders, boards: Boards,
+         max_range: float = np.inf) -> Hits:
+    """Nearest hit of rays from origins (R, 3) or (3,) along unit directions (R, 3); misses beyond max_range."""
+    d = np.asarray(directions, dtype=np.float64)
+    o = np.broadcast_to(np.asarray(origins, dtype=np.float64), d.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_ground = np.where(d[:, 2] < -EPS, -o[:, 2] / d[:, 2], np.inf)
+    t_ground = np.where(t_ground > EPS, t_ground, np.inf)
+    candidates = [t_ground[:, None], _cylinder_t(o, d, cylinders), _board_t(o, d, boards)]
+    kinds = np.concatenate([[GROUND], cylinders.kind, boards.kind]).astype(np.int64)
+    indices = np.concatenate([[0], cylinders.index, boards.index]).astype(np.int64)
+    t_all = np.concatenate(candidates, axis=1)
+    best = np.argmin(t_all, axis=1)
+    t = t_all[np.arange(len(d)), best]
+    missed = ~(t <= max_range)
+    return Hits(t=np.where(missed, np.inf, t), kind=np.where(missed, NONE, kinds[best]),
+                index=np.where(missed, -1, indices[best]))
