@@ -165,6 +165,28 @@ def cmd_vehicle_view(args: argparse.Namespace) -> None:
         raise ValueError("give --citr and/or --eth-ucy")
 
 
+def cmd_simulate_log(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from .sensorsim.lidar import LidarConfig
+    from .sensorsim.simulate import SimConfig, find_sources, write_logs
+
+    source = Path(args.citr or args.eth_ucy)
+    config = SimConfig(lidar=LidarConfig(nan_fraction=args.nan_fraction), storage=args.storage)
+    if args.min_points is not None:
+        config = replace(config, min_points=args.min_points)
+    sources = find_sources(Path(args.citr) if args.citr else None, Path(args.eth_ucy) if args.eth_ucy else None,
+                           phase=args.phase, clip=args.clip)
+    if args.seconds is not None and args.seconds <= 0:
+        raise ValueError(f"--seconds must be positive, got {args.seconds}")
+    out = Path(args.out)
+    summaries = write_logs(out, sources, config, args.seed, [source], seconds=args.seconds, force=args.force,
+                           single=args.clip is not None)
+    sweeps = sum(s["sweeps"] for s in summaries)
+    per_sweep = sum(s["simulation_seconds_per_sweep"] * s["sweeps"] for s in summaries) / sweeps
+    print(f"wrote {out}: {len(summaries)} log(s), {sweeps} sweeps, {per_sweep * 1000:.0f} ms simulation per sweep")
+
+
 def cmd_experiment(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     if args.name == "velocity-window":
@@ -287,6 +309,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-gap", type=int, default=3, help="longest gap (frames) filled by interpolation")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_vehicle_view)
+
+    p = sub.add_parser("simulate-log", help="synthetic vehicle logs (ROS 2 bag + ground truth) from real crowds")
+    inputs = p.add_mutually_exclusive_group(required=True)
+    inputs.add_argument("--citr", help="CITR root (<dir>/<scenario>/*_traj_ped_filtered.csv), golf-cart track")
+    inputs.add_argument("--eth-ucy", help="folder of raw ETH/UCY files (e.g. <data>/raw/all_data), synthetic drive")
+    p.add_argument("--clip", help="one clip (e.g. front_interaction_01): one log at --out; else one log per clip")
+    p.add_argument("--phase", default="all", choices=["all", "train", "val", "test"],
+                   help="the part of each recording session, split by time 3/5 : 1/5 : 1/5 as vehicle-view does")
+    p.add_argument("--seconds", type=float, help="at most this many seconds per log")
+    p.add_argument("--seed", type=int, default=0, help="seed of the world, the sensor noise and the detector")
+    p.add_argument("--out", required=True, help="log folder (<out>/bag, <out>/truth) or, without --clip, folder of logs")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--storage", default="sqlite3", choices=["sqlite3", "mcap"], help="rosbag2 storage plugin")
+    p.add_argument("--nan-fraction", type=float, default=0.0, help="share of lidar returns written as NaN points")
+    p.add_argument("--min-points", type=int, help="lidar points that make a pedestrian visible in the truth (5)")
+    p.set_defaults(func=cmd_simulate_log)
 
     p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study; "
                                           "'velocity-window' bounds what a constant-velocity-like path reaches on ETH/UCY")
