@@ -33,7 +33,7 @@ def test_tiny_file_scene_counts(tmp_path):
     assert scenes.sizes.tolist() == [2, 2]
     assert scenes.ped_ids.tolist() == [1.0, 2.0, 1.0, 3.0]
     assert scenes.first_frames.tolist() == [0.0, 20.0]
-    assert torch.allclose(scenes.scene(1)[1, :, 1], torch.tensor([1.0, 1.5, 2.0, 2.5]))
+    assert torch.allclose(scenes.scene(1)[1, :, 1], torch.tensor([1.0, 1.5, 2.0, 2.5], dtype=torch.float64))
 
 
 def test_median_step_ignores_standing_pedestrians(tmp_path):
@@ -108,7 +108,9 @@ def test_batches_pad_and_cover_every_scene_once(data_root):
     batch = make_batch(scenes, batches[0])
     sizes = scenes.sizes[batches[0]]
     assert batch.mask.sum(1).tolist() == sizes.tolist()
-    assert torch.equal(batch.positions[0, : sizes[0]], scenes.scene(int(batches[0][0])))
+    scene = scenes.scene(int(batches[0][0]))
+    assert torch.allclose(batch.positions[0, : sizes[0]].double() + batch.origin[0], scene, atol=1e-5)
+    assert torch.allclose(batch.origin[0], scene[:, scenes.obs_len - 1].mean(0))  # centroid at the last observation
     assert (batch.positions[~batch.mask] == 0).all()
 
 
@@ -131,3 +133,30 @@ def test_download_extracts_the_split_layout(tmp_path):
         zf.writestr("README.md", "")
     with pytest.raises(ValueError, match="no datasets/<split>/<phase>"):
         download_eth_ucy(tmp_path / "none", url=empty.as_uri())
+
+
+UTM = np.array([333_000.0, 6_250_000.0])  # a UTM-like origin: float32 spacing there is 0.5 m
+
+
+def test_world_coordinates_survive_loading_batching_and_evaluation(tmp_path, data_root):
+    from agcnn.evaluate import evaluate, network_forecaster
+    from agcnn.model import AttentionalGCNN, ModelConfig
+
+    source = data_root / "zara1" / "test" / "crowds_zara01.txt"
+    rows = read_trajectory_file(source)
+    rows[:, 2:4] += UTM
+    shifted = write_rows(tmp_path / "utm.txt", [(f"{f:g}", f"{p:g}", f"{x:.4f}", f"{y:.4f}") for f, p, x, y in rows])
+    near, far = load_files([source]), load_files([shifted])
+    assert far.positions.dtype == torch.float64
+    assert torch.allclose(far.positions - torch.from_numpy(UTM), near.positions, atol=1e-6)
+    assert far.fingerprint() != near.fingerprint() and near.fingerprint() == load_files([source]).fingerprint()
+    a, b = make_batch(near, [0, 5, 300]), make_batch(far, [0, 5, 300])
+    assert b.positions.dtype == torch.float32 and (b.positions - a.positions).abs().max() < 1e-4
+    assert torch.allclose(b.origin - a.origin, torch.from_numpy(UTM).expand(3, 2), atol=1e-6)
+    first = slice(0, int(far.sizes[0]))
+    assert torch.allclose(b.positions[0, first].double() + b.origin[0], far.scene(0), atol=1e-4)
+    torch.manual_seed(3)
+    model = AttentionalGCNN(ModelConfig())
+    metrics = [evaluate(network_forecaster(model, num_samples=0), s, seeds=(0,)) for s in (near, far)]
+    for name in ("ade", "fde", "nll", "position_nll"):
+        assert metrics[1][name] == pytest.approx(metrics[0][name], abs=1e-4), name

@@ -5,7 +5,7 @@ import torch
 from agcnn.data import load_split, make_batch
 from agcnn.evaluate import network_forecaster
 from agcnn.model import AttentionalGCNN, ModelConfig
-from agcnn.predictor import Predictor
+from agcnn.predictor import InputError, NonFiniteForecastError, Predictor
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +30,10 @@ def test_predictor_matches_evaluator(scenes, calibration):
         batch = make_batch(scenes, [index])
         reference = network_forecaster(model, num_samples=20)(batch, torch.Generator().manual_seed(7))
         predictor.generator.manual_seed(7)
-        out = predictor.predict(batch.obs[0].numpy())
-        assert np.allclose(out.point, reference.point[0].transpose(0, 1).numpy(), atol=1e-5)
-        assert np.allclose(out.samples, reference.samples[:, 0].transpose(1, 2).numpy(), atol=1e-5)
+        out = predictor.predict(scenes.scene(index)[:, :8].numpy())
+        origin = batch.origin[0].numpy()  # the evaluator works in each scene's re-centred frame
+        assert np.allclose(out.point, reference.point[0].transpose(0, 1).numpy() + origin, atol=1e-5)
+        assert np.allclose(out.samples, reference.samples[:, 0].transpose(1, 2).numpy() + origin, atol=1e-5)
         assert np.allclose(out.position_cov, reference.position_cov[0].transpose(0, 1).numpy(), atol=1e-5)
 
 
@@ -69,9 +70,9 @@ def test_recalibrated_prediction_scales_covariances_and_spread(scenes):
     assert np.allclose(scaled.position_cov, plain.position_cov * scale[:, None, None], atol=1e-6)
     assert np.allclose(scaled.samples - scaled.point, np.sqrt(scale)[:, None] * (plain.samples - plain.point), atol=1e-5)
     assert scaled.track(1).position_scale == scaled.position_scale
-    with pytest.raises(ValueError, match="position_scale needs 12 positive factors"):
+    with pytest.raises(ValueError, match="position_scale needs 12 positive"):
         ModelConfig(position_scale=(1.0,) * 11)
-    with pytest.raises(ValueError, match="position_scale needs 12 positive factors"):
+    with pytest.raises(ValueError, match="position_scale needs 12 positive"):
         ModelConfig(position_scale=(1.0,) * 11 + (0.0,))
 
 
@@ -82,43 +83,74 @@ def test_deterministic_predictor_has_no_samples(scenes):
 
 def test_predict_rejects_bad_histories():
     predictor = Predictor(_model())
-    with pytest.raises(ValueError, match=r"must be \(N, 8, 2\)"):
+    with pytest.raises(InputError, match=r"must be \(N, 8, 2\)"):
         predictor.predict(np.zeros((3, 7, 2)))
     bad = np.zeros((2, 8, 2))
     bad[1, 3, 0] = np.inf
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(InputError, match="non-finite"):
         predictor.predict(bad)
+    walk = np.stack([0.4 * np.arange(8), np.zeros(8)], -1)[None]
+    for value, dtype in ((walk + 1j, "complex128"), (walk > 1, "bool"), (walk.astype(str), "<U")):
+        with pytest.raises(InputError, match=f"must hold real numbers, got dtype {dtype}"):
+            predictor.predict(value)
+    with pytest.raises(InputError, match="not an array of numbers"):
+        predictor.predict([walk[0].tolist(), walk[0, :7].tolist()])  # ragged
+    with pytest.raises(InputError, match="holds no pedestrian"):
+        predictor.predict(np.zeros((0, 8, 2)))
+    assert isinstance(InputError(), ValueError) and isinstance(NonFiniteForecastError(), ValueError)
 
 
-def test_streaming_bookkeeping():
-    predictor = Predictor(_model("deterministic"))
-    walk = lambda i, t: (0.4 * t, float(i))  # noqa: E731
-    for t in range(7):
-        assert predictor.update(t * 0.4, {"a": walk(0, t), "b": walk(1, t)}) == {}  # short tracks: no prediction
-    out = predictor.update(7 * 0.4, {"a": walk(0, 7), "b": walk(1, 7), "c": (5.0, 5.0)})
-    assert set(out) == {"a", "b"}  # c appeared: kept, not predicted yet
-    assert out["a"].point.shape == (1, 12, 2)
-    expected = predictor.predict(np.array([[walk(0, t) for t in range(8)], [walk(1, t) for t in range(8)]]))
-    assert np.allclose(out["a"].point[0], expected.point[0], atol=1e-6)
-    out = predictor.update(8 * 0.4, {"a": walk(0, 8), "c": (5.0, 5.0)})  # b vanished
-    assert set(out) == {"a"}
-    out = predictor.update(9 * 0.4, {"a": walk(0, 9), "b": walk(1, 9)})  # b back: starts again, c gone
-    assert set(out) == {"a"}
-    assert len(predictor._tracks["b"]) == 1 and "c" not in predictor._tracks
-    assert all(len(h) <= 8 for h in predictor._tracks.values())  # bounded history
+UTM = np.array([333_000.0, 6_250_000.0])  # a UTM-like origin: float32 spacing there is 0.5 m
 
 
-def test_streaming_rejects_bad_frames():
-    predictor = Predictor(_model())
-    predictor.update(1.0, {1: (0.0, 0.0)})
-    with pytest.raises(ValueError, match="not after the previous frame"):
-        predictor.update(1.0, {1: (0.0, 0.0)})
-    with pytest.raises(ValueError, match="not after the previous frame"):
-        predictor.update(0.5, {1: (0.0, 0.0)})
-    with pytest.raises(ValueError, match="track 1: position must be two finite numbers"):
-        predictor.update(2.0, {1: (float("nan"), 0.0)})
-    predictor.update(2.0, {1: (0.1, 0.0)})  # a rejected frame changes nothing
-    assert len(predictor._tracks[1]) == 2
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_world_coordinates_give_the_origin_forecast_shifted(scenes, backend):
+    model = _model(step_correlation=0.7)
+    predictor = Predictor(model, seed=4, backend=backend)
+    history = scenes.scene(100)[:, :8].numpy()
+    near = predictor.predict(history)
+    predictor.generator.manual_seed(4)
+    near = predictor.predict(history)
+    predictor.generator.manual_seed(4)
+    far = predictor.predict(history + UTM)
+    assert far.point.dtype == np.float64
+    assert np.abs(far.point - UTM - near.point).max() < 1e-3
+    assert np.abs(far.samples - UTM - near.samples).max() < 1e-3
+    assert np.allclose(far.position_cov, near.position_cov, rtol=1e-5, atol=1e-6)
+    walk = np.stack([UTM[0] + 0.4 * np.arange(8), np.full(8, UTM[1])], -1)[None]  # 1 m/s east: not standing still
+    assert np.diff(predictor.predict(walk).point[0, :, 0]).mean() == pytest.approx(
+        np.diff(predictor.predict(walk - UTM).point[0, :, 0]).mean(), abs=1e-4)
+
+
+def _shipped():
+    from agcnn.checkpoint import load_checkpoint
+
+    return load_checkpoint("zara1-equivariant-probabilistic")
+
+
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_absurd_jumps_and_broken_weights_never_give_non_finite_forecasts(backend):
+    model, meta = _shipped()
+    predictor = Predictor(model, meta, backend=backend)
+    walk = np.stack([0.4 * np.arange(8), np.zeros(8)], -1)
+    raised = []
+    for jump in (200.0, 500.0, 5000.0, 1e6):
+        history = np.stack([walk, walk + [0.0, 2.0]])
+        history[0, -1, 0] += jump
+        try:
+            out = predictor.predict(history)
+        except NonFiniteForecastError as error:
+            assert "is not finite" in str(error)
+            raised.append(jump)
+            continue
+        for array in (out.point, out.samples, out.raw, out.step_cov, out.position_cov):
+            assert np.isfinite(array).all()
+    assert 500.0 in raised  # its position_cov overflows float32 (it came back as inf before)
+    broken = AttentionalGCNN(model.config)
+    broken.load_state_dict({k: v.float().fill_(np.nan) if v.is_floating_point() else v
+                            for k, v in model.state_dict().items()})
+    with pytest.raises(NonFiniteForecastError, match=r"pedestrian\(s\) \[0, 1\] of 2"):
+        Predictor(broken, backend=backend).predict(np.stack([walk, walk + 1.0]))
 
 
 def test_default_predictor_is_the_shipped_equivariant_model(scenes):

@@ -75,10 +75,12 @@ class SceneSet:
     """All scenes of one collection, pedestrians concatenated.
 
     ``positions[starts[s]:starts[s+1]]`` are the (N_s, obs_len + pred_len, 2)
-    absolute positions (meters) of scene ``s``; pedestrians are ordered by id.
+    absolute positions (meters) of scene ``s``; pedestrians are ordered by id. They stay
+    float64 (world coordinates such as UTM need it); ``make_batch`` re-centres each scene
+    before the network sees float32.
     """
 
-    positions: torch.Tensor  # (P, T, 2) float32
+    positions: torch.Tensor  # (P, T, 2) float64
     starts: torch.Tensor  # (S + 1,) int64
     ped_ids: torch.Tensor  # (P,) float64
     first_frames: torch.Tensor  # (S,) float64, first frame id of each scene
@@ -114,7 +116,7 @@ class SceneSet:
     def fingerprint(self) -> str:
         """Short content hash, recorded in checkpoints to tie them to their data."""
         digest = hashlib.sha256()
-        digest.update(self.positions.numpy().tobytes())
+        digest.update(self.positions.float().numpy().tobytes())  # float32 bytes, as checkpoints recorded them
         digest.update(self.starts.numpy().tobytes())
         return digest.hexdigest()[:16]
 
@@ -166,7 +168,7 @@ def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds
     sizes_all = np.concatenate(sizes) if sizes else np.zeros(0, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes_all)]).astype(np.int64)
     return SceneSet(
-        positions=torch.from_numpy(np.concatenate(chunks) if chunks else np.zeros((0, seq_len, 2))).float(),
+        positions=torch.from_numpy(np.concatenate(chunks) if chunks else np.zeros((0, seq_len, 2))),
         starts=torch.from_numpy(starts),
         ped_ids=torch.from_numpy(np.concatenate(ids) if ids else np.zeros(0)),
         first_frames=torch.from_numpy(np.concatenate(firsts) if firsts else np.zeros(0)),
@@ -202,11 +204,13 @@ def load_split(
 
 @dataclass
 class Batch:
-    """Scenes padded to the largest one: positions (B, N, T, 2) and mask (B, N)."""
+    """Scenes padded to the largest one: float32 positions (B, N, T, 2) relative to each scene's float64
+    ``origin`` (B, 2) (absolute = positions + origin), and mask (B, N)."""
 
     positions: torch.Tensor
     mask: torch.Tensor
     obs_len: int
+    origin: torch.Tensor
 
     @property
     def obs(self) -> torch.Tensor:
@@ -218,7 +222,8 @@ class Batch:
 
 
 def make_batch(scenes: SceneSet, indices: torch.Tensor | list[int]) -> Batch:
-    """Pad the chosen scenes into one ``Batch`` (vectorised gather, no per-pedestrian loop)."""
+    """Pad the chosen scenes into one ``Batch`` (vectorised gather, no per-pedestrian loop), each scene
+    re-centred in float64 on the centroid of its last observed positions before the cast to float32."""
     indices = torch.as_tensor(indices, dtype=torch.long)
     starts = scenes.starts[indices]
     sizes = scenes.starts[indices + 1] - starts
@@ -226,8 +231,11 @@ def make_batch(scenes: SceneSet, indices: torch.Tensor | list[int]) -> Batch:
     slots = torch.arange(width)
     mask = slots[None, :] < sizes[:, None]
     rows = (starts[:, None] + slots[None, :]).clamp(max=max(scenes.num_peds - 1, 0))
-    positions = scenes.positions[rows] * mask[:, :, None, None]
-    return Batch(positions=positions, mask=mask, obs_len=scenes.obs_len)
+    absolute = scenes.positions[rows].double()
+    weights = mask.double()[:, :, None]
+    origin = (absolute[:, :, scenes.obs_len - 1] * weights).sum(1) / weights.sum(1)  # (B, 2) float64
+    positions = torch.where(mask[:, :, None, None], absolute - origin[:, None, None], 0.0).float()
+    return Batch(positions=positions, mask=mask, obs_len=scenes.obs_len, origin=origin)
 
 
 def batch_order(

@@ -15,11 +15,20 @@ from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
 
-class EndToEnd(nn.Module):
-    """One scene, no padding: positions (N, T_obs, 2) [and standard normals (K, T_pred, N, 2)] →
+def scene_origin(positions: torch.Tensor) -> torch.Tensor:
+    """(2,) the centroid of a scene's (N, T_obs, 2) positions at the last observed step, in their own dtype."""
+    return positions[:, -1].mean(dim=0)
 
-    deterministic head: ``path`` (N, T_pred, 2);
-    probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) and ``raw`` (T_pred, N, 5) Gaussian parameters.
+
+class EndToEnd(nn.Module):
+    """One scene, no padding: world positions (N, T_obs, 2) float64 [and standard normals (K, T_pred, N, 2)] →
+
+    deterministic head: ``path`` (N, T_pred, 2) float64;
+    probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) float64 and ``raw`` (T_pred, N, 5) float32
+    Gaussian parameters.
+
+    The scene is re-centred on ``scene_origin`` in float64 before anything becomes float32, and the origin is
+    added back in float64: UTM-sized coordinates (10⁶ m, float32 spacing 0.5 m) keep their centimetres.
     """
 
     def __init__(self, model: AttentionalGCNN):
@@ -33,19 +42,21 @@ class EndToEnd(nn.Module):
         self.eval()  # the wrapper too: exporters restore the wrapper's mode, recursively
 
     def forward(self, positions: torch.Tensor, normal: torch.Tensor | None = None):
-        obs = positions[None]
-        raw = run_network(self.model, obs, None)[0]  # (T, N, 5)
-        last = positions[:, -1][None]  # (1, N, 2)
+        positions = positions.double()
+        origin = scene_origin(positions)
+        local = (positions - origin).float()  # the only float64 → float32 step
+        raw = run_network(self.model, local[None], None)[0]  # (T, N, 5)
+        last = local[:, -1][None]  # (1, N, 2)
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
-            return path
+            return path.double() + origin
         if self.noise_factor is not None:
             normal = apply_noise_factor(normal, self.noise_factor)
         steps = StepGaussians.from_raw(raw).transform(normal)  # (K, T, N, 2)
         samples = (last[None] + steps.cumsum(1)).transpose(1, 2)
         if self.sample_spread is not None:
             samples = path + self.sample_spread * (samples - path)
-        return path, samples, raw
+        return path.double() + origin, samples.double() + origin, raw
 
 
 class NetworkOnly(nn.Module):
@@ -72,9 +83,10 @@ def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: lis
 
 
 def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
-    """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples)."""
+    """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples); ``positions`` and
+    the returned paths are float64 world coordinates (see ``EndToEnd``)."""
     config = model.config
-    positions = torch.randn(3, config.obs_len, 2).cumsum(1)
+    positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
         args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
         axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"},
@@ -105,7 +117,7 @@ class OnnxForecaster:
         self.probabilistic = len(self.session.get_inputs()) == 2
 
     def run(self, positions: np.ndarray, normal: np.ndarray | None = None) -> list[np.ndarray]:
-        feeds = {"positions": np.ascontiguousarray(positions, dtype=np.float32)}
+        feeds = {"positions": np.ascontiguousarray(positions, dtype=np.float64)}
         if self.probabilistic:
             if normal is None:
                 raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2)")
