@@ -378,7 +378,12 @@ class Predictor:
         if not len(ready):
             self._state = state
             return Forecasts({}, stamps)
-        scene = self._forecast(histories)  # may raise: the state is committed only after it returned
+        generator = self.generator.get_state()
+        try:
+            scene = self._forecast(histories)
+        except BaseException:
+            self.generator.set_state(generator)  # the sampling draws too: a retry gives what this call would have
+            raise
         finite = scene.finite()
         self._state = state
         out = {state.ids[row]: scene.track(i, stamps, bool(coasted[i]))

@@ -1,0 +1,150 @@
+"""Streaming ``Predictor.update`` with real sensor timing: rates, jitter, missed detections, failures."""
+
+import numpy as np
+import pytest
+import torch
+
+from agcnn.checkpoint import load_checkpoint
+from agcnn.model import AttentionalGCNN, ModelConfig
+from agcnn.predictor import InputError, Predictor, interpolate
+
+OFFSETS = np.array([0.0, 2.0, -2.5, 4.0])  # lateral offsets (m) of four parallel 1 m/s walkers
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_checkpoint("zara1-equivariant-probabilistic")
+
+
+def _walkers(t: float) -> dict:
+    return {f"w{i}": (1.0 * t, float(y)) for i, y in enumerate(OFFSETS)}  # 1 m/s east
+
+
+def _ideal(predictor: Predictor, now: float) -> np.ndarray:
+    """The same walkers sampled exactly on the model's 0.4 s grid ending at ``now``."""
+    grid = now - 0.4 * np.arange(7, -1, -1)
+    return np.stack([np.stack([grid, np.full(8, y)], -1) for y in OFFSETS])
+
+
+@pytest.mark.parametrize("rate, jitter", [(10.0, 0.0), (30.0, 0.0), (10.0, 0.02)])
+def test_walker_is_forecast_at_its_speed_at_any_sensor_rate(shipped, rate, jitter):
+    model, meta = shipped
+    assert meta["time_step"] == 0.4
+    predictor = Predictor(model, meta, seed=0)
+    times = np.arange(int(6 * rate)) / rate + np.random.default_rng(1).uniform(-jitter, jitter, int(6 * rate))
+    for stamp in times:
+        out = predictor.update(stamp, _walkers(stamp))
+    now = times[-1]
+    assert set(out) == {"w0", "w1", "w2", "w3"}
+    assert np.allclose(out.timestamps, now + 0.4 * np.arange(1, 13))
+    first = out["w0"]
+    assert np.allclose(first.timestamps, out.timestamps) and not first.coasted
+    speed = np.linalg.norm(first.point[0, 0] - [now, OFFSETS[0]]) / (first.timestamps[0] - now)
+    assert speed == pytest.approx(1.0, rel=0.03)
+    # the resampled history is the exact 2.5 Hz one: the forecast is the one-shot forecast of it
+    reference = predictor.predict(_ideal(predictor, now)).point
+    streamed = np.concatenate([out[f"w{i}"].point for i in range(4)])
+    assert np.abs(streamed - reference).max() < 1e-4
+
+
+def test_missed_detections_are_bridged_and_long_blackouts_reset(shipped):
+    model, meta = shipped
+    rng = np.random.default_rng(0)
+    walkers = {f"p{i}": (rng.uniform(0, 20), rng.uniform(0, 20), rng.uniform(-1, 1), rng.uniform(-1, 1))
+               for i in range(20)}
+    plain, lossy = Predictor(model, meta, num_samples=1), Predictor(model, meta, num_samples=1)
+    served = total = 0
+    for frame in range(200):  # 20 s at 10 Hz, 5 % of the detections dropped
+        stamp = frame / 10
+        tracks = {k: (x + vx * stamp, y + vy * stamp) for k, (x, y, vx, vy) in walkers.items()}
+        seen = {k: xy for k, xy in tracks.items() if rng.random() > 0.05}
+        full, out = plain.update(stamp, tracks), lossy.update(stamp, seen)
+        if stamp >= 3.0:  # warm-up: 2.8 s of history
+            total += len(tracks)
+            served += len(out)
+            assert all(out[k].coasted == (k not in seen) for k in out)
+            for k in set(out) & set(seen):  # a bridged gap of a straight walk interpolates exactly
+                assert np.abs(out[k].point - full[k].point).max() < 1e-3
+    assert served / total >= 0.99
+    assert max(len(np.asarray(lossy._state.times)), 0) <= 10 * (2.8 + lossy.max_gap) + 1  # bounded memory
+    after = lossy.update(25.0, {"p0": (0.0, 0.0)})  # a 5 s blackout is not one step: everything restarts
+    assert after == {} and lossy.tracks == {"p0": 1}
+
+
+def test_vanished_tracks_are_dropped_past_max_gap_and_young_ones_wait():
+    predictor = Predictor(AttentionalGCNN(ModelConfig(head="deterministic")).eval(), time_step=0.4, max_gap=0.5)
+    for frame in range(28):
+        assert predictor.update(frame / 10, {"a": (frame / 10, 0.0)}) == {}  # 7 steps of 0.4 s not yet covered
+    out = predictor.update(2.8, {"a": (2.8, 0.0), "young": (5.0, 5.0)})
+    assert set(out) == {"a"} and set(predictor.tracks) == {"a", "young"}
+    out = predictor.update(3.2, {"young": (5.0, 5.0)})  # a unseen for 0.4 s: bridged, coasted
+    assert set(out) == {"a"} and out["a"].coasted and set(predictor.tracks) == {"a", "young"}
+    predictor.update(3.4, {"young": (5.0, 5.0)})  # 0.6 s > max_gap: dropped
+    assert set(predictor.tracks) == {"young"}
+
+
+def test_a_failed_inference_changes_nothing_and_can_be_retried(shipped):
+    model, meta = shipped
+    flaky, twin = Predictor(model, meta, seed=5), Predictor(model, meta, seed=5)
+    for frame in range(40):
+        flaky.update(frame / 10, _walkers(frame / 10))
+        twin.update(frame / 10, _walkers(frame / 10))
+    before = (list(flaky._state.ids), flaky._state.times.copy(), flaky._state.xy.copy(), flaky.generator.get_state())
+    network = flaky._end_to_end
+
+    def fails_once(*args):
+        flaky._end_to_end = network
+        raise RuntimeError("inference failed")
+
+    flaky._end_to_end = fails_once
+    with pytest.raises(RuntimeError, match="inference failed"):
+        flaky.update(4.0, _walkers(4.0))
+    assert flaky._state.ids == before[0] and np.array_equal(flaky._state.times, before[1])
+    assert np.array_equal(flaky._state.xy, before[2], equal_nan=True)
+    assert torch.equal(flaky.generator.get_state(), before[3])
+    retried, expected = flaky.update(4.0, _walkers(4.0)), twin.update(4.0, _walkers(4.0))  # not a "duplicate"
+    assert set(retried) == set(expected)
+    for k in expected:
+        assert np.array_equal(retried[k].point, expected[k].point) and np.array_equal(retried[k].samples,
+                                                                                       expected[k].samples)
+
+
+def test_a_non_finite_track_is_flagged_not_returned(shipped):
+    model, meta = shipped
+    predictor = Predictor(model, meta)
+    for frame in range(30):
+        tracks = _walkers(frame / 10)
+        if frame == 29:
+            tracks["w0"] = (tracks["w0"][0] + 1e5, 0.0)  # a 100 km jump: its covariance overflows
+        out = predictor.update(frame / 10, tracks)
+    assert "w0" in out.non_finite and "w0" not in out
+    for prediction in out.values():
+        for array in (prediction.point, prediction.samples, prediction.position_cov):
+            assert np.isfinite(array).all()
+
+
+def test_bad_frames_are_refused_and_change_nothing():
+    predictor = Predictor(AttentionalGCNN(ModelConfig()).eval(), time_step=0.4)
+    predictor.update(1.0, {1: (0.0, 0.0)})
+    bad = [((1.0, {1: (0.1, 0.0)}), "not after the previous frame"), ((0.5, {1: (0.1, 0.0)}), "not after"),
+           ((float("nan"), {}), "not finite"), ((True, {}), "real number"), ((2.0, [(0.0, 0.0)]), "mapping"),
+           ((2.0, {1: (np.nan, 0.0)}), "track 1: position must be two finite real numbers"),
+           ((2.0, {1: (1 + 2j, 0.0)}), "track 1"), ((2.0, {1: (True, False)}), "track 1"),
+           ((2.0, {1: (0.0, 0.0, 0.0)}), "track 1"), ((2.0, {2: (0.0, 0.0), 1: "ab"}), "track 1")]
+    for (stamp, frame), message in bad:
+        with pytest.raises(InputError, match=message):
+            predictor.update(stamp, frame)
+    assert predictor.tracks == {1: 1}
+    predictor.update(2.0, {1: (0.1, 0.0)})
+    assert predictor.tracks == {1: 2}
+
+
+def test_interpolate_is_linear_between_detections_and_nan_outside():
+    times = np.array([0.0, 1.0, 2.0, 3.0])
+    xy = np.array([[[0, 0], [np.nan, np.nan], [2, 4], [3, 6]], [[5, 5], [6, 5], [np.nan, np.nan], [np.nan, np.nan]]],
+                  dtype=float)
+    query = np.array([[0.5, 1.5, 3.0, 3.5], [-1.0, 0.25, 1.0, 1.5]])
+    out = interpolate(times, xy, query)
+    assert np.allclose(out[0, :3], [[0.5, 1.0], [1.5, 3.0], [3.0, 6.0]]) and np.isnan(out[0, 3]).all()
+    assert np.isnan(out[1, 0]).all() and np.allclose(out[1, 1:3], [[5.25, 5.0], [6.0, 5.0]])
+    assert np.isnan(out[1, 3]).all()
