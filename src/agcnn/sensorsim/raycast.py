@@ -95,6 +95,6 @@ def cast(origins: np.ndarray, directions: np.ndarray, cylinders: Cylinders, boar
     t_all = np.concatenate(candidates, axis=1)
     best = np.argmin(t_all, axis=1)
     t = t_all[np.arange(len(d)), best]
-    missed = ~(t <= max_range)
+    missed = np.isinf(t) | (t > max_range)
     return Hits(t=np.where(missed, np.inf, t), kind=np.where(missed, NONE, kinds[best]),
                 index=np.where(missed, -1, indices[best]))
