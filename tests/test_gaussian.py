@@ -106,3 +106,64 @@ def test_region_probability_is_the_chi_square_2_cdf():
 
     for sigmas in (0.5, 1.0, 2.0, 3.0):
         assert region_probability(sigmas) == pytest.approx(chi2.cdf(sigmas**2, df=2), abs=1e-12)
+
+
+def _steps(log_sigma: float, rho: float, steps: int = 12, peds: int = 2) -> torch.Tensor:
+    """raw (T, N, 5) float32 with the same step Gaussian at every step, requiring grad."""
+    raw = torch.zeros(steps, peds, 5)
+    raw[..., 0], raw[..., 2:4], raw[..., 4] = 0.3, log_sigma, float(np.arctanh(rho)) if abs(rho) < 1 else 0.0
+    return raw.requires_grad_()
+
+
+@pytest.mark.parametrize("log_sigma, rho", [(np.log(1e-8), 0.0), (0.0, 1 - 1e-7), (-3.0, -(1 - 1e-7)),
+                                            (np.log(1e-8), 1 - 1e-7)])
+def test_position_nll_is_finite_with_finite_gradients_at_the_extremes(log_sigma, rho):
+    raw = _steps(log_sigma, rho)
+    g = StepGaussians.from_raw(raw)
+    rng = np.random.default_rng(0)
+    offsets = (g.mean.cumsum(0) + torch.from_numpy(rng.normal(0, 1e-2, (12, 2, 2))).float()).detach()
+    nll = position_nll(g, offsets)
+    assert nll.dtype == torch.float32 and torch.isfinite(nll).all()
+    nll.sum().backward()
+    assert torch.isfinite(raw.grad).all()
+    # identical steps: the position after t steps is N(t μ, t Σ), so its NLL is the step NLL of μ + (o - tμ)/√t
+    # plus log t, and the step NLL is exact at these extremes (test above); same float32 residual o - tμ
+    t = torch.arange(1, 13, dtype=torch.float64)[:, None, None]
+    residual = (offsets - g.mean.cumsum(0)).double()
+    scaled = g.mean.double() + residual / t.sqrt()
+    double = StepGaussians(g.mean.double(), g.log_sigma.double(), g.rho_raw.double())
+    expected = double.nll(scaled) + t[..., 0].log()
+    assert torch.allclose(nll.double(), expected, rtol=1e-5, atol=1e-4)
+
+
+def test_an_inf_in_a_padded_slot_does_not_reach_the_losses_or_their_gradients():
+    mask = torch.tensor([[True, False], [True, True]])
+    raw = torch.randn(2, 12, 2, 5) * 0.1
+    target = torch.randn(2, 12, 2, 2)
+    reference = [loss(raw, target, mask) for loss in (gaussian_nll_loss, gaussian_position_nll_loss)]
+    reference.append(cde_loss(raw[..., :2], target, mask, 0.5))
+    bad_raw, bad_target = raw.clone(), target.clone()
+    bad_raw[0, :, 1] = torch.inf
+    bad_target[0, 3, 1] = torch.nan
+    bad_raw.requires_grad_()
+    losses = [gaussian_nll_loss(bad_raw, bad_target, mask), gaussian_position_nll_loss(bad_raw, bad_target, mask),
+              cde_loss(bad_raw[..., :2], bad_target, mask, 0.5)]
+    for value, expected in zip(losses, reference):
+        assert torch.isfinite(value) and value.item() == pytest.approx(expected.item(), rel=1e-6)
+    sum(losses).backward()
+    assert torch.isfinite(bad_raw.grad).all() and (bad_raw.grad[0, :, 1] == 0).all()
+
+
+def test_training_stops_on_a_non_finite_loss_naming_epoch_and_batch(tmp_path):
+    from conftest import write_rows
+
+    from agcnn.losses import NonFiniteLossError
+    from agcnn.train import TrainConfig, train
+
+    rows = [(10 * f, p, 0.4 * f, float(p)) for f in range(60) for p in (1, 2, 3)]  # 41 scenes of 3 walkers
+    for phase in ("train", "val"):
+        write_rows(tmp_path / "data" / "zara1" / phase / "walk.txt", rows)
+    config = TrainConfig(split="zara1", epochs=1, batch_size=8, lr=1e30, clip_grad=None)
+    with pytest.raises(NonFiniteLossError, match=r"epoch 0, batch [1-9]\d*: the training loss is (nan|inf)"):
+        train(config, tmp_path / "data", tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "best.pt").exists()  # nothing trained on NaN was written

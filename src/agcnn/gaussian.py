@@ -121,26 +121,54 @@ def position_covariance(gaussians: StepGaussians, correlation: float = 0.0) -> t
     return torch.diagonal(prefix, dim1=-5, dim2=-4).movedim(-1, -4)
 
 
+def _scaled_terms(residual: torch.Tensor, cov: torch.Tensor,
+                  log_det_floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log det Σ, rᵀ Σ⁻¹ r) in float64, for residuals (..., 2) and covariances (..., 2, 2).
+
+    Σ is divided by its trace first, so the determinant lies in [0, 1/4] whatever the scale
+    (σ = 1e-8 gives no under- or overflow, in values or gradients); a determinant lost to
+    rounding (|ρ| → 1) is replaced by ``log_det_floor`` (a proven lower bound) where that is
+    larger, and is at least 1e-30 of the squared trace.
+    """
+    cov, residual = cov.double(), residual.double()
+    trace = cov[..., 0, 0] + cov[..., 1, 1]
+    a, b, d = cov[..., 0, 0] / trace, cov[..., 0, 1] / trace, cov[..., 1, 1] / trace
+    x, y = (residual / trace.sqrt()[..., None]).unbind(-1)
+    det = (a * d - b * b).clamp_min(1e-30)
+    if log_det_floor is not None:
+        det = torch.maximum(det, torch.exp(log_det_floor.double() - 2 * trace.log()))
+    mahalanobis = (d * x * x - 2 * b * x * y + a * y * y) / det
+    return det.log() + 2 * trace.log(), mahalanobis
+
+
 def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
     """r^T Σ^-1 r for residuals (..., 2) and covariances (..., 2, 2)."""
-    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    x, y = residual.unbind(-1)
-    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
+    return _scaled_terms(residual, cov)[1].to(residual.dtype)
 
 
-def gaussian_nll(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
-    """NLL of (..., 2) residuals under zero-mean bivariate Gaussians with (..., 2, 2) covariances."""
-    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    return _LOG_2PI + 0.5 * torch.log(a * d - b * b) + 0.5 * mahalanobis_squared(residual, cov)
+def gaussian_nll(residual: torch.Tensor, cov: torch.Tensor, log_det_floor: torch.Tensor | None = None) -> torch.Tensor:
+    """NLL of (..., 2) residuals under zero-mean bivariate Gaussians with (..., 2, 2) covariances, computed in
+    float64 on the trace-normalised covariance (see ``_scaled_terms``), returned in the residuals' dtype."""
+    log_det, mahalanobis = _scaled_terms(residual, cov, log_det_floor)
+    return (_LOG_2PI + 0.5 * log_det + 0.5 * mahalanobis).to(residual.dtype)
 
 
 def position_nll(gaussians: StepGaussians, offsets: torch.Tensor, cov: torch.Tensor | None = None) -> torch.Tensor:
     """NLL of the true positions, given as (..., T_pred, N, 2) offsets from the last observed position,
     under N(running sum of the step means, ``cov``), by default ``position_covariance``: what a
-    planner's position uncertainty is judged by. A running sum of positive-definite matrices, so the
-    determinant is at least the first step's."""
-    cov = position_covariance(gaussians) if cov is None else cov
-    return gaussian_nll(offsets - gaussians.mean.cumsum(dim=-3), cov)
+    planner's position uncertainty is judged by.
+
+    The default is as safe as the step NLL (finite values and gradients for tiny σ and |ρ| → 1): it is
+    computed in float64 from the step parameters, and the determinant of the running sum is kept at
+    least Minkowski's bound (Σ_s √det Σ_s)², from each step's exactly computed log-determinant.
+    """
+    floor = None
+    if cov is None:
+        double = StepGaussians(gaussians.mean.double(), gaussians.log_sigma.double(), gaussians.rho_raw.double())
+        cov = position_covariance(double)
+        half_log_det = double.log_sigma.sum(-1) + 0.5 * double.log_one_minus_rho2()  # log √det Σ_s, (..., T, N)
+        floor = 2 * torch.logcumsumexp(half_log_det, dim=-2)
+    return gaussian_nll(offsets - gaussians.mean.cumsum(dim=-3), cov, floor)
 
 
 def standard_normal(

@@ -16,7 +16,7 @@ from .checkpoint import save_atomic
 from .data import Batch, SceneSet, batch_order, load_split, make_batch
 from .evaluate import evaluate, network_forecaster
 from .forecast import point_forecast, run_network
-from .losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
+from .losses import NonFiniteLossError, cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 from .model import AttentionalGCNN, ModelConfig, count_parameters
 
 NLL_TARGETS = ("steps", "positions")
@@ -170,11 +170,14 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         epoch_start = time.perf_counter()
         model.train()
         total, batches = 0.0, 0
-        for indices in batch_order(train_set, config.batch_size, shuffle=True, generator=generator):
+        for index, indices in enumerate(batch_order(train_set, config.batch_size, shuffle=True, generator=generator)):
             batch = make_batch(train_set, indices)
             if config.augment:
                 batch = random_similarity(batch, generator, config.augment_scale)
             loss = batch_loss(model, batch, config)
+            if not torch.isfinite(loss):
+                raise NonFiniteLossError(f"epoch {epoch}, batch {index}: the training loss is {loss.item()}; "
+                                         "training stopped (lower --lr, or check the data)")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if config.clip_grad is not None:
