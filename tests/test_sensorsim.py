@@ -12,7 +12,7 @@ import pytest
 from agcnn.cli import main
 from agcnn.labelling import rosio
 from agcnn.sensorsim.cameras import CameraConfig, DetectorConfig, Rig, project
-from agcnn.sensorsim.lidar import LidarConfig, ray_directions, sweep
+from agcnn.sensorsim.lidar import LidarConfig, cylinder_pairs, ray_directions, sensor_pose, sweep
 from agcnn.sensorsim.raycast import GROUND, NONE, PERSON, POLE, POSTER, WALL, Boards, Cylinders, cast
 from agcnn.sensorsim.scene import Scene, WorldConfig
 from agcnn.sensorsim.simulate import find_sources
@@ -204,3 +204,20 @@ def test_simulate_log_citr_clip(tmp_path):
         found_near, total = found_near + near.sum(), total + points
         checked += 1
     assert checked > 20 and found_near >= 0.9 * total
+
+
+def test_lidar_azimuth_cull_matches_brute_force():
+    """The per-cylinder azimuth cull gives exactly the hits of testing every ray against every cylinder."""
+    config = LidarConfig()
+    rng = np.random.default_rng(3)
+    xy = np.concatenate([rng.uniform(-15, 15, (40, 2)), [[0.1, 0.05], [0.0, -0.35]]])  # two about the sensor
+    cylinders = _cylinders(xy, 0.25, rng.uniform(1.5, 2.2, len(xy)))
+    origin, rotation = sensor_pose(config, 0.3, -0.2, 2.9)
+    directions = ray_directions(config) @ rotation.T
+    culled = cast(origin, directions, cylinders, _walls_only(), config.max_range,
+                  cylinder_pairs(config, origin, 2.9, cylinders))
+    full = cast(origin, directions, cylinders, _walls_only(), config.max_range)
+    assert (culled.kind == PERSON).sum() > 1000
+    np.testing.assert_array_equal(culled.kind, full.kind)
+    np.testing.assert_array_equal(culled.index, full.index)
+    np.testing.assert_array_equal(culled.t, full.t)

@@ -34,6 +34,8 @@ class LidarConfig:
             raise ValueError(f"lidar nan_fraction must be in [0, 1), got {self.nan_fraction}")
         if self.beams < 1 or self.azimuth_step_deg <= 0 or self.max_range <= self.min_range:
             raise ValueError("lidar: need beams ≥ 1, azimuth_step_deg > 0 and max_range > min_range")
+        if abs(360.0 / self.azimuth_step_deg - round(360.0 / self.azimuth_step_deg)) > 1e-9:
+            raise ValueError(f"lidar: azimuth_step_deg must divide 360, got {self.azimuth_step_deg}")
 
 
 @dataclass
@@ -61,11 +63,33 @@ def sensor_pose(config: LidarConfig, x: float, y: float, yaw: float) -> tuple[np
     return origin, rotation
 
 
+def cylinder_pairs(config: LidarConfig, origin: np.ndarray, yaw: float, cylinders: Cylinders) -> tuple[np.ndarray, np.ndarray]:
+    """(ray, cylinder) index pairs whose azimuths can meet: each cylinder's angular width, one step of margin.
+
+    Rays are azimuth-major (``ray_directions``), so a cylinder's rays are a run of whole columns of beams.
+    """
+    step = np.deg2rad(config.azimuth_step_deg)
+    columns = round(360.0 / config.azimuth_step_deg)
+    rel = cylinders.xy - origin[:2]
+    distance = np.hypot(rel[:, 0], rel[:, 1])
+    half = np.arcsin(np.clip(cylinders.radius / np.maximum(distance, 1e-9), 0.0, 1.0))
+    half = np.where(distance <= cylinders.radius, np.pi, half)  # the sensor inside a cylinder: every column
+    centre = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
+    first = np.floor((centre - half) / step).astype(np.int64) - 1
+    count = np.minimum(np.ceil((centre + half) / step).astype(np.int64) + 1 - first + 1, columns)
+    count = np.where(distance - cylinders.radius > config.max_range, 0, count)
+    cyl = np.repeat(np.arange(len(count)), count)
+    column = (np.repeat(first, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)) % columns
+    ray = (column[:, None] * config.beams + np.arange(config.beams)).reshape(-1)
+    return ray, np.repeat(cyl, config.beams)
+
+
 def sweep(config: LidarConfig, directions: np.ndarray, x: float, y: float, yaw: float,
           cylinders: Cylinders, boards: Boards, rng: np.random.Generator) -> Sweep:
     """Ray-cast one sweep from the vehicle pose; returns noisy points where a ray hit within range."""
     origin, rotation = sensor_pose(config, x, y, yaw)
-    hits: Hits = cast(origin, directions @ rotation.T, cylinders, boards, config.max_range)
+    hits: Hits = cast(origin, directions @ rotation.T, cylinders, boards, config.max_range,
+                      cylinder_pairs(config, origin, yaw, cylinders))
     keep = (hits.kind != NONE) & (hits.t >= config.min_range)
     t = hits.t[keep] + rng.normal(0.0, config.range_noise, keep.sum())
     kind, index = hits.kind[keep], hits.index[keep]

@@ -50,22 +50,44 @@ class Hits:
     index: np.ndarray
 
 
-def _cylinder_t(o: np.ndarray, d: np.ndarray, c: Cylinders) -> np.ndarray:
-    """(R, C) distance to each cylinder's side or top cap, inf where missed."""
-    ox, oy = o[:, None, 0] - c.xy[None, :, 0], o[:, None, 1] - c.xy[None, :, 1]
-    dx, dy, dz, oz = d[:, None, 0], d[:, None, 1], d[:, None, 2], o[:, None, 2]
+def _cylinder_t(o: np.ndarray, d: np.ndarray, xy: np.ndarray, radius: np.ndarray, z0: np.ndarray,
+                z1: np.ndarray) -> np.ndarray:
+    """Distance along rays o, d (..., 3) to cylinders xy (..., 2), radius, z0, z1 (...) (broadcast), inf where missed."""
+    ox, oy = o[..., 0] - xy[..., 0], o[..., 1] - xy[..., 1]
+    dx, dy, dz, oz = d[..., 0], d[..., 1], d[..., 2], o[..., 2]
     a = dx * dx + dy * dy
     b = 2.0 * (dx * ox + dy * oy)
-    cc = ox * ox + oy * oy - c.radius**2
+    cc = ox * ox + oy * oy - radius**2
     disc = b * b - 4.0 * a * cc
     with np.errstate(invalid="ignore", divide="ignore"):
         t_side = (-b - np.sqrt(disc)) / (2.0 * a)
         z_side = oz + t_side * dz
-        side = (disc >= 0) & (a > EPS) & (t_side > EPS) & (z_side >= c.z0) & (z_side <= c.z1)
-        t_cap = (c.z1 - oz) / dz
+        side = (disc >= 0) & (a > EPS) & (t_side > EPS) & (z_side >= z0) & (z_side <= z1)
+        t_cap = (z1 - oz) / dz
         cx, cy = ox + t_cap * dx, oy + t_cap * dy
-        cap = (dz < -EPS) & (oz > c.z1) & (t_cap > EPS) & (cx * cx + cy * cy <= c.radius**2)
+        cap = (dz < -EPS) & (oz > z1) & (t_cap > EPS) & (cx * cx + cy * cy <= radius**2)
     return np.minimum(np.where(side, t_side, np.inf), np.where(cap, t_cap, np.inf))
+
+
+def _nearest_cylinder(o: np.ndarray, d: np.ndarray, c: Cylinders,
+                      pairs: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray (R,): distance to the nearest cylinder (inf where none) and its position in ``c``.
+
+    ``pairs`` (ray indices, cylinder indices) restricts the test to those pairs (a cull); None tests all.
+    """
+    if len(c.xy) == 0:
+        return np.full(len(d), np.inf), np.zeros(len(d), dtype=np.int64)
+    if pairs is None:
+        t = _cylinder_t(o[:, None], d[:, None], c.xy[None], c.radius[None], c.z0[None], c.z1[None])
+        best = np.argmin(t, axis=1)
+        return t[np.arange(len(d)), best], best
+    ray, cyl = pairs
+    t_pair = _cylinder_t(o[ray], d[ray], c.xy[cyl], c.radius[cyl], c.z0[cyl], c.z1[cyl])
+    order = np.lexsort((t_pair, ray))  # by ray, nearest first
+    first = order[np.concatenate([[True], ray[order][1:] != ray[order][:-1]])] if len(order) else order
+    t_out, best = np.full(len(d), np.inf), np.zeros(len(d), dtype=np.int64)
+    t_out[ray[first]], best[ray[first]] = t_pair[first], cyl[first]
+    return t_out, best
 
 
 def _board_t(o: np.ndarray, d: np.ndarray, b: Boards) -> np.ndarray:
@@ -82,19 +104,24 @@ def _board_t(o: np.ndarray, d: np.ndarray, b: Boards) -> np.ndarray:
 
 
 def cast(origins: np.ndarray, directions: np.ndarray, cylinders: Cylinders, boards: Boards,
-         max_range: float = np.inf) -> Hits:
-    """Nearest hit of rays from origins (R, 3) or (3,) along unit directions (R, 3); misses beyond max_range."""
+         max_range: float = np.inf, cylinder_pairs: tuple[np.ndarray, np.ndarray] | None = None) -> Hits:
+    """Nearest hit of rays from origins (R, 3) or (3,) along unit directions (R, 3); misses beyond max_range.
+
+    ``cylinder_pairs`` (ray, cylinder) index arrays: only these pairs can meet (see lidar.cylinder_pairs).
+    """
     d = np.asarray(directions, dtype=np.float64)
     o = np.broadcast_to(np.asarray(origins, dtype=np.float64), d.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         t_ground = np.where(d[:, 2] < -EPS, -o[:, 2] / d[:, 2], np.inf)
     t_ground = np.where(t_ground > EPS, t_ground, np.inf)
-    candidates = [t_ground[:, None], _cylinder_t(o, d, cylinders), _board_t(o, d, boards)]
-    kinds = np.concatenate([[GROUND], cylinders.kind, boards.kind]).astype(np.int64)
-    indices = np.concatenate([[0], cylinders.index, boards.index]).astype(np.int64)
-    t_all = np.concatenate(candidates, axis=1)
+    t_cylinder, cylinder = _nearest_cylinder(o, d, cylinders, cylinder_pairs)
+    t_all = np.concatenate([t_ground[:, None], t_cylinder[:, None], _board_t(o, d, boards)], axis=1)
     best = np.argmin(t_all, axis=1)
     t = t_all[np.arange(len(d)), best]
+    cyl_kind = cylinders.kind[cylinder] if len(cylinders.xy) else np.full(len(d), NONE)
+    cyl_index = cylinders.index[cylinder] if len(cylinders.xy) else np.full(len(d), -1)
+    kinds = np.column_stack([np.full(len(d), GROUND), cyl_kind, np.broadcast_to(boards.kind, (len(d), len(boards.kind)))])
+    indices = np.column_stack([np.zeros(len(d)), cyl_index, np.broadcast_to(boards.index, (len(d), len(boards.index)))])
+    kind, index = kinds[np.arange(len(d)), best].astype(np.int64), indices[np.arange(len(d)), best].astype(np.int64)
     missed = np.isinf(t) | (t > max_range)
-    return Hits(t=np.where(missed, np.inf, t), kind=np.where(missed, NONE, kinds[best]),
-                index=np.where(missed, -1, indices[best]))
+    return Hits(t=np.where(missed, np.inf, t), kind=np.where(missed, NONE, kind), index=np.where(missed, -1, index))
