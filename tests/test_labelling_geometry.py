@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from agcnn.data import DataError
-from agcnn.labelling.clustering import ClusterConfig, best_cluster
+from agcnn.labelling.clustering import ClusterConfig, best_cluster, cluster_labels
 from agcnn.labelling.projection import Camera, ground_points, in_boxes, pixel_rays, project
-from agcnn.labelling.sync import check_increasing, frame_per_sweep, nearest_sweep
+from agcnn.labelling.sync import check_increasing, nearest
 
 K = np.array([[600.0, 0, 964], [0, 600.0, 604], [0, 0, 1]])
 D = np.array([0.05, -0.01, 0.002, -0.0005])
@@ -23,12 +23,12 @@ def camera(d: np.ndarray = D, height: float = 1.6) -> Camera:
     return Camera("front", K, d, 1928, 1208, pose)
 
 
-def test_nearest_sweep_and_bound():
-    sweeps = np.array([0, 100, 200, 300])
-    frames = np.array([-60, -40, 10, 49, 51, 140, 330, 360])
-    assert nearest_sweep(frames, sweeps, 50).tolist() == [-1, 0, 0, 0, 1, 1, 3, -1]
-    # of the frames a sweep is nearest to, the closest in time is kept
-    assert frame_per_sweep(frames, sweeps, 50).tolist() == [2, 5, -1, 6]
+def test_nearest_frame_and_bound():
+    frames = np.array([0, 33, 67, 100, 133, 167, 300])  # a 30 Hz camera that drops frames after 167
+    sweeps = np.array([-60, -10, 16, 17, 100, 240, 260, 400])
+    assert nearest(sweeps, frames, 50).tolist() == [-1, 0, 0, 1, 3, -1, 6, -1]
+    assert nearest(sweeps, np.zeros(0, dtype=np.int64), 50).tolist() == [-1] * len(sweeps)
+    assert nearest(np.array([5]), np.array([0]), 50).tolist() == [0]
 
 
 def test_backwards_time_names_topic_and_time():
@@ -94,11 +94,16 @@ def test_dbscan_picks_the_pedestrian_not_the_wall_behind_or_the_pole_in_front():
     pole = body(rng, (4.0, 0.3), 30, radius=0.05)
     wall = np.column_stack([np.full(200, 14.0), rng.uniform(-1.5, 1.5, 200), rng.uniform(0.2, 3, 200)])
     points = np.concatenate([pole, person, wall])
-    chosen, reason = best_cluster(points, foot=np.array([9.5, 0.45]), sensor=np.zeros(2), config=ClusterConfig())
-    assert reason == ""
-    assert set(chosen.tolist()) == set(range(30, 90))
-    np.testing.assert_allclose(np.median(points[chosen, :2], axis=0), [10.0, 0.5], atol=0.15)
+    config = ClusterConfig()
+    labels = cluster_labels(points[:, :2], config)
+    assert len(set(labels[30:90].tolist())) == 1 and labels[30] >= 0
+    chosen, reason = best_cluster(points, labels, foot=np.array([9.5, 0.45]), sensor=np.zeros(2), config=config)
+    assert reason == "" and chosen == labels[30]
+    np.testing.assert_allclose(np.median(points[labels == chosen, :2], axis=0), [10.0, 0.5], atol=0.15)
     # nothing where the box stands: no cluster is accepted
-    _, reason = best_cluster(np.concatenate([pole, wall]), np.array([9.5, 0.45]), np.zeros(2), ClusterConfig())
+    others = np.r_[0:30, 90:290]
+    _, reason = best_cluster(points[others], labels[others], np.array([9.5, 0.45]), np.zeros(2), config)
     assert reason == "no_cluster_at_box"
-    assert best_cluster(np.zeros((0, 3)), np.array([9.5, 0.45]), np.zeros(2), ClusterConfig())[1] == "no_lidar_points"
+    # the box's bottom out of the image: the cluster with most points (the wall)
+    assert best_cluster(points, labels, np.full(2, np.nan), np.zeros(2), config)[0] == labels[100]
+    assert best_cluster(np.zeros((0, 3)), np.zeros(0), np.array([9.5, 0.45]), np.zeros(2), config)[1] == "no_lidar_points"

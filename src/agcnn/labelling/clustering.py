@@ -1,4 +1,7 @@
-"""The lidar cluster that explains a 2D detection: DBSCAN on the frustum's points, matched to the box's foot point.
+"""The lidar cluster that explains a 2D detection: DBSCAN on the frustums' points, matched to the box's foot point.
+
+One DBSCAN per sweep runs on the ground-plane positions of every point inside any box's frustum;
+each box then picks among the clusters its own frustum holds.
 
 A pedestrian stands on the ground, so the ray through the bottom centre of its box meets the
 ground plane near its feet. That foot point is precise in bearing and loose in range (a few
@@ -42,25 +45,22 @@ def foot_cost(centres: np.ndarray, foot: np.ndarray, sensor: np.ndarray, config:
     return (lateral / config.lateral_tolerance) ** 2 + ((along - distance) / (config.range_tolerance * distance)) ** 2
 
 
-def best_cluster(points: np.ndarray, foot: np.ndarray, sensor: np.ndarray,
-                 config: ClusterConfig) -> tuple[np.ndarray | None, str]:
-    """Indices into ``points`` (M, 3) of the cluster that best explains a box, or None and the reason.
-
-    Without a foot point (the box's bottom above the horizon) the largest cluster is taken.
-    """
+def best_cluster(points: np.ndarray, labels: np.ndarray, foot: np.ndarray, sensor: np.ndarray,
+                 config: ClusterConfig) -> tuple[int | None, str]:
+    """The DBSCAN label of the cluster that best explains a box, from the frustum's points (M, 3) and their
+    labels (M,), or None and the reason. Without a foot point (the box's bottom not in the image) the
+    cluster with the most points in the frustum is taken."""
     if len(points) == 0:
         return None, "no_lidar_points"
-    labels = cluster_labels(points[:, :2], config)
     ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-    ids = ids[counts >= config.min_points]
+    ids, counts = ids[counts >= config.min_points], counts[counts >= config.min_points]
     if len(ids) == 0:
         return None, "no_cluster"
-    member = labels[None, :] == ids[:, None]  # (C, M)
-    centres = np.stack([np.median(points[m, :2], axis=0) for m in member])
     if not np.all(np.isfinite(foot)):
-        return np.nonzero(member[np.argmax(member.sum(1))])[0], ""
+        return int(ids[np.argmax(counts)]), ""
+    centres = np.stack([np.median(points[labels == i, :2], axis=0) for i in ids])
     cost = foot_cost(centres, foot, sensor, config)
     best = int(np.argmin(cost))
     if cost[best] > config.gate:
         return None, "no_cluster_at_box"
-    return np.nonzero(member[best])[0], ""
+    return int(ids[best]), ""

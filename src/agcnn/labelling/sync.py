@@ -1,4 +1,4 @@
-"""Time association: each camera frame to the nearest lidar sweep, within a bound."""
+"""Time association: each lidar sweep to the nearest camera frame of every camera, within a bound."""
 
 from __future__ import annotations
 
@@ -13,37 +13,20 @@ def check_increasing(times_ns: np.ndarray, topic: str) -> None:
     if len(bad):
         i = bad[0]
         raise DataError(f"{topic}: timestamps go backwards (or repeat) at t={int(times_ns[i + 1])} ns, "
-                             f"after t={int(times_ns[i])} ns")
+                        f"after t={int(times_ns[i])} ns")
 
 
-def nearest_sweep(frame_ns: np.ndarray, sweep_ns: np.ndarray, max_dt_ns: int) -> np.ndarray:
-    """Index of the nearest sweep for every camera frame, -1 where it is more than ``max_dt_ns`` away.
+def nearest(query_ns: np.ndarray, reference_ns: np.ndarray, max_dt_ns: int) -> np.ndarray:
+    """Index of the nearest reference time for every query time, -1 where it is more than ``max_dt_ns`` away.
 
-    ``sweep_ns`` must be strictly increasing (see ``check_increasing``).
+    ``reference_ns`` must be strictly increasing (see ``check_increasing``). With 10 Hz sweeps as
+    queries and a 30 Hz camera as reference, each sweep gets the closest of the camera's frames.
     """
-    frame_ns = np.asarray(frame_ns, dtype=np.int64)
-    if len(sweep_ns) == 0:
-        return np.full(len(frame_ns), -1, dtype=np.int64)
-    right = np.clip(np.searchsorted(sweep_ns, frame_ns), 1, max(len(sweep_ns) - 1, 1))
-    left = right - 1
-    if len(sweep_ns) == 1:
-        right = left = np.zeros_like(frame_ns)
-    nearer_left = np.abs(frame_ns - sweep_ns[left]) <= np.abs(sweep_ns[right] - frame_ns)
+    query_ns = np.asarray(query_ns, dtype=np.int64)
+    if len(reference_ns) == 0:
+        return np.full(len(query_ns), -1, dtype=np.int64)
+    right = np.clip(np.searchsorted(reference_ns, query_ns), 0, len(reference_ns) - 1)
+    left = np.clip(right - 1, 0, None)
+    nearer_left = np.abs(query_ns - reference_ns[left]) <= np.abs(reference_ns[right] - query_ns)
     index = np.where(nearer_left, left, right)
-    return np.where(np.abs(sweep_ns[index] - frame_ns) <= max_dt_ns, index, -1)
-
-
-def frame_per_sweep(frame_ns: np.ndarray, sweep_ns: np.ndarray, max_dt_ns: int) -> np.ndarray:
-    """For every sweep, the index of the camera frame nearest to it in time (-1 if none within the bound).
-
-    Frames are first associated to their nearest sweep; of the (usually three) frames a 30 Hz
-    camera gives one 10 Hz sweep, the closest in time is kept.
-    """
-    frame_ns = np.asarray(frame_ns, dtype=np.int64)
-    sweep = nearest_sweep(frame_ns, sweep_ns, max_dt_ns)
-    out = np.full(len(sweep_ns), -1, dtype=np.int64)
-    frames = np.nonzero(sweep >= 0)[0]
-    dt = np.abs(frame_ns[frames] - sweep_ns[sweep[frames]])
-    order = np.lexsort((-dt, sweep[frames]))  # per sweep, farthest first: the nearest frame is written last
-    out[sweep[frames][order]] = frames[order]
-    return out
+    return np.where(np.abs(reference_ns[index] - query_ns) <= max_dt_ns, index, -1)

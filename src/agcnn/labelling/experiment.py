@@ -1,0 +1,187 @@
+"""``agcnn experiment labelling``: the pipeline against the simulator's ground truth.
+
+Tracking: py-motmetrics (MOTA, IDF1, ID switches) on the pedestrians the sensors could see, matched
+within ``MATCH_RADIUS`` on the ground plane; a hypothesis on a pedestrian the truth marks invisible
+is neither a hit nor a false positive (it is dropped, as MOT16 drops boxes on distractors).
+Classifier: each detection that reached the classifier is traced to what caused it (the simulator's
+truth/detections.csv: person, poster or clutter).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import motmetrics as mm
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from tqdm import tqdm
+
+from .pipeline import DETECTION_COLUMNS, LabelConfig, LabelResult
+
+MATCH_RADIUS = 0.5  # m
+SOURCES = ("person", "poster", "clutter")
+
+
+@dataclass
+class Truth:
+    pedestrians: np.ndarray  # (R, 5) time offset from the log's first sweep (ns), ped_id, x, y, visible
+    detections: dict[tuple[int, int], list[tuple[float, float, int]]]  # (image time, camera) → (cx, cy, source)
+
+
+def read_truth(log: Path, first_ns: int) -> Truth:
+    """The simulator's truth/ folder beside the bag, times relative to ``first_ns``."""
+    with open(log / "truth" / "pedestrians.csv", newline="") as handle:
+        rows = [(int(r["time_ns"]) - first_ns, int(r["ped_id"]), float(r["x"]), float(r["y"]), int(r["visible"]))
+                for r in csv.DictReader(handle)]
+    detections: dict[tuple[int, int], list[tuple[float, float, int]]] = {}
+    with open(log / "truth" / "detections.csv", newline="") as handle:
+        for r in csv.DictReader(handle):
+            key = (int(r["time_ns"]) - first_ns, int(r["camera"]))
+            detections.setdefault(key, []).append((float(r["cx"]), float(r["cy"]), SOURCES.index(r["source"])))
+    return Truth(np.array(rows, dtype=np.float64).reshape(-1, 5), detections)
+
+
+def truth_rows(truth: Truth, rate_hz: float) -> np.ndarray:
+    """(R, 4) frame, ped_id, x, y of the visible pedestrians."""
+    p = truth.pedestrians[truth.pedestrians[:, 4] == 1]
+    return np.column_stack([np.round(p[:, 0] * 1e-9 * rate_hz), p[:, 1:4]])
+
+
+def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> mm.MOTAccumulator:
+    """A motmetrics accumulator over the log's frames: visible pedestrians versus tracks (frame, id, x, y)."""
+    acc = mm.MOTAccumulator(auto_id=False)
+    p = truth.pedestrians
+    frame_of = np.round(p[:, 0] * 1e-9 * rate_hz).astype(np.int64)
+    hyp_frame = rows[:, 0].astype(np.int64)
+    for frame in np.unique(frame_of):  # evaluation only: one motmetrics update per frame
+        gt = p[frame_of == frame]
+        hyp = rows[hyp_frame == frame]
+        hidden = gt[gt[:, 4] == 0]
+        if len(hidden) and len(hyp):  # drop hypotheses that sit on an invisible pedestrian
+            both = np.concatenate([gt[gt[:, 4] == 1], hidden])
+            d = np.linalg.norm(hyp[:, None, 2:4] - both[None, :, 2:4], axis=-1)
+            r, c = linear_sum_assignment(np.where(d <= MATCH_RADIUS, d, 1e6))
+            on_hidden = r[(d[r, c] <= MATCH_RADIUS) & (c >= len(both) - len(hidden))]
+            hyp = np.delete(hyp, on_hidden, axis=0)
+        gt = gt[gt[:, 4] == 1]
+        distances = mm.distances.norm2squared_matrix(gt[:, 2:4], hyp[:, 2:4], max_d2=MATCH_RADIUS**2)
+        acc.update(gt[:, 1].astype(int).tolist(), hyp[:, 1].astype(int).tolist(), distances, frameid=int(frame))
+    return acc
+
+
+def tracking_metrics(accumulators: list[mm.MOTAccumulator], names: list[str]) -> dict:
+    """MOTA, IDF1, ID switches and the position error of matched pairs over all logs together."""
+    metrics = ["mota", "idf1", "num_switches", "num_false_positives", "num_misses", "num_objects", "precision",
+               "recall", "num_unique_objects", "mostly_tracked"]
+    summary = mm.metrics.create().compute_many(accumulators, metrics=metrics, names=names, generate_overall=True)
+    overall = summary.loc["OVERALL"]
+    errors = np.sqrt(np.concatenate([a.mot_events.loc[a.mot_events["Type"].isin(["MATCH", "SWITCH"]), "D"]
+                                     .to_numpy(dtype=float) for a in accumulators]))
+    return {**{k: float(overall[k]) for k in metrics}, "matched": len(errors),
+            "position_error_median_m": float(np.median(errors)) if len(errors) else float("nan"),
+            "position_error_p95_m": float(np.percentile(errors, 95)) if len(errors) else float("nan"),
+            "match_radius_m": MATCH_RADIUS}
+
+
+def detection_sources(result: LabelResult, truth: Truth) -> np.ndarray:
+    """What caused each detection that reached the classifier: index into SOURCES (-1 if not found)."""
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    out = np.full(len(result.detections), -1)
+    for i, row in enumerate(result.detections):
+        candidates = truth.detections.get((int(row[col["image_offset_ns"]]), int(row[col["camera"]])), [])
+        for cx, cy, source in candidates:
+            if abs(cx - row[col["cx"]]) < 0.01 and abs(cy - row[col["cy"]]) < 0.01:
+                out[i] = source
+                break
+    return out
+
+
+# --- training the classifier on simulated logs ----------------------------------------------------
+
+def nearest_truth(result: LabelResult, truth: Truth) -> tuple[np.ndarray, np.ndarray]:
+    """Each detection's nearest truth pedestrian at its sweep: (D, 2) position and (D,) distance."""
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    p = truth.pedestrians
+    xy, distance = np.full((len(result.detections), 2), np.nan), np.full(len(result.detections), np.inf)
+    for t in np.unique(result.detections[:, col["sweep_offset_ns"]]):
+        rows = np.nonzero(result.detections[:, col["sweep_offset_ns"]] == t)[0]
+        peds = p[p[:, 0] == t]
+        if len(peds) == 0:
+            continue
+        d = np.linalg.norm(result.detections[rows][:, None, [col["x"], col["y"]]] - peds[None, :, 2:4], axis=-1)
+        best = d.argmin(1)
+        xy[rows], distance[rows] = peds[best, 2:4], d[np.arange(len(rows)), best]
+    return xy, distance
+
+
+@dataclass
+class ClusterSet:
+    """Clusters of simulated logs with their labels: voxels (K, 1, G, G, G), shape (K, 3), label (K,) 1 = person."""
+
+    voxels: torch.Tensor
+    shape: np.ndarray
+    label: np.ndarray
+    along_error: np.ndarray  # person clusters: distance from the visible surface to the body centre along the ray (m)
+    logs: np.ndarray  # index of the log each cluster comes from
+
+
+def cluster_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> ClusterSet:
+    """Run the front end (no classifier, no surface offset) over simulated logs and label every cluster
+    by what caused its detection (person 1; poster or clutter 0)."""
+    from dataclasses import replace
+
+    from .pipeline import label_bag
+
+    config = replace(config, classifier="none", surface_offset=0.0)
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    parts = []
+    for index, log in enumerate(tqdm(logs, desc="logs", disable=not progress)):
+        result = label_bag(log / "bag", config=config, keep_voxels=True, progress=False)
+        if result.voxels is None:
+            continue
+        truth = read_truth(log, result.first_ns)
+        source = detection_sources(result, truth)
+        known = source >= 0
+        xy, _ = nearest_truth(result, truth)
+        surface = result.detections[:, [col["x"], col["y"]]]
+        sensor = result.detections[:, [col["sensor_x"], col["sensor_y"]]]
+        ray = surface - sensor
+        along = np.einsum("kd,kd->k", xy - surface, ray / np.linalg.norm(ray, axis=1, keepdims=True))
+        shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
+        parts.append((result.voxels[known].float(), shape[known], (source[known] == 0).astype(np.int64),
+                      np.where(source[known] == 0, along[known], np.nan), np.full(known.sum(), index)))
+    if not parts:
+        raise ValueError("no clusters in the given logs")
+    return ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in range(1, 5)))
+
+
+def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: int = 30, seed: int = 0,
+                    held_out: float = 0.2, progress: bool = True) -> dict:
+    """Train the 3D CNN and fit the geometric rule and the surface offset on the clusters of simulated logs;
+    the last ``held_out`` share of the logs is kept out of training and scored. Saves the file ``out``."""
+    from .classifier import fit_geometric_rule, pedestrian_probability, save_classifier, train_classifier
+
+    data = cluster_set(logs, config, progress)
+    first_held = int(np.ceil(len(logs) * (1 - held_out))) if len(logs) > 1 else len(logs)
+    train, test = data.logs < first_held, data.logs >= first_held
+    model = train_classifier(data.voxels[train], torch.from_numpy(data.label[train]), epochs=epochs, seed=seed,
+                             progress=progress)
+    rule = fit_geometric_rule(data.shape[train], data.label[train])
+    along = data.along_error[train & (data.label == 1)]
+    offset = float(np.median(along[np.isfinite(along)]))
+
+    def scores(keep: np.ndarray, label: np.ndarray) -> dict:
+        return {"pedestrians_kept": float(keep[label == 1].mean()), "others_rejected": float((~keep[label == 0]).mean())}
+
+    report: dict[str, object] = {"logs": len(logs), "train_clusters": int(train.sum()), "held_out_clusters": int(test.sum()),
+              "train_pedestrians": int(data.label[train].sum()), "surface_offset": offset, "epochs": epochs,
+              "seed": seed}
+    if test.any():
+        probability, _ = pedestrian_probability(model, data.voxels[test])
+        report["held_out_cnn"] = scores(probability >= 0.5, data.label[test])
+        report["held_out_geometric"] = scores(rule(data.shape[test]), data.label[test])
+    save_classifier(model, rule, out, {"surface_offset": offset, "training": report})
+    return report

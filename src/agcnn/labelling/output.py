@@ -1,0 +1,190 @@
+"""What ``agcnn label`` writes: the 4-column dataset split by time, a per-track summary, every rejected
+detection with its reason, a summary, and on request a copy of the bag with the tracks as MarkerArray.
+
+Everything is written into a temporary folder beside the output, which replaces the output only once
+complete: an interrupted run leaves nothing half-written, and the input is only ever read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from rosbags.interfaces import ConnectionExtRosbag2
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
+from ..data import PHASES
+from ..onvehicle import SPLIT_FRACTIONS
+from . import rosio
+from .pipeline import DETECTION_COLUMNS, REJECTION_COLUMNS, LabelResult
+from .world import subsample
+
+RATES = {"": 1, "-2.5hz": 4}  # dataset name suffix → every n-th 10 Hz frame
+
+
+@contextlib.contextmanager
+def atomic_folder(out: Path, inputs: list[Path], force: bool = False) -> Iterator[Path]:
+    """A temporary folder that replaces ``out`` when the block completes, and is removed if it fails."""
+    target = out.resolve()
+    for source in inputs:
+        root = source.resolve()
+        if target == root or target.is_relative_to(root) or root.is_relative_to(target):
+            raise ValueError(f"--out {out} overlaps the input {source}; write the labels elsewhere")
+    if out.exists() and not force:
+        raise ValueError(f"{out} exists; pass --force to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield temporary
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            out.rename(old / out.name)
+            temporary.rename(out)
+            shutil.rmtree(old)
+        else:
+            temporary.rename(out)
+    except BaseException:
+        shutil.rmtree(temporary, ignore_errors=True)
+        raise
+
+
+def phase_of(frames: np.ndarray, total: int) -> np.ndarray:
+    """Phase index (0 train, 1 val, 2 test) of each frame of a log of ``total`` frames, split 3/5 : 1/5 : 1/5."""
+    return np.searchsorted(np.cumsum(SPLIT_FRACTIONS)[:-1] * total, frames, side="right")
+
+
+def write_rows(path: Path, rows: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, rows, fmt=["%d", "%d", "%.4f", "%.4f"], delimiter="\t")
+
+
+def write_dataset(out: Path, name: str, log: str, rows: np.ndarray, phase: str | None = None,
+                  frames: int | None = None) -> None:
+    """``<out>/<name>{,-2.5hz}/<phase>/<log>.txt``: the whole log in ``phase``, or split by time over ``frames``."""
+    for suffix, every in RATES.items():
+        part = subsample(rows, every)
+        if phase is not None:
+            if len(part):
+                write_rows(out / f"{name}{suffix}" / phase / f"{log}.txt", part)
+            continue
+        phases = phase_of(part[:, 0], frames if frames is not None else int(rows[:, 0].max()) + 1)
+        for index, folder in enumerate(PHASES):
+            if (phases == index).any():
+                write_rows(out / f"{name}{suffix}" / folder / f"{log}.txt", part[phases == index])
+
+
+def track_summary(rows: np.ndarray, rate_hz: float) -> list[dict]:
+    """Per track: first and last frame, points, path length (m) and mean speed (m/s)."""
+    out = []
+    for track in np.unique(rows[:, 1]):
+        part = rows[rows[:, 1] == track]
+        length = float(np.linalg.norm(np.diff(part[:, 2:4], axis=0), axis=1).sum())
+        duration = (part[-1, 0] - part[0, 0]) / rate_hz
+        out.append({"track_id": int(track), "first_frame": int(part[0, 0]), "last_frame": int(part[-1, 0]),
+                    "points": len(part), "length_m": round(length, 3),
+                    "mean_speed_mps": round(length / duration, 3) if duration > 0 else 0.0})
+    return out
+
+
+def write_csv(path: Path, header: tuple[str, ...] | list[str], rows: list) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        writer.writerows(rows)
+
+
+def write_result(folder: Path, log: str, result: LabelResult, rate_hz: float, name: str = "labels",
+                 phase: str | None = None, extra: dict | None = None) -> dict:
+    """Every output of one labelled log into ``folder``; returns the summary written to summary.json."""
+    frames = round((result.last_ns - result.first_ns) * 1e-9 * rate_hz) + 1
+    write_dataset(folder, name, log, result.rows, phase, frames)
+    tracks = track_summary(result.rows, rate_hz)
+    write_csv(folder / "tracks.csv", list(tracks[0]) if tracks else ["track_id"], [list(t.values()) for t in tracks])
+    write_csv(folder / "rejected.csv", REJECTION_COLUMNS, result.rejected)
+    detections = result.detections.copy()
+    columns = list(DETECTION_COLUMNS)
+    table = [[int(r[0]) + result.first_ns, int(r[1]), int(r[2]) + result.first_ns, *r[3:].tolist()] for r in detections]
+    write_csv(folder / "detections.csv", ["time_ns", "frame", "image_ns", *columns[3:]], table)
+    summary = {"log": log, "first_stamp_ns": result.first_ns, "frames": frames, "rate_hz": rate_hz,
+               "seconds": round(result.seconds, 3), "sweeps_per_second": round(result.counts["sweeps"] / result.seconds, 2),
+               "counts": result.counts, **(extra or {})}
+    (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+# --- tracks (and forecasts) in a copy of the bag -----------------------------------------------------
+
+def _marker(stamp: int, frame_id: str, ns: str, marker_id: int, kind: int, points: np.ndarray,
+            colour: tuple[float, float, float, float], scale: float, lifetime_ns: int, text: str = "") -> object:
+    m = rosio.msg
+    centre = points[-1] if kind != 4 else np.zeros(2)  # 4: LINE_STRIP, whose points carry the positions
+    sec, nanosec = divmod(lifetime_ns, 1_000_000_000)
+    return m("visualization_msgs/msg/Marker", header=rosio.header(stamp, frame_id), ns=ns, id=marker_id, type=kind,
+             action=0, pose=rosio.pose(float(centre[0]), float(centre[1]), 0.9 if kind == 3 else 0.0, 0.0),
+             scale=m("geometry_msgs/msg/Vector3", x=scale, y=scale, z=1.8 if kind == 3 else scale),
+             color=m("std_msgs/msg/ColorRGBA", r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
+             lifetime=m("builtin_interfaces/msg/Duration", sec=sec, nanosec=nanosec), frame_locked=False,
+             points=[m("geometry_msgs/msg/Point", x=float(x), y=float(y), z=0.05) for x, y in points] if kind == 4 else [],
+             colors=[], texture_resource="",
+             texture=m("sensor_msgs/msg/CompressedImage", header=rosio.header(stamp, frame_id), format="",
+                       data=np.zeros(0, np.uint8)),
+             uv_coordinates=[], text=text, mesh_resource="",
+             mesh_file=m("visualization_msgs/msg/MeshFile", filename="", data=np.zeros(0, np.uint8)),
+             mesh_use_embedded_materials=False)
+
+
+def track_markers(rows: np.ndarray, first_ns: int, rate_hz: float, frame_id: str = "map", history: int = 20,
+                  forecasts: dict[int, dict[int, np.ndarray]] | None = None) -> list[tuple[int, object]]:
+    """(time, MarkerArray) per frame: a cylinder per track, its last ``history`` positions as a line and,
+    where given, the forecast path of the track (``forecasts[frame][track]`` (T, 2))."""
+    step = round(1e9 / rate_hz)
+    out = []
+    for frame in np.unique(rows[:, 0].astype(np.int64)):
+        stamp = first_ns + int(frame) * step
+        markers = []
+        for track in rows[rows[:, 0] == frame][:, 1].astype(np.int64):
+            path = rows[(rows[:, 1] == track) & (rows[:, 0] <= frame) & (rows[:, 0] > frame - history)][:, 2:4]
+            hue = ((track * 0.618) % 1.0, 0.6, 1.0 - (track * 0.618) % 1.0, 0.9)
+            markers.append(_marker(stamp, frame_id, "tracks", int(track), 3, path, hue, 0.5, 2 * step, str(track)))
+            if len(path) > 1:
+                markers.append(_marker(stamp, frame_id, "history", int(track), 4, path, hue, 0.05, 2 * step))
+            if forecasts is not None and track in forecasts.get(int(frame), {}):
+                future = np.vstack([path[-1:], forecasts[int(frame)][int(track)]])
+                markers.append(_marker(stamp, frame_id, "forecast", int(track), 4, future, (1.0, 0.2, 0.2, 0.9),
+                                       0.08, 2 * step))
+        out.append((stamp, rosio.msg("visualization_msgs/msg/MarkerArray", markers=markers)))
+    return out
+
+
+def copy_bag_with_markers(source: Path, target: Path, topic: str, markers: list[tuple[int, object]]) -> None:
+    """A new bag at ``target``: every message of ``source`` unchanged, plus the MarkerArrays on ``topic``."""
+    store = rosio.typestore()
+    with Reader(source) as reader:
+        if topic in {c.topic for c in reader.connections}:
+            raise ValueError(f"{source}: already has a topic {topic}; choose another with --topics")
+        storage = StoragePlugin.MCAP if any(source.glob("*.mcap")) else StoragePlugin.SQLITE3
+        with Writer(target, version=8, storage_plugin=storage) as writer:
+            connections = {}
+            for c in reader.connections:
+                ext = c.ext
+                assert isinstance(ext, ConnectionExtRosbag2)  # a rosbag2 reader's connections
+                connections[c.id] = writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest,
+                                                          serialization_format=ext.serialization_format,
+                                                          offered_qos_profiles=ext.offered_qos_profiles)
+            out = writer.add_connection(topic, "visualization_msgs/msg/MarkerArray", typestore=store)
+            pending = iter(markers)
+            upcoming = next(pending, None)
+            for connection, time_ns, raw in reader.messages():
+                while upcoming is not None and upcoming[0] <= time_ns:
+                    writer.write(out, upcoming[0], store.serialize_cdr(upcoming[1], "visualization_msgs/msg/MarkerArray"))
+                    upcoming = next(pending, None)
+                writer.write(connections[connection.id], time_ns, raw)
+            while upcoming is not None:
+                writer.write(out, upcoming[0], store.serialize_cdr(upcoming[1], "visualization_msgs/msg/MarkerArray"))
+                upcoming = next(pending, None)

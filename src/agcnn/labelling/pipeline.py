@@ -1,0 +1,261 @@
+"""Bag → world-frame pedestrian tracks: per sweep, detections → frustum clusters → classifier → world → tracker.
+
+``label_bag`` streams the lidar sweeps once (memory stays flat on long logs); every other topic is
+read first (``inputs.read_inputs``). Everything a stage rejects is kept with its reason.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .classifier import ClusterNet, GeometricRule, load_classifier, pedestrian_probability, shape_features, voxelise
+from .clustering import ClusterConfig, best_cluster, cluster_labels
+from .config import Topics
+from .inputs import DetectionStream, LogInputs, read_inputs
+from .projection import ground_points, in_boxes, project
+from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
+from .sync import nearest
+from .tracking import Tracker, TrackerConfig
+from .world import fill_gaps, to_world
+
+CLASSIFIERS = ("cnn", "geometric", "none")
+# times are offsets from LabelResult.first_ns (exact in float64 for 100 days of log)
+DETECTION_COLUMNS = ("sweep_offset_ns", "frame", "image_offset_ns", "camera", "cx", "cy", "w", "h", "score", "x", "y",
+                     "sensor_x", "sensor_y", "probability", "thickness", "width", "height", "points", "pedestrian",
+                     "tracker_id")
+REJECTION_COLUMNS = ("time_ns", "camera", "cx", "cy", "w", "h", "score", "reason")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    max_dt_ms: float = 50.0  # largest gap between a sweep and the camera frame used with it
+    min_score: float = 0.3  # detector confidence below which a box is not used
+    person_class: str = "person"
+    ground_clearance: float = 0.2  # lidar points lower than this above the ground plane are ground (m)
+    max_height: float = 2.6  # and higher than this are not on a pedestrian (m)
+    max_range: float = 40.0  # m from the lidar
+    classifier: str = "cnn"  # "cnn", "geometric" (the PCA rule) or "none" (every cluster is a pedestrian)
+    threshold: float = 0.5  # pedestrian probability of the CNN
+    surface_offset: float | None = None  # m from the visible surface to the body centre; None: the classifier file's
+    max_gap: int = 3  # longest gap of sweeps filled by linear interpolation (G)
+    rate_hz: float = 10.0  # lidar rate: frame numbers are time × rate
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+    def __post_init__(self) -> None:
+        if self.classifier not in CLASSIFIERS:
+            raise ValueError(f"classifier must be one of {CLASSIFIERS}, got {self.classifier!r}")
+
+
+@dataclass
+class LabelResult:
+    rows: np.ndarray  # (R, 4) frame, track id, x, y after gap filling (world frame)
+    detections: np.ndarray  # (D, len(DETECTION_COLUMNS)) every detection that got a cluster
+    rejected: list[tuple]  # REJECTION_COLUMNS per rejected detection
+    first_ns: int  # time of frame 0
+    last_ns: int  # time of the last sweep
+    counts: dict[str, int]
+    seconds: float
+    voxels: torch.Tensor | None = None  # (D, 1, G, G, G) with keep_voxels (classifier training)
+
+
+@dataclass
+class Sweep:
+    """One sweep's candidates: camera, image time, box (4,), score and the cluster's point indices of each."""
+
+    camera: list[int] = field(default_factory=list)
+    image_ns: list[int] = field(default_factory=list)
+    box: list[np.ndarray] = field(default_factory=list)
+    score: list[float] = field(default_factory=list)
+    members: list[np.ndarray] = field(default_factory=list)
+
+
+class Labeller:
+    """The per-sweep stages for one log; ``run`` feeds it every sweep."""
+
+    def __init__(self, inputs: LogInputs, config: LabelConfig, model: ClusterNet | None, rule: GeometricRule | None,
+                 surface_offset: float, keep_voxels: bool = False) -> None:
+        self.inputs, self.config, self.model, self.rule = inputs, config, model, rule
+        self.surface_offset = surface_offset
+        self.keep_voxels = keep_voxels
+        self.sensor = inputs.base_from_lidar[:2, 3]
+        self.tracker = Tracker(config.tracker)
+        self.rejected: list[tuple] = []
+        self.detections: list[np.ndarray] = []
+        self.voxels: list[torch.Tensor] = []
+        self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "points": 0, "nan_points": 0,
+                       "camera_frames_missing": 0}
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+
+    def points(self, cloud: np.ndarray) -> np.ndarray:
+        """Finite, non-ground points below ``max_height`` and within range, in base_link (M, 3)."""
+        finite = np.isfinite(cloud[:, :3]).all(1)
+        self.counts["points"] += len(cloud)
+        self.counts["nan_points"] += int((~finite).sum())
+        T = self.inputs.base_from_lidar
+        xyz = cloud[finite, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        c = self.config
+        reach = np.hypot(xyz[:, 0] - self.sensor[0], xyz[:, 1] - self.sensor[1])
+        return xyz[(xyz[:, 2] > c.ground_clearance) & (xyz[:, 2] < c.max_height) & (reach < c.max_range)]
+
+    def reject(self, t: int, camera: int, boxes: np.ndarray, scores: np.ndarray, reason: str) -> None:
+        """Record boxes of the image at time ``t`` (ns) as rejected for ``reason``."""
+        self.rejected.extend((t, self.inputs.cameras[camera].camera.name, *b, s, reason)
+                             for b, s in zip(boxes.tolist(), scores.tolist()))
+
+    def boxes(self, t: int, index: int, stream: DetectionStream) -> tuple[np.ndarray, np.ndarray, int]:
+        """The usable boxes and scores of the frame nearest the sweep and its time; the others are rejected."""
+        frame = nearest(np.array([t]), stream.times_ns, int(self.config.max_dt_ms * 1e6))[0]
+        if frame < 0:
+            self.counts["camera_frames_missing"] += 1
+            return np.zeros((0, 4)), np.zeros(0), -1
+        boxes, scores, t = stream.boxes[frame], stream.scores[frame], int(stream.times_ns[frame])
+        cam = stream.camera
+        checks = [  # (reason, mask of boxes that fail), in order
+            ("not_" + self.config.person_class, np.array([c != self.config.person_class for c in stream.classes[frame]],
+                                                          dtype=bool).reshape(-1)),
+            ("bad_box_size", (boxes[:, 2] <= 0) | (boxes[:, 3] <= 0)),
+            ("outside_image", (boxes[:, 0] < 0) | (boxes[:, 0] >= cam.width) | (boxes[:, 1] < 0)
+             | (boxes[:, 1] >= cam.height)),
+            ("low_score", scores < self.config.min_score),
+        ]
+        keep = np.ones(len(boxes), dtype=bool)
+        for reason, bad in checks:
+            self.reject(t, index, boxes[keep & bad], scores[keep & bad], reason)
+            keep &= ~bad
+        return boxes[keep], scores[keep], t
+
+    def candidates(self, t: int, points: np.ndarray) -> Sweep:
+        """Each usable box's cluster; a box whose cluster a higher-scoring box already holds is a duplicate
+        (the same person in two cameras)."""
+        views = []  # (camera index, image time, boxes, scores, frustum masks (B, N), foot points (B, 2))
+        for index, stream in enumerate(self.inputs.cameras):
+            boxes, scores, frame_ns = self.boxes(t, index, stream)
+            if len(boxes) == 0:
+                continue
+            cam = stream.camera
+            uv, visible = project(points, cam)
+            bottom = boxes[:, 1] + boxes[:, 3] / 2
+            feet = ground_points(np.column_stack([boxes[:, 0], np.minimum(bottom, cam.height - 1)]), cam)
+            feet[bottom >= cam.height - 1] = np.nan  # cut off by the image border: the feet are not in view
+            views.append((index, frame_ns, boxes, scores, in_boxes(uv, visible, boxes), feet))
+        sweep = Sweep()
+        if not views:
+            return sweep
+        union = np.nonzero(np.any([v[4].any(0) for v in views], axis=0))[0]
+        labels = np.full(len(points), -1)
+        labels[union] = cluster_labels(points[union, :2], self.config.cluster)
+        chosen: list[tuple[float, int, int, np.ndarray, int]] = []  # (score, camera, image time, box, label)
+        for index, frame_ns, boxes, scores, masks, feet in views:
+            for box, score, mask, foot in zip(boxes, scores, masks, feet):
+                label, reason = best_cluster(points[mask], labels[mask], foot, self.sensor, self.config.cluster)
+                if label is None:
+                    self.reject(frame_ns, index, box[None], np.array([score]), reason)
+                else:
+                    chosen.append((float(score), index, frame_ns, box, label))
+        taken: set[int] = set()
+        for score, index, frame_ns, box, label in sorted(chosen, key=lambda c: -c[0]):
+            if label in taken:
+                self.reject(frame_ns, index, box[None], np.array([score]), "duplicate")
+                continue
+            taken.add(label)
+            sweep.image_ns.append(frame_ns)
+            sweep.camera.append(index)
+            sweep.box.append(box)
+            sweep.score.append(score)
+            sweep.members.append(np.nonzero(labels == label)[0])
+        return sweep
+
+    def step(self, t: int, cloud: np.ndarray, topic: str) -> None:
+        if self.last_ns is not None and t <= self.last_ns:
+            raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={self.last_ns} ns")
+        self.first_ns = t if self.first_ns is None else self.first_ns
+        self.last_ns = t
+        self.counts["sweeps"] += 1
+        frame = round((t - self.first_ns) * 1e-9 * self.config.rate_hz)
+        points = self.points(cloud)
+        sweep = self.candidates(t, points)
+        count = len(sweep.camera)
+        if count == 0:
+            self.tracker.step(frame, t * 1e-9, np.zeros((0, 2)))
+            return
+        cluster = np.concatenate([np.full(len(m), i) for i, m in enumerate(sweep.members)])
+        cloud_points = points[np.concatenate(sweep.members)]
+        surface = np.stack([np.median(points[m, :2], axis=0) for m in sweep.members])
+        voxels = voxelise(cloud_points, cluster, surface, self.sensor)
+        ray = surface - self.sensor  # the lidar sees the near side: the centre lies further along the ray
+        centres = surface + self.surface_offset * ray / np.linalg.norm(ray, axis=1, keepdims=True)
+        shape = shape_features(cloud_points, cluster, count)
+        embeddings = None
+        if self.model is not None:
+            probability, embeddings = pedestrian_probability(self.model, voxels)
+            pedestrian = probability >= self.config.threshold
+        else:
+            probability = np.full(count, np.nan)
+            pedestrian = self.rule(shape) if self.rule is not None else np.ones(count, dtype=bool)
+        world = to_world(np.vstack([np.column_stack([centres, np.zeros(count)]), self.inputs.base_from_lidar[:3, 3]]),
+                         np.full(count + 1, t), self.inputs.poses)[:, :2]
+        world, sensor = world[:-1], world[-1]
+        ids = self.tracker.step(frame, t * 1e-9, world[pedestrian],
+                                None if embeddings is None else embeddings[pedestrian])
+        track = np.zeros(count)
+        track[pedestrian] = ids
+        boxes = np.stack(sweep.box)
+        self.detections.append(np.column_stack([np.full(count, t - self.first_ns), np.full(count, frame),
+                                                np.asarray(sweep.image_ns) - self.first_ns, sweep.camera,
+                                                boxes,
+                                                sweep.score, world, np.tile(sensor, (count, 1)), probability, shape,
+                                                [len(m) for m in sweep.members], pedestrian, track]))
+        if self.keep_voxels:
+            self.voxels.append(voxels.to(torch.bool))
+        for i in np.nonzero(~pedestrian)[0]:
+            self.reject(sweep.image_ns[i], sweep.camera[i], boxes[i][None], np.array([sweep.score[i]]),
+                        "classifier" if self.model is not None else "geometric_rule")
+
+    def result(self, seconds: float) -> LabelResult:
+        tracked = self.tracker.rows()
+        rows, interpolated, tracks = fill_gaps(tracked[:, :4], self.config.max_gap)
+        detections = np.concatenate(self.detections) if self.detections else np.zeros((0, len(DETECTION_COLUMNS)))
+        counts = {**self.counts, "detections_used": len(detections), "rejected": len(self.rejected),
+                  "tracks": tracks, "interpolated_points": interpolated, "track_points": len(rows)}
+        reasons: dict[str, int] = {}
+        for row in self.rejected:
+            reasons[row[-1]] = reasons.get(row[-1], 0) + 1
+        counts.update({f"rejected_{k}": v for k, v in sorted(reasons.items())})
+        return LabelResult(rows, detections, self.rejected, self.first_ns or 0, self.last_ns or 0, counts, seconds,
+                           torch.cat(self.voxels) if self.voxels else None)
+
+
+def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,
+              classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True) -> LabelResult:
+    """Run every stage over the bag directory ``bag``; nothing is written."""
+    start = time.perf_counter()
+    topics, config = topics or Topics(), config or LabelConfig()
+    model, rule, offset = None, None, 0.0
+    if config.classifier != "none" or config.surface_offset is None:
+        net, fitted, blob = load_classifier(classifier)
+        model = net if config.classifier == "cnn" else None
+        rule = fitted if config.classifier == "geometric" else None
+        offset = float(blob.get("surface_offset", 0.0))
+    if config.surface_offset is not None:
+        offset = config.surface_offset
+    with BagReader(bag) as reader:
+        inputs = read_inputs(reader, topics)
+        labeller = Labeller(inputs, config, model, rule, offset, keep_voxels)
+        bar = tqdm(reader.messages([topics.lidar]), total=inputs.sweeps, desc="sweeps", unit="sweep",
+                   disable=not progress)
+        for topic, _, message in bar:
+            t = stamp_ns(message.header)
+            where = f"{topic} at t={t} ns"
+            if not inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
+                labeller.counts["sweeps_without_pose"] += 1
+                continue
+            labeller.step(t, read_pointcloud2(message, where), topic)
+    return labeller.result(time.perf_counter() - start)
