@@ -4,6 +4,7 @@ import torch
 from conftest import write_rows
 
 from agcnn.data import (
+    PHASES,
     DataError,
     batch_order,
     cut_scenes,
@@ -160,3 +161,101 @@ def test_world_coordinates_survive_loading_batching_and_evaluation(tmp_path, dat
     metrics = [evaluate(network_forecaster(model, num_samples=0), s, seeds=(0,)) for s in (near, far)]
     for name in ("ade", "fde", "nll", "position_nll"):
         assert metrics[1][name] == pytest.approx(metrics[0][name], abs=1e-4), name
+
+
+def test_reader_takes_comments_one_header_and_commas(tmp_path):
+    plain = tmp_path / "plain.txt"
+    plain.write_text("0\t1\t1.0\t2.0\n0\t2\t3.0\t4.0\n10\t1\t1.5\t2.0\n")
+    expected = read_trajectory_file(plain)
+    variants = {
+        "comments.txt": "# recorded 2024-05-01\n0 1 1.0 2.0  # first\n\n0 2 3.0 4.0\n# 0 3 9 9\n10 1 1.5 2.0\n",
+        "header.txt": "frame\tped_id\tx\ty\n0\t1\t1.0\t2.0\n0\t2\t3.0\t4.0\n10\t1\t1.5\t2.0\n",
+        "reordered.csv": "# x first\nx, y, ped, frame\n1.0, 2.0, 1, 0\n3.0, 4.0, 2, 0\n1.5, 2.0, 1, 10\n",
+        "crlf.csv": "frame,ped_id,x,y\r\n0,1,1.0,2.0\r\n0,2,3.0,4.0\r\n10,1,1.5,2.0\r\n",
+        "latin1-comment.txt": "# caf\xe9\n0 1 1.0 2.0\n0 2 3.0 4.0\n10 1 1.5 2.0\n",
+    }
+    for name, text in variants.items():
+        path = tmp_path / name
+        path.write_bytes(text.encode("latin-1"))
+        assert np.array_equal(read_trajectory_file(path), expected), name
+
+
+@pytest.mark.parametrize("text, message", [
+    ("frame ped_id x y\nframe ped_id x y\n0 1 1 1\n", "bad.txt:2: not a number"),  # only one header
+    ("frame ped x z\n0 1 1 1\n", r"bad.txt:1: header .* unknown \['z'\]"),
+    ("frame,ped_id,x,y\n0,1,1,1\n0 2 1 1\n", "bad.txt:3: expected 4 columns"),  # the separator is the file's
+    ("0 1 1 1\n0 2 1 \xff\n", "bad.txt:2: not UTF-8 text \\(byte 0xff at column 7\\)"),
+])
+def test_reader_errors_name_file_and_line(tmp_path, text, message):
+    path = tmp_path / "bad.txt"
+    path.write_bytes(text.encode("latin-1"))
+    with pytest.raises(DataError, match=message):
+        read_trajectory_file(path)
+
+
+def test_reader_reads_agcnn_predicts_own_csv(tmp_path):
+    from agcnn.cli import main
+
+    assert main(["predict", "--samples", "3", "--out", str(tmp_path / "out")]) == 0
+    csv_path = next(tmp_path.glob("out*.csv"))
+    rows = read_trajectory_file(csv_path)  # the 'point' rows: 4 pedestrians × 12 future frames
+    assert rows.shape == (4 * 12, 4)
+    summary = __import__("json").loads(next(tmp_path.glob("out*.json")).read_text())
+    point = np.asarray(summary["point"])  # (N, 12, 2), pedestrians in ped_ids order
+    for i, pid in enumerate(summary["ped_ids"]):
+        mine = rows[rows[:, 1] == pid]
+        assert np.allclose(mine[np.argsort(mine[:, 0]), 2:], point[i], atol=1e-4)
+
+
+def test_directories_named_txt_are_skipped_and_refused_by_the_reader(tmp_path):
+    folder = tmp_path / "zara1" / "test"
+    (folder / "a.txt").mkdir(parents=True)
+    with pytest.raises(DataError, match="holds no .txt files"):
+        load_split(tmp_path, "zara1", "test")
+    with pytest.raises(DataError, match="a.txt: is a directory"):
+        read_trajectory_file(folder / "a.txt")
+    write_rows(folder / "b.txt", [(10 * f, p, 0.4 * f, float(p)) for f in range(20) for p in (1, 2)])
+    assert len(load_split(tmp_path, "zara1", "test")) == 1
+
+
+def _walk(frames):
+    return [(f, p, 0.04 * f, float(p)) for f in frames for p in (1, 2)]
+
+
+def test_uneven_frame_ids_warn_with_file_and_frames_and_strict_cuts_at_holes(tmp_path):
+    frames = list(range(0, 200, 10)) + list(range(960, 1160, 10))  # a 7.6 s hole between 190 and 960
+    path = write_rows(tmp_path / "hole.txt", _walk(frames))
+    with pytest.warns(UserWarning, match=r"hole.txt: uneven frame ids: 1 hole\(s\) \(frames 190-960\)"):
+        standard = load_files([path], obs_len=8, pred_len=12)
+    assert len(standard) == 21  # 40 unique frames, windows of 20 walk straight across the hole
+    strict = load_files([path], obs_len=8, pred_len=12, strict=True)
+    assert len(strict) == 2 and strict.first_frames.tolist() == [0.0, 960.0]  # one window each side
+    jitter = write_rows(tmp_path / "jitter.txt", _walk([0, 10, 20, 31, 40, 50, 60, 70]))
+    with pytest.warns(UserWarning, match=r"jitter.txt: .*2 jittered frame id\(s\) \(frames 20-31, 31-40\)"):
+        load_files([jitter], obs_len=2, pred_len=2)
+    change = write_rows(tmp_path / "rate.txt", _walk(list(range(0, 100, 10)) + list(range(106, 160, 6))))
+    with pytest.warns(UserWarning, match=r"rate.txt: .*frame step 6 instead of 10 over frames 106-154"):
+        load_files([change], obs_len=2, pred_len=2)
+    assert len(load_files([change], obs_len=2, pred_len=2, strict=True)) == 7  # windows of 4 frames at step 10 only
+
+
+def test_even_files_load_without_warnings(tmp_path, recwarn):
+    load_files([write_rows(tmp_path / "even.txt", _walk(range(0, 200, 10)))], obs_len=8, pred_len=12)
+    assert not [w for w in recwarn if "uneven" in str(w.message)]
+
+
+def test_strict_frames_flag_reaches_training_data(tmp_path, monkeypatch):
+    import agcnn.data
+    from agcnn.cli import main
+
+    monkeypatch.setattr(agcnn.data, "STRICT_FRAMES", False)  # restored after the flag sets it
+    rows = [(f, p, 0.04 * f + p, float(p)) for f in list(range(0, 300, 10)) + list(range(900, 1200, 10)) for p in (1, 2)]
+    for phase in PHASES:
+        write_rows(tmp_path / "data" / "zara1" / phase / "walk.txt", rows)
+    with pytest.warns(UserWarning, match="1 hole"):
+        assert main(["train", "--data", str(tmp_path / "data"), "--splits", "zara1", "--head", "deterministic",
+                     "--epochs", "1", "--alpha", "0.5", "--out", str(tmp_path / "runs"), "--strict-frames"]) == 0
+    meta = torch.load(tmp_path / "runs" / "zara1-deterministic" / "final.pt", weights_only=True)
+    strict = load_split(tmp_path / "data", "zara1", "train", strict=True)
+    assert len(strict) == 22 and len(load_split(tmp_path / "data", "zara1", "train", strict=False)) == 41
+    assert meta["test"]["scenes"] == 22

@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from . import __version__
+from . import data as data_loading
 from .checkpoint import DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, DataError, load_split, resolve_data_root
 
@@ -69,6 +70,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     from .pipeline import train_and_ship
 
     torch.set_num_threads(args.threads)
+    data_loading.STRICT_FRAMES = args.strict_frames
     root = resolve_data_root(args.data)
     for split in args.splits:
         train_and_ship(
@@ -97,6 +99,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from .report import evaluate_table, format_table
 
     torch.set_num_threads(args.threads)
+    data_loading.STRICT_FRAMES = args.strict_frames
     root = resolve_data_root(args.data)
     results = evaluate_table(
         root,
@@ -255,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="start over even if a run directory exists")
     p.add_argument("--limit-scenes", type=int, help="use only the first scenes (smoke tests)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--strict-frames", action="store_true",
+                   help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="Table 1: baselines, Social-STGCNN weights and our models on ETH/UCY")
@@ -267,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampler", choices=["mc", "qmc"], default="mc")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--strict-frames", action="store_true",
+                   help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")

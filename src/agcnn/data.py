@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import torch
 SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 PHASES = ("train", "val", "test")
 DATA_ENV = "AGCNN_DATA"
+STRICT_FRAMES = False  # load_files' default: the standard windowing (the CLI's --strict-frames sets it)
 
 
 class DataError(ValueError):
@@ -37,37 +39,127 @@ def resolve_data_root(data: str | os.PathLike | None) -> Path:
     return path
 
 
-def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
-    """Read a ``frame ped_id x y`` file (tab or whitespace separated) into a (rows, 4) float64 array.
+COLUMNS = {"frame": "frame", "ped_id": "ped_id", "ped": "ped_id", "id": "ped_id", "track_id": "ped_id",
+           "pedestrian": "ped_id", "x": "x", "y": "y", "sample": "sample"}  # header names → columns
 
-    Rejects wrong column counts, non-numbers, non-finite values and duplicate
-    (frame, ped_id) rows with an error naming the file and line.
+
+def _header(fields: list[str], where: str) -> dict[str, int] | None:
+    """Column indices of a header line (None: the line holds numbers); errors on unknown or missing names."""
+    def number(text: str) -> bool:
+        try:
+            float(text)
+        except ValueError:
+            return False
+        return True
+
+    if any(number(f) for f in fields):
+        return None
+    names = [COLUMNS.get(f.lower()) for f in fields]
+    unknown = [f for f, n in zip(fields, names) if n is None]
+    if unknown or len(set(names)) != len(names) or not {"frame", "ped_id", "x", "y"} <= set(names):
+        raise DataError(f"{where}: header {fields} must name each of frame, ped_id, x, y once (and may add "
+                        f"'sample', as agcnn predict writes)" + (f"; unknown {unknown}" if unknown else ""))
+    return {name: i for i, name in enumerate(names) if name is not None}
+
+
+def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
+    """Read a ``frame ped_id x y`` file into a (rows, 4) float64 array.
+
+    Columns are tab/whitespace or comma separated (decided by the first row); ``#`` starts a
+    comment; the first row may be a header naming the columns (``frame``, ``ped_id`` or ``ped``/
+    ``id``/``track_id``, ``x``, ``y``, optionally ``sample``): with a ``sample`` column, as
+    ``agcnn predict`` writes its CSV, only the ``point`` rows are read. Rejects non-UTF-8 bytes,
+    wrong column counts, non-numbers, non-finite values and duplicate (frame, ped_id) rows with a
+    ``DataError`` naming the file and line.
     """
+    path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not a trajectory file")
+    try:
+        lines = path.read_bytes().split(b"\n")
+    except OSError as error:
+        raise DataError(f"{path}: cannot read: {error.strerror or error}") from None
     rows: list[list[float]] = []
     keys: dict[tuple[float, float], int] = {}
-    with open(path, encoding="utf-8") as handle:
-        for lineno, line in enumerate(handle, start=1):
-            fields = line.split()
-            if not fields:
+    columns: dict[str, int] | None = None
+    comma: bool | None = None
+    for lineno, raw in enumerate(lines, start=1):
+        where = f"{path}:{lineno}"
+        try:
+            line = raw.split(b"#", 1)[0].decode("utf-8").strip()  # a comment may hold any bytes
+        except UnicodeDecodeError as error:
+            raise DataError(f"{where}: not UTF-8 text (byte 0x{raw[error.start]:02x} at column {error.start + 1})") from None
+        if not line:
+            continue
+        if comma is None:
+            comma = "," in line
+            fields = [f.strip() for f in line.split(",")] if comma else line.split()
+            columns = _header(fields, where)
+            if columns is not None:
                 continue
-            if len(fields) != 4:
-                raise DataError(f"{path}:{lineno}: expected 4 columns 'frame ped_id x y', got {len(fields)}")
-            try:
-                values = [float(v) for v in fields]
-            except ValueError:
-                raise DataError(f"{path}:{lineno}: not a number in {line.strip()!r}") from None
-            if not all(math.isfinite(v) for v in values):
-                raise DataError(f"{path}:{lineno}: non-finite value in {line.strip()!r}")
-            key = (values[0], values[1])
-            if key in keys:
-                raise DataError(
-                    f"{path}:{lineno}: duplicate row for frame {fields[0]} ped {fields[1]} (first at line {keys[key]})"
-                )
-            keys[key] = lineno
-            rows.append(values)
+        fields = [f.strip() for f in line.split(",")] if comma else line.split()
+        expected = 4 if columns is None else len(columns)
+        if len(fields) != expected:
+            names = "frame ped_id x y" if columns is None else " ".join(columns)
+            raise DataError(f"{where}: expected {expected} columns '{names}', got {len(fields)}")
+        if columns is not None:
+            if "sample" in columns and fields[columns["sample"]] != "point":
+                continue  # a sampled future of agcnn predict's CSV, not a trajectory row
+            fields = [fields[columns[name]] for name in ("frame", "ped_id", "x", "y")]
+        try:
+            values = [float(v) for v in fields]
+        except ValueError:
+            raise DataError(f"{where}: not a number in {line!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise DataError(f"{where}: non-finite value in {line!r}")
+        key = (values[0], values[1])
+        if key in keys:
+            raise DataError(f"{where}: duplicate row for frame {fields[0]} ped {fields[1]} (first at line {keys[key]})")
+        keys[key] = lineno
+        rows.append(values)
     if not rows:
         raise DataError(f"{path}: file holds no trajectory rows")
     return np.asarray(rows, dtype=np.float64)
+
+
+class FrameWarning(UserWarning):
+    """A file's frame ids are not evenly spaced: holes, jitter or a change of the frame step."""
+
+
+def frame_steps(frames: np.ndarray) -> tuple[float, np.ndarray]:
+    """The nominal frame step (the most common gap between unique frame ids) and which gaps (F - 1,) equal it."""
+    gaps = np.diff(frames)
+    if not len(gaps):
+        return 1.0, np.ones(0, dtype=bool)
+    values, counts = np.unique(gaps, return_counts=True)
+    nominal = float(values[counts.argmax()])
+    return nominal, np.isclose(gaps, nominal, rtol=1e-6, atol=0.0)
+
+
+def frame_irregularities(frames: np.ndarray, limit: int = 3) -> list[str]:
+    """Plain-language notes on uneven unique frame ids (F,): holes (a gap that is a multiple of the
+    nominal step), a change of the step (3+ equal gaps of another size in a row) and jittered ids (others)."""
+    nominal, regular = frame_steps(frames)
+    gaps = np.diff(frames)
+    ratio = gaps / nominal
+    hole = ~regular & (ratio > 1.5) & np.isclose(ratio, np.round(ratio), rtol=0.0, atol=1e-3)
+    odd = ~regular & ~hole
+    same_as_next = np.append(np.isclose(gaps[1:], gaps[:-1], rtol=1e-6, atol=0.0), False)
+    run = odd & (same_as_next | np.insert(same_as_next[:-1], 0, False))  # part of a run of equal odd gaps
+    notes = []
+    for kind, where in (("hole", hole), ("jittered frame id", odd & ~run)):
+        index = np.nonzero(where)[0]
+        if len(index):
+            spans = ", ".join(f"{frames[i]:g}-{frames[i + 1]:g}" for i in index[:limit])
+            more = f" and {len(index) - limit} more" if len(index) > limit else ""
+            notes.append(f"{len(index)} {kind}(s) (frames {spans}{more})")
+    continues = run[1:] & same_as_next[:-1]  # gap i + 1 carries on the run of gap i
+    for begin in np.nonzero(run & ~np.insert(continues, 0, False))[0][:limit]:
+        end = begin
+        while end < len(continues) and continues[end]:
+            end += 1
+        notes.append(f"frame step {gaps[begin]:g} instead of {nominal:g} over frames {frames[begin]:g}-{frames[end + 1]:g}")
+    return notes
 
 
 @dataclass
@@ -122,13 +214,14 @@ class SceneSet:
 
 
 def cut_scenes(
-    data: np.ndarray, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2
+    data: np.ndarray, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2, strict: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Cut one file's rows into windows of consecutive unique frames.
 
     Returns positions (P, T, 2), scene sizes (S,), ped ids (P,), first frame (S,).
     A window starts at every unique frame; a pedestrian belongs to it when it
-    has a row in each of its T frames.
+    has a row in each of its T frames. ``strict``: a window must also step by the
+    file's nominal frame step throughout (no hole, jitter or other step inside).
     """
     seq_len = obs_len + pred_len
     frames, frame_idx = np.unique(data[:, 0], return_inverse=True)
@@ -143,6 +236,9 @@ def cut_scenes(
     # full[p, w]: pedestrian p is present in every frame of window w
     counts = np.concatenate([np.zeros((len(peds), 1), dtype=np.int64), np.cumsum(present, axis=1)], axis=1)
     full = (counts[:, seq_len:] - counts[:, :num_windows]) == seq_len
+    if strict:
+        uneven = np.concatenate([[0], np.cumsum(~frame_steps(frames)[1])])
+        full &= (uneven[seq_len - 1 :] - uneven[: num_windows]) == 0
     per_window = full.sum(axis=0)
     windows = np.nonzero(per_window >= min_peds)[0]
     ped_of, win_of = np.nonzero(full[:, windows].T)[::-1]  # window-major, ped id order inside
@@ -152,13 +248,19 @@ def cut_scenes(
     return positions, per_window[windows], peds[ped_of], frames[windows]
 
 
-def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds: int = 2) -> SceneSet:
-    """Read and cut several trajectory files into one ``SceneSet``."""
+def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds: int = 2,
+               strict: bool | None = None) -> SceneSet:
+    """Read and cut several trajectory files into one ``SceneSet``; warns (``FrameWarning``) about uneven
+    frame ids. ``strict`` (default ``STRICT_FRAMES``): windows are cut at them (see ``cut_scenes``)."""
+    strict = STRICT_FRAMES if strict is None else strict
     chunks, sizes, ids, firsts, files = [], [], [], [], []
     for path in paths:
-        positions, scene_sizes, ped_ids, first_frames = cut_scenes(
-            read_trajectory_file(path), obs_len, pred_len, min_peds
-        )
+        data = read_trajectory_file(path)
+        notes = frame_irregularities(np.unique(data[:, 0]))
+        if notes:
+            policy = "windows are cut there (strict)" if strict else "standard windows span them (--strict-frames cuts)"
+            warnings.warn(f"{path}: uneven frame ids: {'; '.join(notes)}; {policy}", FrameWarning, stacklevel=2)
+        positions, scene_sizes, ped_ids, first_frames = cut_scenes(data, obs_len, pred_len, min_peds, strict)
         chunks.append(positions)
         sizes.append(scene_sizes)
         ids.append(ped_ids)
@@ -179,22 +281,24 @@ def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds
 
 
 def split_files(root: str | os.PathLike, split: str, phase: str) -> list[Path]:
-    """The sorted ``.txt`` files of ``<root>/<split>/<phase>``; errors if the folder is missing or empty."""
+    """The sorted ``.txt`` files of ``<root>/<split>/<phase>`` (folders named ``*.txt`` are skipped); errors if
+    the folder is missing or holds none."""
     folder = Path(root) / split / phase
     if not folder.is_dir():
         raise DataError(f"missing split folder {folder} (expected <data>/<split>/{{train,val,test}}/*.txt)")
-    files = sorted(folder.glob("*.txt"))
+    files = sorted(p for p in folder.glob("*.txt") if p.is_file())
     if not files:
         raise DataError(f"split folder {folder} holds no .txt files")
     return files
 
 
 def load_split(
-    root: str | os.PathLike, split: str, phase: str, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2
+    root: str | os.PathLike, split: str, phase: str, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2,
+    strict: bool | None = None,
 ) -> SceneSet:
     """Load ``<root>/<split>/<phase>`` as scenes; an empty result is an error."""
     files = split_files(root, split, phase)
-    scenes = load_files(files, obs_len, pred_len, min_peds)
+    scenes = load_files(files, obs_len, pred_len, min_peds, strict)
     if len(scenes) == 0:
         raise DataError(
             f"{Path(root) / split / phase}: no scene with {min_peds}+ pedestrians over {obs_len + pred_len} frames"
