@@ -45,3 +45,25 @@ def sampled_constant_velocity(
     steps = torch.arange(1, pred_len + 1, dtype=obs.dtype)
     future = obs[None, :, :, -1:] + factors * velocity[None] * steps[None, None, None, :, None]
     return future.transpose(2, 3)
+
+
+def speed_spread_constant_velocity(
+    obs: torch.Tensor,
+    pred_len: int,
+    num_samples: int,
+    scale: float = 1.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """K constant-velocity futures whose velocity is the last displacement plus ``scale`` · s ⊙ ε, ε ~ N(0, I),
+    s the per-axis standard deviation of the pedestrian's own observed displacements.
+
+    Returns (K, B, T_pred, N, 2). No learning: a walker whose pace or heading varied while observed gets a
+    wider fan of futures, a steady one a narrow fan.
+    """
+    steps_observed = obs.diff(dim=2)  # (B, N, T_obs - 1, 2)
+    spread = steps_observed.std(dim=2, keepdim=True)  # (B, N, 1, 2)
+    velocity = steps_observed[:, :, -1:]
+    noise = torch.randn((num_samples, *velocity.shape), generator=generator)
+    steps = torch.arange(1, pred_len + 1, dtype=obs.dtype)
+    future = obs[None, :, :, -1:] + (velocity + scale * spread * noise) * steps[None, None, None, :, None]
+    return future.transpose(2, 3)

@@ -123,7 +123,7 @@ def throughput(model: AttentionalGCNN, scenes: SceneSet, num_samples: int, batch
             batch = make_batch(scenes, indices)
             raw = run_network(model, batch.obs, batch.mask)
             if model.config.head == "probabilistic":
-                sample_forecast(raw, batch.obs, num_samples, generator=generator)
+                sample_forecast(raw, batch.obs, num_samples, model.config, generator=generator)
     seconds = time.perf_counter() - start
     return {"scenes": len(scenes), "pedestrians": scenes.num_peds, "seconds": seconds,
             "scenes_per_second": len(scenes) / seconds, "batch_size": batch_size}

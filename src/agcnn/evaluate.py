@@ -17,8 +17,15 @@ import torch
 
 from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
-from .forecast import point_forecast, run_network, sample_forecast
-from .gaussian import StepGaussians, mahalanobis_squared, position_covariance, position_nll, region_probability
+from .forecast import point_forecast, position_moments, run_network, sample_forecast
+from .gaussian import (
+    StepGaussians,
+    gaussian_nll,
+    mahalanobis_squared,
+    position_covariance,
+    position_nll,
+    region_probability,
+)
 from .metrics import MetricSums, ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
 from .model import AttentionalGCNN
 
@@ -35,55 +42,71 @@ class Forecast:
 Forecaster = Callable[[Batch, torch.Generator], Forecast]
 
 
-def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str = "mc") -> Forecaster:
+def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: str | None = None) -> Forecaster:
     """Wrap a trained network: deterministic head → point; probabilistic → μ path, samples and NLL.
 
-    ``num_samples=0`` skips sampling (validation during training). The model's
-    ``position_scale`` (post-hoc recalibration, see ``coverage_scales``) multiplies the
-    position covariances, and its square root the samples' deviations from the μ path.
+    ``num_samples=0`` skips sampling (validation during training); ``sampler`` None: the model's own
+    (``ModelConfig.sampler``). The model's ``position_scale`` (post-hoc recalibration, see
+    ``coverage_scales``) multiplies the position covariances, and its square root the samples'
+    deviations from the μ path. The step NLL exists only for a head of step Gaussians.
     """
     model.eval()
-    pred_len = model.config.pred_len
-    correlation = model.config.step_correlation
-    scale = model.config.position_scale
-    position_scale = None if scale is None else torch.tensor(scale)
+    config = model.config
+    pred_len = config.pred_len
+    sampler = sampler or config.sampler
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         with torch.inference_mode():
             raw = run_network(model, batch.obs, batch.mask)
             point = point_forecast(raw, batch.obs)
-            if model.config.head == "deterministic":
+            if config.head == "deterministic":
                 return Forecast(point=point)
-            samples = (sample_forecast(raw, batch.obs, num_samples, sampler, generator, correlation)
-                       if num_samples else None)
+            samples = sample_forecast(raw, batch.obs, num_samples, config, sampler, generator) if num_samples else None
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
-            gaussians = StepGaussians.from_raw(raw)
-            position_cov = position_covariance(gaussians, correlation)
-            if position_scale is not None:
-                position_cov = position_cov * position_scale[None, :, None, None, None]
-                if samples is not None:
-                    samples = point + position_scale.sqrt()[:, None, None] * (samples - point)
-            return Forecast(point=point, samples=samples, nll=gaussians.nll(truth_steps), position_cov=position_cov,
-                            position_nll=position_nll(gaussians, truth_steps.cumsum(dim=1), position_cov))
+            mean, position_cov = position_moments(raw, config)
+            step_nll = StepGaussians.from_raw(raw).nll(truth_steps) if config.uncertainty == "steps" else None
+            return Forecast(point=point, samples=samples, nll=step_nll, position_cov=position_cov,
+                            position_nll=gaussian_nll(truth_steps.cumsum(dim=1) - mean, position_cov))
 
     return forecast
 
 
-def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20, window: int = 1) -> Forecaster:
-    """``linear``, ``cv`` (constant velocity: the mean of the last ``window`` displacements) or ``cv-sampled``
-    (K scaled-velocity futures)."""
+SAMPLED_BASELINES = {"cv-sampled": baselines.sampled_constant_velocity,
+                     "cv-spread": baselines.speed_spread_constant_velocity}
+BASELINE_SCALES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, 2.0)  # the spreads a sampled baseline is chosen from
+
+
+def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20, window: int = 1,
+                        scale: float | None = None) -> Forecaster:
+    """``linear``, ``cv`` (constant velocity: the mean of the last ``window`` displacements), ``cv-sampled``
+    (K futures, each velocity axis scaled by 1 + ``scale``·ε) or ``cv-spread`` (K futures, velocity plus
+    ``scale`` × the pedestrian's observed per-axis speed spread × ε); ``scale`` None: each sampler's default."""
+    sampler = SAMPLED_BASELINES.get(name)
+    if name not in ("linear", "cv") and sampler is None:
+        raise ValueError(f"unknown baseline {name!r}")
+    spread = {} if scale is None else {"scale": scale}
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         if name == "linear":
             return Forecast(point=baselines.linear(batch.obs, pred_len))
-        if name == "cv":
-            return Forecast(point=baselines.constant_velocity(batch.obs, pred_len, window))
-        if name == "cv-sampled":
-            samples = baselines.sampled_constant_velocity(batch.obs, pred_len, num_samples, generator=generator)
-            return Forecast(point=baselines.constant_velocity(batch.obs, pred_len), samples=samples)
-        raise ValueError(f"unknown baseline {name!r}")
+        point = baselines.constant_velocity(batch.obs, pred_len, window)
+        if sampler is None:
+            return Forecast(point=point)
+        return Forecast(point=point, samples=sampler(batch.obs, pred_len, num_samples, generator=generator, **spread))
 
     return forecast
+
+
+def fit_baseline_scale(name: str, scenes: SceneSet, num_samples: int = 20,
+                       scales: tuple[float, ...] = BASELINE_SCALES) -> tuple[float, dict[str, float]]:
+    """The spread of a sampled baseline with the lowest best-of-N (per pedestrian) ADE + FDE on ``scenes``
+    (validation), and that score for every candidate: the baseline gets the same selection as a model."""
+    scores = {}
+    for scale in scales:
+        metrics = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples, scale=scale), scenes, seeds=(0,))
+        scores[f"{scale:g}"] = metrics["bon_ped_ade"] + metrics["bon_ped_fde"]
+    best = min(scales, key=lambda s: scores[f"{s:g}"])
+    return best, scores
 
 
 def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: int) -> dict[str, float]:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .forecast import run_network
+from .forecast import position_gaussians, run_network
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
@@ -50,10 +50,13 @@ class EndToEnd(nn.Module):
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
             return path.double() + origin
-        if self.noise_factor is not None:
-            normal = apply_noise_factor(normal, self.noise_factor)
-        steps = StepGaussians.from_raw(raw).transform(normal)  # (K, T, N, 2)
-        samples = (last[None] + steps.cumsum(1)).transpose(1, 2)
+        if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
+            offsets = position_gaussians(raw).transform(normal[:, :1].expand_as(normal))  # (K, T, N, 2)
+        else:
+            if self.noise_factor is not None:
+                normal = apply_noise_factor(normal, self.noise_factor)
+            offsets = StepGaussians.from_raw(raw).transform(normal).cumsum(1)
+        samples = (last[None] + offsets).transpose(1, 2)
         if self.sample_spread is not None:
             samples = path + self.sample_spread * (samples - path)
         return path.double() + origin, samples.double() + origin, raw

@@ -10,13 +10,15 @@ step's Gaussian as it is and changes only how the steps add up to positions.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch.nn.functional import softplus
 
-SAMPLERS = ("mc", "qmc")
+SAMPLERS = ("mc", "qmc", "quantized")
 _LOG_2PI = math.log(2 * math.pi)
 
 
@@ -181,6 +183,12 @@ def standard_normal(
     sequence over its T × 2 dimensions, moved by a random shift (mod 1) of that
     pedestrian's own (Cranley–Patterson rotation: unbiased, and pedestrians stay
     independent), mapped through the inverse normal CDF.
+
+    For ``quantized`` the K draws are the K centres of an optimal quantizer of the 2-D standard
+    normal (``quantizer``), turned by one random angle per scene (the leading dimensions) and shared
+    by every step and pedestrian of that scene: a joint design for models whose samples move along one
+    latent per pedestrian (``ModelConfig.uncertainty="positions"``), where it covers the Gaussian with
+    K points far more evenly than K random draws do.
     """
     if sampler == "mc":
         return torch.randn((num_samples, *shape), generator=generator)
@@ -193,7 +201,26 @@ def standard_normal(
         uniform = ((points.reshape(num_samples, *([1] * (len(lead) + 1)), dim) + shift) % 1.0).clamp(1e-7, 1 - 1e-7)
         normal = (math.sqrt(2.0) * torch.erfinv(2.0 * uniform - 1.0)).float()  # (K, ..., N, T * 2)
         return normal.reshape(num_samples, *lead, peds, steps, two).transpose(-3, -2)
+    if sampler == "quantized":
+        *lead, steps, peds, two = shape
+        angle = torch.rand(lead, generator=generator, dtype=torch.float64) * (2 * math.pi)
+        cos, sin = angle.cos()[None], angle.sin()[None]  # (1, *lead)
+        x, y = (axis.view(num_samples, *([1] * len(lead))) for axis in quantizer(num_samples).double().unbind(-1))
+        turned = torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)  # (K, *lead, 2)
+        return turned.float()[..., None, None, :].expand(num_samples, *lead, steps, peds, two)
     raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
+
+
+@functools.lru_cache(maxsize=8)
+def quantizer(count: int, draws: int = 100_000, seed: int = 0) -> torch.Tensor:
+    """(count, 2) centres of a ``count``-point quantizer of the 2-D standard normal: the k-means centres
+    (scikit-learn) of ``draws`` seeded draws, the points that minimise the expected squared distance from a
+    draw to the nearest of them."""
+    from sklearn.cluster import KMeans
+
+    points = np.random.default_rng(seed).standard_normal((draws, 2))
+    centres = KMeans(count, n_init=4, random_state=seed).fit(points).cluster_centers_
+    return torch.from_numpy(centres - centres.mean(axis=0)).float()
 
 
 def sample_displacements(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from .forecast import position_gaussians
 from .gaussian import StepGaussians, position_nll
 
 
@@ -34,6 +35,12 @@ def gaussian_position_nll_loss(raw: torch.Tensor, target: torch.Tensor, mask: to
     """NLL of the true positions, as (B, T, N, 2) offsets from the last observation, under the running
     sums of the step Gaussians: fits the position uncertainty a planner uses (not in the paper)."""
     return _scene_mean(position_nll(StepGaussians.from_raw(_real(raw, mask)), _real(target, mask)), mask)
+
+
+def position_gaussian_nll_loss(raw: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """NLL of the true positions, as (B, T, N, 2) offsets from the last observation, for a head whose
+    Gaussians are of the positions themselves (``ModelConfig.uncertainty="positions"``)."""
+    return _scene_mean(position_gaussians(_real(raw, mask)).nll(_real(target, mask)), mask)
 
 
 def cde_loss(

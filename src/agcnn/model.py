@@ -15,14 +15,20 @@ for the official weights.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from itertools import pairwise
 
 import torch
 from torch import nn
 
+from .gaussian import SAMPLERS
+
 HEADS = ("probabilistic", "deterministic")
 LAYOUTS = ("transpose", "reference")
+FRAMES = ("world", "heading")
+UNCERTAINTIES = ("steps", "positions")
+VELOCITY_ESTIMATES = ("last", "lsq")
 OUT_CHANNELS = 5  # μx, μy, log σx, log σy, atanh ρ; the deterministic head is trained on (μx, μy) alone
 
 
@@ -39,6 +45,18 @@ class ModelConfig:
     dropout: float = 0.0
     velocity_prior: bool = True  # add the last observed displacement to every predicted step's mean (not in the paper)
     layout: str = "transpose"  # ST-GCNN → TXP hand-over: "transpose" (time becomes channels) or "reference"
+    # "heading": every pedestrian's inputs and outputs in its own frame, x along its observed velocity, so the
+    # network learns deviations from walking straight on, not absolute directions (not in the paper)
+    frame: str = "world"
+    # velocity behind the prior and the heading frame: the "last" displacement, or the least-squares slope
+    # of the observed positions ("lsq": robust to sensor noise at high rates)
+    velocity_estimate: str = "last"
+    # probabilistic head: Gaussians of each step's displacement ("steps", the paper) or of each predicted
+    # position ("positions": samples move along one latent shared by the steps, so the marginals the NLL fits
+    # are exactly the samples')
+    uncertainty: str = "steps"
+    width: int = OUT_CHANNELS  # ST-GCNN channels; above 5 a linear map per step and pedestrian gives the 5 outputs
+    sampler: str = "mc"  # probabilistic head: how its samples are drawn unless the caller says (gaussian.SAMPLERS)
     # probabilistic head: AR(1) correlation of the sampling noise across steps, fit on validation after
     # training (gaussian.correlate_steps; 0: independent steps, as Social-STGCNN samples); not a weight
     step_correlation: float = 0.0
@@ -47,10 +65,24 @@ class ModelConfig:
     position_scale: tuple[float, ...] | None = None
 
     def __post_init__(self):
+        for name, choices in (("head", HEADS), ("layout", LAYOUTS), ("frame", FRAMES),
+                              ("velocity_estimate", VELOCITY_ESTIMATES), ("uncertainty", UNCERTAINTIES),
+                              ("sampler", SAMPLERS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < OUT_CHANNELS:
+            raise ValueError(f"width must be an integer of at least {OUT_CHANNELS}, got {self.width!r}")
+        # a checkpoint's config comes from a file: a bad field must fail here, naming it, not in a Cholesky later
+        if isinstance(self.step_correlation, bool) or not isinstance(self.step_correlation, (int, float)) \
+                or not 0.0 <= self.step_correlation < 1.0:  # also false for NaN
+            raise ValueError(f"step_correlation must be a number in [0, 1), got {self.step_correlation!r}")
         if self.position_scale is not None:
-            scale = tuple(float(s) for s in self.position_scale)  # a checkpoint's JSON-like dict holds a list
-            if len(scale) != self.pred_len or not all(s > 0 for s in scale):
-                raise ValueError(f"position_scale needs {self.pred_len} positive factors, got {self.position_scale}")
+            try:
+                scale = tuple(float(s) for s in self.position_scale)  # a checkpoint's JSON-like dict holds a list
+            except (TypeError, ValueError):
+                raise ValueError(f"position_scale must be a list of numbers, got {self.position_scale!r}") from None
+            if len(scale) != self.pred_len or not all(0 < s < math.inf for s in scale):
+                raise ValueError(f"position_scale needs {self.pred_len} positive finite factors, got {self.position_scale}")
             object.__setattr__(self, "position_scale", scale)
 
     def to_dict(self) -> dict:
@@ -138,8 +170,52 @@ class TXPCNN(nn.Module):
         return _masked(self.output(u), mask)
 
 
+def observed_velocity(nodes: torch.Tensor, estimate: str = "last") -> torch.Tensor:
+    """Per-step velocity (B, N, 2) from the node displacements (B, 2, T_obs, N): the last one, or the
+    least-squares slope of the observed positions (``lsq``)."""
+    steps = nodes.permute(0, 3, 2, 1)  # (B, N, T, 2)
+    if estimate == "last":
+        return steps[:, :, -1]
+    positions = steps.cumsum(dim=2)  # relative to the first observation; the first node is zero
+    t = torch.arange(steps.shape[2], dtype=nodes.dtype, device=nodes.device)
+    t = t - t.mean()
+    return (positions * t[:, None]).sum(dim=2) / (t * t).sum()
+
+
+def heading(velocity: torch.Tensor, min_speed: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cosine and sine (B, N) of each pedestrian's direction of travel; (1, 0), the world axes, when it stands still."""
+    speed = velocity.norm(dim=-1)
+    moving = speed > min_speed
+    unit = velocity / speed.clamp(min=min_speed)[..., None]
+    return torch.where(moving, unit[..., 0], 1.0), torch.where(moving, unit[..., 1], 0.0)
+
+
+def rotate(xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate (..., 2) vectors by the angles whose cosine and sine broadcast against xy[..., 0]."""
+    x, y = xy.unbind(-1)
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
+
+
+def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Raw Gaussians (B, T, N, 5) given in each pedestrian's heading frame → the world frame.
+
+    The mean rotates; the covariance becomes R Σ Rᵀ, written back as (log σx, log σy, atanh ρ), which
+    describes any positive-definite 2 × 2 matrix. ``cos``/``sin`` (B, N): the frame's direction.
+    """
+    c, s = cos[:, None], sin[:, None]
+    mean = rotate(raw[..., :2], c, s)
+    sx, sy = raw[..., 2].exp(), raw[..., 3].exp()
+    a, b, d = sx * sx, torch.tanh(raw[..., 4]) * sx * sy, sy * sy
+    world_a = c * c * a - 2 * c * s * b + s * s * d
+    world_d = s * s * a + 2 * c * s * b + c * c * d
+    world_b = c * s * (a - d) + (c * c - s * s) * b
+    log_sx, log_sy = 0.5 * world_a.clamp(min=1e-30).log(), 0.5 * world_d.clamp(min=1e-30).log()
+    rho = (world_b * torch.exp(-log_sx - log_sy)).clamp(-1 + 1e-6, 1 - 1e-6)
+    return torch.cat([mean, torch.stack([log_sx, log_sy, torch.atanh(rho)], dim=-1)], dim=-1)
+
+
 class AttentionalGCNN(nn.Module):
-    """Graph (B, 2, T_obs, N) + adjacency → raw outputs (B, T_pred, N, 5).
+    """Graph (B, 2, T_obs, N) + adjacency → raw outputs (B, T_pred, N, 5), world frame.
 
     One architecture for both heads, as in the paper: only the loss differs. The
     deterministic model's path is its (μx, μy) channels.
@@ -148,25 +224,43 @@ class AttentionalGCNN(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        if config.head not in HEADS:
-            raise ValueError(f"unknown head {config.head!r}; choose from {HEADS}")
-        if config.layout not in LAYOUTS:
-            raise ValueError(f"unknown layout {config.layout!r}; choose from {LAYOUTS}")
-        self.stgcnn = STGCNN(2, OUT_CHANNELS, config.kernel_size, config.dropout)
+        self.stgcnn = STGCNN(2, config.width, config.kernel_size, config.dropout)
         self.txpcnn = TXPCNN(config)
+        self.readout = nn.Linear(config.width, OUT_CHANNELS) if config.width != OUT_CHANNELS else None
+        if config.uncertainty == "positions":  # position spread grows with the horizon: start the net there
+            self.register_buffer("horizon_log", torch.arange(1, config.pred_len + 1).log()[:, None, None],
+                                 persistent=False)
 
     def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``mask`` (B, N) marks real pedestrians; None means no padding (skips the masking work)."""
+        config = self.config
         batch, _, _, count = nodes.shape
         mask4 = None if mask is None else mask[:, None, None, :].to(nodes.dtype)
+        velocity = observed_velocity(nodes, config.velocity_estimate)  # (B, N, 2)
+        if config.frame == "heading":
+            cos, sin = heading(velocity)
+            nodes = rotate(nodes.permute(0, 2, 3, 1), cos[:, None], -sin[:, None]).permute(0, 3, 1, 2)
+            velocity = torch.stack([velocity.norm(dim=-1), torch.zeros_like(cos)], dim=-1)
         h = self.stgcnn(nodes, adjacency, mask4)  # (B, C, T_obs, N)
-        if self.config.layout == "reference":
-            u = self.txpcnn(h.reshape(batch, self.config.obs_len, -1, count), mask4)
-            raw = u.reshape(batch, -1, self.config.pred_len, count).permute(0, 2, 3, 1)
+        if config.layout == "reference":
+            u = self.txpcnn(h.reshape(batch, config.obs_len, -1, count), mask4)
+            raw = u.reshape(batch, -1, config.pred_len, count).permute(0, 2, 3, 1)
         else:
             raw = self.txpcnn(h.transpose(1, 2), mask4).permute(0, 1, 3, 2)  # (B, T_pred, N, C)
-        if self.config.velocity_prior:  # the network then predicts the deviation from constant velocity
-            raw = torch.cat([raw[..., :2] + nodes[:, :, -1].transpose(1, 2)[:, None], raw[..., 2:]], dim=-1)
+        if self.readout is not None:
+            raw = self.readout(raw)
+        mean, spread = raw[..., :2], raw[..., 2:]
+        if config.velocity_prior:  # the network then predicts the deviation from constant velocity
+            mean = mean + velocity[:, None]
+        if config.uncertainty == "positions":
+            spread = torch.cat([spread[..., :2] + self.horizon_log, spread[..., 2:]], dim=-1)
+        raw = torch.cat([mean, spread], dim=-1)
+        if config.frame == "heading":
+            if config.head == "deterministic":  # only the path is trained: rotate it, leave the rest
+                return torch.cat([rotate(mean, cos[:, None], sin[:, None]), spread], dim=-1)
+            raw = gaussian_to_world(raw, cos, sin)
+        if mask4 is not None and config.uncertainty == "positions":
+            raw = raw * mask[:, None, :, None].to(raw.dtype)
         return raw
 
 

@@ -75,6 +75,7 @@ class Prediction:
     raw: np.ndarray | None = None
     step_correlation: float = 0.0  # the model's AR(1) correlation of the steps (``ModelConfig.step_correlation``)
     position_scale: tuple[float, ...] | None = None  # per-step factors of position_cov (``ModelConfig.position_scale``)
+    uncertainty: str = "steps"  # ``raw`` describes each step's displacement, or each position (``ModelConfig.uncertainty``)
     timestamps: np.ndarray | None = None
     coasted: bool = False
 
@@ -88,13 +89,18 @@ class Prediction:
 
     @cached_property
     def step_cov(self) -> np.ndarray | None:
-        return None if self._gaussians is None else self._gaussians.covariance().numpy().swapaxes(0, 1)
+        if self._gaussians is None or self.uncertainty == "positions":
+            return None
+        return self._gaussians.covariance().numpy().swapaxes(0, 1)
 
     @cached_property
     def position_cov(self) -> np.ndarray | None:
         if self._gaussians is None:
             return None
-        cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
+        if self.uncertainty == "positions":
+            cov = self._gaussians.covariance().numpy().swapaxes(0, 1)
+        else:
+            cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
         return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
 
     def finite(self) -> np.ndarray:
@@ -106,7 +112,8 @@ class Prediction:
             with np.errstate(all="ignore"):
                 ok &= np.isfinite(self.raw).all(axis=(0, 2))
                 for cov in (self.step_cov, self.position_cov):
-                    ok &= np.isfinite(np.asarray(cov)).all(axis=(1, 2, 3))
+                    if cov is not None:
+                        ok &= np.isfinite(cov).all(axis=(1, 2, 3))
         return ok
 
     def track(self, index: int, timestamps: np.ndarray | None = None, coasted: bool = False) -> Prediction:
@@ -117,6 +124,7 @@ class Prediction:
             raw=None if self.raw is None else self.raw[:, index : index + 1],
             step_correlation=self.step_correlation,
             position_scale=self.position_scale,
+            uncertainty=self.uncertainty,
             timestamps=timestamps,
             coasted=coasted,
         )
@@ -193,13 +201,14 @@ class Predictor:
         model: AttentionalGCNN,
         metadata: dict | None = None,
         num_samples: int = 20,
-        sampler: str = "mc",
+        sampler: str | None = None,
         seed: int = 0,
         backend: str = "torch",
         onnx_path: str | os.PathLike | None = None,
         time_step: float | None = None,
         max_gap: float = 1.0,
     ):
+        sampler = sampler or model.config.sampler  # None: the model's own (ModelConfig.sampler)
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
         if backend not in BACKENDS:
@@ -262,7 +271,7 @@ class Predictor:
             return Prediction(point=outputs[0])
         point, samples, raw = outputs
         return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation,
-                          position_scale=self.config.position_scale)
+                          position_scale=self.config.position_scale, uncertainty=self.config.uncertainty)
 
     def predict(self, histories: np.ndarray | torch.Tensor) -> Prediction:
         """Forecast one scene from (N, T_obs, 2) absolute observed positions (world frame, any origin).

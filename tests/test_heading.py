@@ -1,0 +1,168 @@
+"""The heading-frame variant: per-pedestrian frames, position Gaussians with one latent, quantized sampling."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agcnn.export import EndToEnd
+from agcnn.forecast import position_moments, run_network, sample_forecast, sample_offsets
+from agcnn.gaussian import quantizer, standard_normal
+from agcnn.model import AttentionalGCNN, ModelConfig, gaussian_to_world, heading, observed_velocity
+
+HEADING = ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized", width=8)
+
+
+def _trained_like(config: ModelConfig) -> AttentionalGCNN:
+    torch.manual_seed(3)
+    model = AttentionalGCNN(config)
+    with torch.no_grad():
+        for module in model.modules():
+            if hasattr(module, "running_mean"):
+                module.running_mean.uniform_(-0.3, 0.3)
+                module.running_var.uniform_(0.5, 2.0)
+        for parameter in model.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    return model.eval()
+
+
+def _scene(count: int = 5, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    start = 4 * torch.rand(count, 1, 2, generator=generator)
+    velocity = 0.4 * torch.randn(count, 1, 2, generator=generator)
+    wobble = 0.03 * torch.randn(count, 8, 2, generator=generator)
+    return (start + velocity * torch.arange(8.0)[None, :, None] + wobble)[None]  # (1, N, 8, 2)
+
+
+def _rotation(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s], [s, c]])
+
+
+def test_least_squares_velocity_is_the_slope_of_the_positions():
+    t = torch.arange(8.0)
+    positions = torch.stack([1.0 + 0.5 * t, -2.0 + 0.25 * t], -1) + torch.tensor([[0.1, -0.1], [-0.1, 0.1]]).repeat(4, 1)
+    steps = torch.cat([torch.zeros(1, 2), positions.diff(dim=0)])
+    nodes = steps.T[None, :, :, None]  # (1, 2, T, 1)
+    slope = np.polyfit(t.numpy(), positions.numpy(), 1)[0]
+    assert observed_velocity(nodes, "lsq")[0, 0].numpy() == pytest.approx(slope, abs=1e-6)
+    assert observed_velocity(nodes, "last")[0, 0].tolist() == pytest.approx(steps[-1].tolist())
+
+
+def test_heading_of_a_standing_pedestrian_is_the_world_frame():
+    cos, sin = heading(torch.tensor([[[0.0, 0.0], [0.0, -2.0]]]))
+    assert cos.tolist() == [[1.0, 0.0]] and sin.tolist() == [[0.0, -1.0]]
+
+
+def test_gaussian_to_world_is_the_rotated_covariance():
+    raw = torch.tensor([[[[0.3, -0.2, math.log(0.5), math.log(0.1), 0.4]]]])  # (1, 1, 1, 5)
+    angle = 0.7
+    world = gaussian_to_world(raw, torch.tensor([[math.cos(angle)]]), torch.tensor([[math.sin(angle)]]))[0, 0, 0]
+    sx, sy, rho = 0.5, 0.1, math.tanh(0.4)
+    own = torch.tensor([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
+    rotation = _rotation(angle)
+    expected = rotation @ own @ rotation.T
+    wsx, wsy, wrho = world[2].exp(), world[3].exp(), torch.tanh(world[4])
+    got = torch.tensor([[wsx * wsx, wrho * wsx * wsy], [wrho * wsx * wsy, wsy * wsy]])
+    assert torch.allclose(got, expected, atol=1e-6)
+    assert torch.allclose(world[:2], rotation @ raw[0, 0, 0, :2], atol=1e-6)
+
+
+@pytest.mark.parametrize("head", ["probabilistic", "deterministic"])
+def test_heading_frame_model_is_rotation_equivariant(head):
+    """Rotating (and translating) the whole scene rotates the forecast: means and covariances."""
+    model = _trained_like(ModelConfig(**{**HEADING.to_dict(), "head": head}))
+    obs = _scene()
+    rotation = _rotation(1.1)
+    moved = obs @ rotation.T + torch.tensor([3.0, -7.0])
+    with torch.inference_mode():
+        raw, raw_moved = run_network(model, obs, None), run_network(model, moved, None)
+    mean, cov = position_moments(raw, model.config)
+    mean_moved, cov_moved = position_moments(raw_moved, model.config)
+    assert torch.allclose(mean_moved, mean @ rotation.T, atol=1e-5)
+    if head == "probabilistic":
+        assert torch.allclose(cov_moved, rotation @ cov @ rotation.T, rtol=1e-4, atol=1e-5)
+
+
+def test_world_frame_model_is_not_rotation_equivariant():
+    model = _trained_like(ModelConfig(equivariant=True))
+    obs, rotation = _scene(), _rotation(1.1)
+    with torch.inference_mode():
+        mean = position_moments(run_network(model, obs, None), model.config)[0]
+        mean_moved = position_moments(run_network(model, obs @ rotation.T, None), model.config)[0]
+    assert not torch.allclose(mean_moved, mean @ rotation.T, atol=1e-3)
+
+
+def test_position_samples_have_the_position_covariance_at_every_step():
+    """One latent per pedestrian, shared by the steps: each step's samples are exactly its position Gaussian."""
+    model = _trained_like(HEADING)
+    obs = _scene(3)
+    with torch.inference_mode():
+        raw = run_network(model, obs, None)
+        samples = sample_forecast(raw, obs, 100_000, model.config, "mc", torch.Generator().manual_seed(0))
+    mean, cov = position_moments(raw, model.config)
+    offsets = samples - obs[:, :, -1][:, None]  # (K, 1, T, N, 2)
+    assert torch.allclose(offsets.mean(0), mean, atol=0.01 * float(cov.diagonal(dim1=-2, dim2=-1).sqrt().max()))
+    centred = offsets - offsets.mean(0)
+    empirical = torch.einsum("kbtni,kbtnj->btnij", centred, centred) / offsets.shape[0]
+    scale = cov.diagonal(dim1=-2, dim2=-1).sqrt()  # compare as correlation-normalised matrices
+    normalise = lambda m: m / (scale[..., :, None] * scale[..., None, :])  # noqa: E731
+    assert torch.allclose(normalise(empirical), normalise(cov), atol=0.02)
+    # the steps move together: whitened by each step's own Cholesky factor, every step shows the same latent
+    whitened = torch.linalg.solve_triangular(torch.linalg.cholesky(cov.double()),
+                                             (offsets[:200] - mean).double()[..., None], upper=False)[..., 0]
+    assert torch.allclose(whitened[:, :, 0], whitened[:, :, -1], atol=1e-3)
+
+
+def test_quantizer_is_a_centred_symmetric_design_inside_the_normal():
+    points = quantizer(20)
+    assert points.shape == (20, 2)
+    assert points.mean(0).abs().max() < 1e-6
+    assert float(torch.cdist(points, points).add(torch.eye(20) * 9).min()) > 0.3  # spread out, no duplicates
+    # what it is for: a draw lies much closer to the nearest of its 20 points than to the nearest of 20 random draws
+    draws = torch.randn(20_000, 2, generator=torch.Generator().manual_seed(5))
+    random_sets = torch.randn(50, 20, 2, generator=torch.Generator().manual_seed(6))
+    design_error = torch.cdist(draws, points).min(dim=1).values.pow(2).mean()
+    random_error = torch.cdist(draws[None].expand(50, -1, -1), random_sets).min(dim=2).values.pow(2).mean()
+    assert float(design_error) < 0.6 * float(random_error)
+
+
+def test_quantized_draws_share_one_turned_design_per_scene():
+    draws = standard_normal(20, (3, 12, 4, 2), "quantized", torch.Generator().manual_seed(0))  # 3 scenes
+    assert draws.shape == (20, 3, 12, 4, 2)
+    assert torch.equal(draws[:, :, :1].expand_as(draws), draws)  # same for every step
+    assert torch.equal(draws[..., :1, :].expand_as(draws), draws)  # and every pedestrian of a scene
+    design = quantizer(20)
+    for scene in range(3):  # each scene's points are the design turned by one angle: same radii
+        radii = draws[:, scene, 0, 0].norm(dim=-1).sort().values
+        assert torch.allclose(radii, design.norm(dim=-1).sort().values, atol=1e-5)
+    assert not torch.allclose(draws[:, 0, 0, 0], draws[:, 1, 0, 0])
+
+
+def test_sample_offsets_spread_with_the_recalibration():
+    model = _trained_like(HEADING)
+    obs = _scene(2)
+    with torch.inference_mode():
+        raw = run_network(model, obs, None)
+    normal = torch.randn(50, 1, 12, 2, 2, generator=torch.Generator().manual_seed(1))
+    scale = tuple(float(s) for s in torch.linspace(0.5, 2.0, 12))
+    scaled = ModelConfig(**{**HEADING.to_dict(), "position_scale": scale})
+    mean = position_moments(raw, model.config)[0]
+    plain, wide = sample_offsets(raw, model.config, normal), sample_offsets(raw, scaled, normal)
+    ratio = (wide - mean) / (plain - mean)
+    assert torch.allclose(ratio, torch.tensor(scale).sqrt()[:, None, None].expand_as(ratio), rtol=1e-4)
+
+
+def test_end_to_end_path_samples_and_evaluator_agree_for_the_heading_variant():
+    model = _trained_like(HEADING)
+    obs = _scene(4)[0].double() + 1000.0
+    normal = standard_normal(20, (12, 4, 2), "quantized", torch.Generator().manual_seed(2))
+    with torch.inference_mode():
+        path, samples, _ = EndToEnd(model)(obs, normal)
+        local = (obs - obs[:, -1].mean(0)).float()[None]
+        raw = run_network(model, local, None)
+        offsets = sample_offsets(raw, model.config, normal[:, None])[:, 0]  # (K, T, N, 2)
+    expected = (local[0, :, -1][None, None] + offsets).transpose(1, 2).double() + obs[:, -1].mean(0)
+    assert torch.allclose(samples, expected, atol=1e-4)
+    assert torch.allclose(path, samples.mean(0), atol=0.5)  # the design is centred on the μ path
