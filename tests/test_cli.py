@@ -1,9 +1,16 @@
+import argparse
 import json
+import re
+import subprocess
+import sys
+import urllib.error
 
+import numpy as np
 import pytest
+import torch
 from conftest import write_rows
 
-from agcnn.cli import main
+from agcnn.cli import build_parser, main
 
 
 def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
@@ -12,10 +19,14 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
                  "--alpha", "0.5", "1.0", "--alpha-epochs", "1", "--limit-scenes", "64", "--out", str(runs)]) == 0
     final = runs / "zara1-deterministic" / "final.pt"
     assert final.exists()
-    assert main(["info", "--checkpoint", str(final)]) == 0
+    meta = torch.load(final, weights_only=True)
+    assert meta["time_step"] == 0.4 and len(meta["weights_sha256"]) == 64  # what streaming and loading rely on
+    capsys.readouterr()
+    assert main(["info", "--model", str(final)]) == 0
     out = capsys.readouterr().out
-    assert "parameters           7563" in out
-    assert "alpha_search         [" in out  # the α search is recorded
+    assert re.search(r"^parameters +7563$", out, re.M) and re.search(r"^time_step +0\.4$", out, re.M)
+    assert re.search(r"^alpha_search\[1\]\.alpha +1$", out, re.M)  # the α search is recorded, one row per field
+    assert "{" not in out  # a table, not JSON
 
     table = tmp_path / "table.json"
     assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(runs),
@@ -26,15 +37,23 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     assert rows["cv"]["ade"] == pytest.approx(0.43, abs=0.01)  # constant velocity on zara1
     assert "| Ours, deterministic |" in capsys.readouterr().out
 
-    # a file with 8 observed + 12 future frames: prediction is scored against the truth
-    rows_in = [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(20) for p in (1, 2, 3)]
+    # 8 observed + 12 future frames for pedestrians 1 and 2; pedestrian 3 leaves after frame 150: it is
+    # forecast, and said to be unscored, and the others are scored
+    rows_in = [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(20) for p in (1, 2, 3) if p != 3 or f <= 15]
     scene = write_rows(tmp_path / "scene.txt", rows_in)
     prefix = tmp_path / "pred"
+    capsys.readouterr()
     assert main(["predict", "--input", str(scene), "--start-frame", "0", "--model", str(final),
                  "--out", str(prefix)]) == 0
+    assert "not scored (lack the 12 following frames): pedestrian(s) 3" in capsys.readouterr().out
     summary = json.loads(prefix.with_suffix(".json").read_text())
     assert summary["ped_ids"] == [1.0, 2.0, 3.0] and len(summary["point"][0]) == 12
-    assert summary["frames"][0] == 80.0 and "fde" in summary
+    assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["unscored_ped_ids"] == [3.0]
+    assert summary["frames"][0] == 80.0
+    f = np.arange(8, 20)
+    truth = np.stack([np.stack([0.4 * f, p + 0.01 * f], 1) for p in (1, 2)])  # (2, 12, 2)
+    errors = np.linalg.norm(np.asarray(summary["point"])[:2] - truth, axis=-1)
+    assert summary["ade"] == pytest.approx(errors.mean()) and summary["fde"] == pytest.approx(errors[:, -1].mean())
     assert prefix.with_suffix(".png").stat().st_size > 10_000
     assert prefix.with_suffix(".csv").read_text().startswith("frame,ped_id,x,y,sample")
 
@@ -42,13 +61,13 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
 def test_predict_demo_with_shipped_model_or_clear_error(tmp_path, capsys):
     code = main(["predict", "--model", "no-such-model", "--out", str(tmp_path / "x")])
     assert code == 2
-    assert "no shipped model of that name" in capsys.readouterr().err
+    assert "no shipped model named 'no-such-model'" in _one_error_line(capsys, "predict")
 
 
 def test_bad_data_is_reported_not_raised(tmp_path, capsys):
     write_rows(tmp_path / "zara1" / "train" / "a.txt", [(0, 1, 0.0, "oops")])
     assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 2
-    assert "a.txt:1: not a number" in capsys.readouterr().err
+    assert "a.txt:1: not a number" in _one_error_line(capsys, "info")
 
 
 def test_export_onnx_cli_runs_with_any_number_of_pedestrians(tmp_path, data_root):
@@ -85,3 +104,96 @@ def test_velocity_window_experiment_writes_the_study(tmp_path, data_root, capsys
     # the README's reading: validation picks the last step on every split; only the test oracle does better
     assert {s: r["window"]["chosen on validation"] for s, r in study["splits"].items()} == dict.fromkeys(study["splits"], 1)
     assert study["average"]["best on test"]["fde"] < study["average"]["window 1"]["fde"]
+
+
+def _one_error_line(capsys, command: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
+    return err[0]
+
+
+def _subparsers() -> dict[str, argparse.ArgumentParser]:
+    action = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+def test_help_shows_every_default():
+    for name, parser in _subparsers().items():
+        text = "".join(parser.format_help().split())  # help is wrapped, also at hyphens
+        for action in parser._actions:
+            if action.help == argparse.SUPPRESS or action.default == argparse.SUPPRESS or not action.option_strings:
+                continue
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"agcnn {name} {action.option_strings[0]} has no help"
+            assert "".join(action.help.split()) + "(default:" in text, (name, action.option_strings)
+
+
+def test_one_name_for_one_thing():
+    for name, parser in _subparsers().items():
+        options = {o for a in parser._actions if a.help != argparse.SUPPRESS for o in a.option_strings}
+        assert "--checkpoint" not in options and "--split" not in options, name
+    assert {n for n, p in _subparsers().items() if "--model" in p._option_string_actions} >= {"info", "predict", "export"}
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["predict", "--samples", "-3"], "argument --samples: must lie in [1, ∞), got -3"),
+    (["evaluate", "--samples", "0"], "argument --samples: must lie in [1, ∞)"),
+    (["train", "--epochs", "two"], "argument --epochs: not an integer: 'two'"),
+    (["vehicle-view", "--dropout", "1.5"], "argument --dropout: must lie in [0, 1)"),
+    (["benchmark", "--splits", "zara1,eth"], "this command takes one split"),
+])
+def test_bad_arguments_are_one_line(capsys, argv, fragment):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert fragment in _one_error_line(capsys, argv[0])
+
+
+def test_evaluate_with_a_missing_models_folder_fails(tmp_path, data_root, capsys):
+    for folder in (tmp_path / "missing", tmp_path):  # absent, or holding no model of the split
+        assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(folder),
+                     "--seeds", "0", "--json", str(tmp_path / "t.json")]) == 2
+        assert f"--models {folder}" in _one_error_line(capsys, "evaluate")
+    assert not (tmp_path / "t.json").exists()
+
+
+def test_download_offline_is_one_line(tmp_path, monkeypatch, capsys):
+    def offline(*args, **kwargs):
+        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
+
+    monkeypatch.setattr("urllib.request.urlopen", offline)
+    assert main(["download", "--out", str(tmp_path / "d")]) == 2
+    line = _one_error_line(capsys, "download")
+    assert "Temporary failure in name resolution" in line and "--archive" in line
+    assert not (tmp_path / "d").exists()
+
+
+def test_export_without_onnx_is_one_line(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnx" else real(name, *a))
+    assert main(["export", "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "pip install onnx" in _one_error_line(capsys, "export")
+
+
+def test_a_closed_pipe_ends_quietly():
+    process = subprocess.Popen([sys.executable, "-m", "agcnn.cli", "models"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    process.stdout.close()  # the reader is gone before anything is printed, as `agcnn models | head -0`
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 141 and err.decode() == ""
+
+
+def test_models_lists_every_shipped_model_with_test_metrics(capsys):
+    from agcnn.checkpoint import PRETRAINED_DIR, load_checkpoint
+
+    assert main(["models"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = {line.split()[0]: line.split() for line in lines[3:]}
+    assert set(rows) == {p.stem for p in PRETRAINED_DIR.glob("*.pt")}
+    meta = load_checkpoint("zara1-probabilistic")[1]
+    row = rows["zara1-probabilistic"]
+    assert row[1:3] == ["probabilistic", "npa"] and f"{meta['test']['ade']:.2f}/{meta['test']['fde']:.2f}" in row
+    assert f"{meta['test']['bon_ped_ade']:.2f}/{meta['test']['bon_ped_fde']:.2f}" in row and "0.4" in row

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from .checkpoint import read_checkpoint
 from .model import AttentionalGCNN, ModelConfig
 
 ANCHOR_CONFIG = ModelConfig(
@@ -65,5 +66,5 @@ def load_social_stgcnn(path: str | os.PathLike) -> AttentionalGCNN:
         if wrong:
             raise ValueError(f"{args_file}: unsupported Social-STGCNN arguments {wrong}")
     model = AttentionalGCNN(ANCHOR_CONFIG)
-    model.load_state_dict(convert_state_dict(torch.load(path, map_location="cpu", weights_only=True)))
+    model.load_state_dict(convert_state_dict(read_checkpoint(path)))
     return model.eval()

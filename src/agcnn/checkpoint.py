@@ -1,61 +1,173 @@
-"""Checkpoints: atomic writes, model reconstruction, metadata."""
+"""Checkpoints: the one reader (weights only, digest checked), model reconstruction, atomic writes.
+
+A checkpoint is a dict of plain data and tensors: ``model`` (the state dict), ``model_config``,
+``weights_sha256`` (``weights_digest`` of ``model``, written by ``save_atomic``), ``time_step``
+(seconds between the model's frames) and training metadata. ``read_checkpoint`` is the only
+``torch.load`` in the package; it uses ``weights_only=True``, so a file that holds any other
+Python object (a pickle that could run code) is refused, never executed.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import os
-import tempfile
+import pickle
+import re
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from .files import atomic_output
 from .model import AttentionalGCNN, ModelConfig
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 # the deployment default (``Predictor``, ``agcnn predict``, ``agcnn export``): the permutation-equivariant
 # probabilistic model, so a forecast does not depend on the order a tracker lists pedestrians (README)
 DEFAULT_MODEL = "zara1-equivariant-probabilistic"
+ETH_UCY_TIME_STEP = 0.4  # seconds between the frames of the ETH/UCY splits (2.5 Hz)
+DIGEST_KEY = "weights_sha256"
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: unreadable, unsafe, tampered with or inconsistent; names the file."""
+
+
+def weights_digest(state_dict: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors in name order: each name, dtype, shape and raw bytes (C order, CPU)."""
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_atomic(obj: Any, path: str | os.PathLike) -> None:
-    """Write ``obj`` with ``torch.save`` to a temporary file, then rename: never a half-written checkpoint."""
+    """Write ``obj`` with ``torch.save`` to a temporary file, then rename: never a half-written checkpoint.
+
+    A dict holding a ``model`` state dict gets its ``weights_sha256`` (re)computed here.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
+    if isinstance(obj, dict) and "model" in obj:
+        obj = {**obj, DIGEST_KEY: weights_digest(obj["model"])}
+    with atomic_output(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
-def save_calibrated(model: AttentionalGCNN, source: str | os.PathLike, path: str | os.PathLike) -> None:
-    """Checkpoint ``source`` written to ``path`` with ``model``'s config: the same weights, the calibration
-    (``step_correlation``, ``position_scale``) fitted after training."""
-    blob = torch.load(source, map_location="cpu", weights_only=False)
-    save_atomic({**blob, "model_config": model.config.to_dict()}, path)
+def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
+    """The checkpoint dict at ``path``, read with ``torch.load(weights_only=True)``.
+
+    With ``verify``, a dict holding ``model`` must carry the matching ``weights_sha256``.
+    Every failure is a ``CheckpointError`` naming the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise CheckpointError(f"{path}: refused: it holds Python objects other than tensors and plain data, "
+                              "which could run code when loaded") from None
+    except Exception as error:  # truncated zip (OSError), empty (EOFError), not a torch file (KeyError, ...)
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated or not written by torch.save): "
+                              f"{type(error).__name__}: {error}") from None
+    if not isinstance(blob, dict):
+        raise CheckpointError(f"{path}: not a checkpoint dict (holds a {type(blob).__name__})")
+    if verify and "model" in blob:
+        if DIGEST_KEY not in blob:
+            raise CheckpointError(f"{path}: no {DIGEST_KEY} of its weights; if you trust the file, add one with "
+                                  f"'agcnn upgrade-checkpoint {path}'")
+        _check_digest(blob, path)
+    return blob
+
+
+def _check_digest(blob: dict, path: Path) -> None:
+    if not isinstance(blob["model"], dict) or weights_digest(blob["model"]) != blob[DIGEST_KEY]:
+        raise CheckpointError(f"{path}: the weights do not match their {DIGEST_KEY} (corrupted or modified)")
+
+
+def model_config_from(blob: dict, source: str | os.PathLike) -> ModelConfig:
+    """The validated ``ModelConfig`` of a checkpoint dict; unknown or bad fields raise, naming the field."""
+    config = blob.get("model_config")
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{source}: not an agcnn checkpoint (missing 'model_config' / 'model')")
+    unknown = sorted(set(config) - {f.name for f in dataclasses.fields(ModelConfig)})
+    if unknown:
+        raise CheckpointError(f"{source}: model_config has unknown field(s) {unknown}")
+    try:
+        return ModelConfig(**config)
+    except (TypeError, ValueError) as error:
+        raise CheckpointError(f"{source}: model_config: {error}") from None
 
 
 def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
-    """A checkpoint path, or the name of a shipped model such as ``zara1-probabilistic``."""
-    path = Path(name_or_path)
-    if path.is_file():
+    """A checkpoint path, or the name of a shipped model such as ``zara1-probabilistic``.
+
+    A ``Path``, or a string that looks like a path (holds a separator or ends in ``.pt``), is a file;
+    any other string is a shipped name and resolves only inside the package's ``pretrained/``
+    folder, so a file in the working directory cannot stand in for a shipped model.
+    """
+    text = os.fspath(name_or_path)
+    separators = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+    if isinstance(name_or_path, os.PathLike) or text.endswith(".pt") or any(s in text for s in separators):
+        path = Path(text).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"no checkpoint file {path}")
         return path
-    shipped = PRETRAINED_DIR / f"{name_or_path}.pt"
-    if shipped.is_file():
-        return shipped
     names = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
-    raise FileNotFoundError(f"no checkpoint file {path} and no shipped model of that name; shipped: {names}")
+    if not _NAME.fullmatch(text) or ".." in text or text not in names:
+        raise FileNotFoundError(f"no shipped model named {text!r} (a file path needs a '/' or the .pt suffix); "
+                                f"shipped: {names}")
+    return PRETRAINED_DIR / f"{text}.pt"
 
 
 def load_checkpoint(name_or_path: str | os.PathLike) -> tuple[AttentionalGCNN, dict]:
-    """Model (eval mode) and the checkpoint's metadata dict."""
+    """Model (eval mode) and the checkpoint's metadata dict; every failure names the file."""
     path = resolve_checkpoint(name_or_path)
-    blob = torch.load(path, map_location="cpu", weights_only=False)
-    if "model_config" not in blob or "model" not in blob:
-        raise ValueError(f"{path}: not an agcnn checkpoint (missing 'model_config' / 'model')")
-    model = AttentionalGCNN(ModelConfig(**blob["model_config"]))
-    model.load_state_dict(blob["model"])
-    return model.eval(), blob
+    blob = read_checkpoint(path)
+    return _build(blob, path), blob
+
+
+def _build(blob: dict, path: Path) -> AttentionalGCNN:
+    """The eval-mode model of a checkpoint dict; a config/weights mismatch raises, naming the file."""
+    config = model_config_from(blob, path)
+    if not isinstance(blob.get("model"), dict):
+        raise CheckpointError(f"{path}: not an agcnn checkpoint (missing 'model_config' / 'model')")
+    try:
+        model = AttentionalGCNN(config)
+        model.load_state_dict(blob["model"])
+    except (RuntimeError, ValueError) as error:  # missing/unexpected keys, wrong shapes
+        first = str(error).strip().splitlines()
+        raise CheckpointError(f"{path}: weights do not fit its model_config: "
+                              f"{' '.join(line.strip() for line in first)[:400]}") from None
+    return model.eval()
+
+
+def save_calibrated(model: AttentionalGCNN, source: str | os.PathLike, path: str | os.PathLike,
+                    **metadata: Any) -> None:
+    """Checkpoint ``source`` written to ``path`` with ``model``'s config: the same weights, the calibration
+    (``step_correlation``, ``position_scale``) fitted after training; ``metadata`` adds top-level keys."""
+    blob = read_checkpoint(source)
+    save_atomic({**blob, **metadata, "model_config": model.config.to_dict()}, path)
+
+
+def upgrade_checkpoint(path: str | os.PathLike, **metadata: Any) -> dict:
+    """Add ``weights_sha256`` (and ``metadata``, e.g. ``time_step``) to a checkpoint in place; weights unchanged.
+
+    For files written before digests existed: the file is still read weights-only, its config is
+    validated and its weights must load; a digest already present must match.
+    """
+    path = Path(path)
+    blob = read_checkpoint(path, verify=False)
+    if DIGEST_KEY in blob:
+        _check_digest(blob, path)
+    _build(blob, path)
+    save_atomic({**blob, **metadata}, path)
+    return read_checkpoint(path)

@@ -3,20 +3,36 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import torch
 
 from . import __version__
 from . import data as data_loading
 from .checkpoint import DEFAULT_MODEL
-from .data import DATA_ENV, PHASES, SPLITS, DataError, load_split, resolve_data_root
+from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
+from .files import write_text_atomic
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every default in --help; a usage error is one ``agcnn <command>: error: ...`` line."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _add_data(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", help=f"ETH/UCY root holding <split>/{{train,val,test}}/ (default: ${DATA_ENV})")
+    parser.add_argument("--data", default=os.environ.get(DATA_ENV),
+                        help=f"ETH/UCY root holding <split>/{{train,val,test}}/; defaults to ${DATA_ENV}")
 
 
 def _splits(value: str) -> list[str]:
@@ -27,24 +43,81 @@ def _splits(value: str) -> list[str]:
     return names
 
 
+def _one_split(value: str) -> list[str]:
+    names = _splits(value)
+    if len(names) != 1:
+        raise argparse.ArgumentTypeError(f"this command takes one split, got {value!r}")
+    return names
+
+
+def _number(kind: type, low: float, low_open: bool = False, high: float | None = None, high_open: bool = True):
+    """An argparse type: ``kind`` in [low, high) (``low_open``: (low, ...)), finite."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a{'n integer' if kind is int else ' number'}: {text!r}") from None
+        below = value <= low if low_open else value < low
+        above = high is not None and (value >= high if high_open else value > high)
+        if below or above or value != value or value in (float("inf"), float("-inf")):
+            bounds = f"{'(' if low_open else '['}{low:g}, {'∞' if high is None else f'{high:g}'}{')' if high_open else ']'}"
+            raise argparse.ArgumentTypeError(f"must lie in {bounds}, got {text}")
+        return value
+    return parse
+
+
+POSITIVE_INT = _number(int, 1)
+NONNEGATIVE_INT = _number(int, 0)
+POSITIVE = _number(float, 0.0, low_open=True)
+NONNEGATIVE = _number(float, 0.0)
+PROBABILITY = _number(float, 0.0, high=1.0)
+PROBABILITY_CLOSED = _number(float, 0.0, high=1.0, high_open=False)
+
+
 def _write_json(results: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(results, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(results, indent=1) + "\n")
     print(f"wrote {path}")
 
 
+def _cell(value) -> str:
+    """A metadata value as table text: numbers to 4 significant digits, lists space-separated."""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return " ".join(_cell(v) for v in value) if value else "–"
+    return "–" if value is None else str(value)
+
+
+def _flatten(meta: dict, prefix: str = "") -> list[tuple[str, str]]:
+    rows: list[tuple[str, str]] = []
+    for key, value in meta.items():
+        if isinstance(value, dict) and value:
+            rows.extend(_flatten(value, f"{prefix}{key}."))
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            rows.extend(row for i, item in enumerate(value) for row in _flatten(item, f"{prefix}{key}[{i}]."))
+        else:
+            rows.append((f"{prefix}{key}", _cell(value)))
+    return rows
+
+
+def _print_table(header: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for row in [header, ["-" * w for w in widths], *rows]:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
+
+
 def cmd_info(args: argparse.Namespace) -> None:
-    if args.checkpoint:
-        from .checkpoint import load_checkpoint
+    if args.model:
+        from .checkpoint import load_checkpoint, resolve_checkpoint
         from .model import count_parameters
 
-        model, meta = load_checkpoint(args.checkpoint)
-        print(f"{'checkpoint':<20} {args.checkpoint}")
-        print(f"{'parameters':<20} {count_parameters(model)}")
-        for key in ("model_config", "train_config", "epoch", "val", "test", "alpha_search", "step_correlation_fit",
-                    "data_fingerprint", "seed", "train_seconds", "library_version"):
-            if key in meta:
-                print(f"{key:<20} {json.dumps(meta[key])}")
+        model, meta = load_checkpoint(args.model)
+        first = ("name", "time_step", "weights_sha256", "model_config")  # what a user checks first
+        shown = {k: meta[k] for k in first if k in meta}
+        shown.update({k: v for k, v in meta.items() if k not in ("model", "optimizer", "generator", "parameters")})
+        rows = [("checkpoint", str(resolve_checkpoint(args.model))), ("parameters", str(count_parameters(model))),
+                *_flatten(shown)]
+        _print_table(["field", "value"], [list(r) for r in rows])
         return
     root = resolve_data_root(args.data)
     print(f"data root {root}  (obs {args.obs_len}, pred {args.pred_len})")
@@ -59,10 +132,39 @@ def cmd_info(args: argparse.Namespace) -> None:
         print(f"{split:<7}" + "".join(cells) + "   " + "/".join(paces))
 
 
-def cmd_download(args: argparse.Namespace) -> None:
-    from .download import download_eth_ucy
+def cmd_models(args: argparse.Namespace) -> None:
+    from .checkpoint import PRETRAINED_DIR, load_checkpoint
+    from .model import count_parameters
 
-    path = download_eth_ucy(Path(args.out))
+    rows = []
+    for path in sorted(PRETRAINED_DIR.glob("*.pt")):
+        model, meta = load_checkpoint(path.stem)
+        config, test = model.config, meta.get("test", {})
+        best = (f"{test['bon_ped_ade']:.2f}/{test['bon_ped_fde']:.2f}" if "bon_ped_ade" in test else "–")
+        nll = f"{test['nll']:.2f}" if "nll" in test else "–"
+        loss = meta.get("train_config", {}).get("nll_on", "steps") + " NLL" if config.head == "probabilistic" else "L_cde"
+        rows.append([path.stem, config.head, config.graph_kernel, "equivariant" if config.equivariant else "mixing",
+                     loss, f"{config.step_correlation:g}", _cell(meta.get("time_step")), str(count_parameters(model)),
+                     f"{test['ade']:.2f}/{test['fde']:.2f}" if "ade" in test else "–", best, nll])
+    print(f"shipped models in {PRETRAINED_DIR} (test split = the model's split; ADE/FDE in m)")
+    _print_table(["model", "head", "graph", "TXP", "loss on", "step corr", "time step s", "params",
+                  "test ADE/FDE", "best-of-20 ADE/FDE", "test NLL"], rows)
+
+
+def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
+    from .checkpoint import DIGEST_KEY, upgrade_checkpoint
+
+    extra = {} if args.time_step is None else {"time_step": args.time_step}
+    for path in args.paths:
+        blob = upgrade_checkpoint(Path(path), **extra)
+        print(f"{path}: {DIGEST_KEY} {blob[DIGEST_KEY][:16]}…, time_step {_cell(blob.get('time_step'))}")
+
+
+def cmd_download(args: argparse.Namespace) -> None:
+    from .download import download_eth_ucy, extract_archive
+
+    out = Path(args.out)
+    path = extract_archive(Path(args.archive), out) if args.archive else download_eth_ucy(out)
     print(f"ETH/UCY splits in {path}; use --data {path} or export {DATA_ENV}={path}")
 
 
@@ -91,7 +193,8 @@ def cmd_train(args: argparse.Namespace) -> None:
             nll_on=args.nll_on,
             fit_correlation=args.fit_step_correlation,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
-                       "velocity_prior": args.velocity_prior},
+                       "velocity_prior": args.velocity_prior, "width": args.width,
+                       "velocity_estimate": args.velocity_estimate},
         )
 
 
@@ -121,13 +224,24 @@ def cmd_predict(args: argparse.Namespace) -> None:
     run_predict(args)
 
 
-def cmd_export(args: argparse.Namespace) -> None:
-    from .checkpoint import load_checkpoint
-    from .export import export_onnx
+def _require(*modules: str) -> None:
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ImportError(f"needs the Python package(s) {', '.join(missing)}: pip install {' '.join(missing)}")
 
-    model, _ = load_checkpoint(args.model)
-    path = export_onnx(model, args.out, args.samples)
-    print(f"wrote {path} ({model.config.head}, dynamic number of pedestrians)")
+
+def cmd_export(args: argparse.Namespace) -> None:
+    from .checkpoint import load_checkpoint, resolve_checkpoint
+    from .export import export_onnx
+    from .files import atomic_output, check_outputs
+
+    _require("onnx")
+    out, source = Path(args.out), resolve_checkpoint(args.model)
+    check_outputs([out], [source], force=args.force)
+    model, _ = load_checkpoint(source)
+    with atomic_output(out) as tmp:
+        export_onnx(model, tmp, args.samples)
+    print(f"wrote {out} ({model.config.head}, dynamic number of pedestrians)")
 
 
 def cmd_benchmark(args: argparse.Namespace) -> None:
@@ -135,10 +249,11 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     from .checkpoint import load_checkpoint
 
     root = resolve_data_root(args.data)
-    models = {name: load_checkpoint(f"{args.split}-{name}")[0] for name in args.models}
-    results = run_benchmark(models, load_split(root, args.split, "test"), load_split(root, args.throughput_split, "test"),
+    split = args.splits[0]
+    models = {name: load_checkpoint(f"{split}-{name}")[0] for name in args.models}
+    results = run_benchmark(models, load_split(root, split, "test"), load_split(root, args.throughput_split, "test"),
                             repeats=args.repeats)
-    results["split"], results["throughput_split"] = args.split, args.throughput_split
+    results["split"], results["throughput_split"] = split, args.throughput_split
     print(format_benchmark(results))
     if args.json:
         _write_json(results, Path(args.json))
@@ -192,6 +307,11 @@ def cmd_simulate_log(args: argparse.Namespace) -> None:
 
 def cmd_experiment(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
+    if args.name == "labelling":
+        from .labelling.commands import experiment_labelling
+
+        experiment_labelling(args)
+        return
     if args.name == "velocity-window":
         from .report import format_velocity_window, velocity_window_table
 
@@ -212,109 +332,137 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="agcnn", description="Attentional-GCNN pedestrian trajectory prediction")
+    parser = _Parser(prog="agcnn", description="Attentional-GCNN pedestrian trajectory prediction")
     parser.add_argument("--version", action="version", version=__version__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("info", help="scene/pedestrian counts per split, or a checkpoint's details")
     _add_data(p)
-    p.add_argument("--splits", type=_splits, default=list(SPLITS), help="comma list or 'all'")
-    p.add_argument("--obs-len", type=int, default=8)
-    p.add_argument("--pred-len", type=int, default=12)
-    p.add_argument("--checkpoint", help="checkpoint file or shipped model name (e.g. zara1-probabilistic)")
+    p.add_argument("--splits", type=_splits, default="all", help="comma list or 'all'")
+    p.add_argument("--obs-len", type=POSITIVE_INT, default=8, help="observed frames per scene")
+    p.add_argument("--pred-len", type=POSITIVE_INT, default=12, help="predicted frames per scene")
+    p.add_argument("--model", help="show this checkpoint (file path or shipped model name, see 'agcnn models') "
+                                   "instead of the data")
+    p.add_argument("--checkpoint", dest="model", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # old spelling
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet)")
-    p.add_argument("--out", default="data/eth_ucy")
+    p = sub.add_parser("models", help="the shipped models: config summary and test metrics")
+    p.set_defaults(func=cmd_models)
+
+    p = sub.add_parser("upgrade-checkpoint", help="add the weights digest (and a time step) to checkpoints written "
+                                                  "before agcnn recorded them; weights unchanged")
+    p.add_argument("paths", nargs="+", metavar="FILE", help="checkpoint files you trust (rewritten in place)")
+    p.add_argument("--time-step", type=POSITIVE, help="seconds between the model's frames (0.4 for ETH/UCY)")
+    p.set_defaults(func=cmd_upgrade_checkpoint)
+
+    p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")
+    p.add_argument("--out", default="data/eth_ucy", help="folder for <split>/{train,val,test}/*.txt")
+    p.add_argument("--archive", help="extract this already downloaded Social-STGCNN zip instead of downloading")
     p.set_defaults(func=cmd_download)
 
     p = sub.add_parser("train", help="train one model per split; keeps the best-on-validation checkpoint")
     _add_data(p)
-    p.add_argument("--splits", type=_splits, default=["zara1"], help="comma list or 'all'")
-    p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic")
-    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal"], default="agcnn",
+    p.add_argument("--splits", type=_splits, default="zara1", help="comma list or 'all'")
+    p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic", help="output head")
+    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading"], default="agcnn",
                    help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
-                        "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation)")
-    p.add_argument("--normalisation", choices=["symmetric", "laplacian"], help="ablation: graph normalisation")
-    p.add_argument("--layout", choices=["transpose", "reference"], help="ablation: ST-GCNN → TXP hand-over")
+                        "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation); "
+                        "heading: own-frame pedestrians, position Gaussians, quantized joint samples (README)")
+    p.add_argument("--width", type=_number(int, 5), default=None,
+                   help="ST-GCNN channels (None: the variant's; the paper's 5)")
+    p.add_argument("--velocity-estimate", choices=["last", "lsq"], default=None,
+                   help="velocity of the prior and the heading frame: last displacement or least-squares slope "
+                        "(None: the variant's)")
+    p.add_argument("--normalisation", choices=["symmetric", "laplacian"],
+                   help="ablation: graph normalisation (None: the variant's)")
+    p.add_argument("--layout", choices=["transpose", "reference"], help="ablation: ST-GCNN → TXP hand-over "
+                                                                         "(None: the variant's)")
     p.add_argument("--velocity-prior", action=argparse.BooleanOptionalAction, default=None,
-                   help="ablation: add the last displacement to the mean (default: on for the deterministic head)")
+                   help="ablation: add the last displacement to the mean (None: the variant's, on)")
     p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
-                   help="random rotation of each training scene (default on; --no-augment is the paper's recipe)")
-    p.add_argument("--augment-scale", type=float, default=None, metavar="S",
+                   help="random rotation of each training scene (--no-augment is the paper's recipe)")
+    p.add_argument("--augment-scale", type=_number(float, 1.0), default=None, metavar="S",
                    help="with --augment, also scale each training scene by a log-uniform factor in [1/S, S]")
     p.add_argument("--fit-step-correlation", action=argparse.BooleanOptionalAction, default=True,
                    help="probabilistic head: fit the AR(1) correlation of the steps' sampling noise on validation "
-                        "(default on; --no-fit-step-correlation samples independent steps, as Social-STGCNN)")
+                        "(--no-fit-step-correlation samples independent steps, as Social-STGCNN)")
     p.add_argument("--nll-on", choices=["steps", "positions"], default="steps",
                    help="probabilistic head: NLL of the step displacements (the paper) or of the positions")
-    p.add_argument("--epochs", type=int, default=150)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--alpha", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
+    p.add_argument("--epochs", type=POSITIVE_INT, default=150, help="training epochs")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation")
+    p.add_argument("--alpha", type=PROBABILITY_CLOSED, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
                    help="L_cde α; several values are searched on validation (deterministic head)")
-    p.add_argument("--alpha-epochs", type=int, default=30, help="epochs of each α-search run")
+    p.add_argument("--alpha-epochs", type=POSITIVE_INT, default=30, help="epochs of each α-search run")
     p.add_argument("--out", default="runs", help="folder for run directories")
     p.add_argument("--ship", action="store_true", help="copy the final checkpoint into the package's pretrained/")
     p.add_argument("--no-resume", action="store_true", help="start over even if a run directory exists")
-    p.add_argument("--limit-scenes", type=int, help="use only the first scenes (smoke tests)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--limit-scenes", type=POSITIVE_INT, help="use only the first scenes (smoke tests)")
+    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
     p.add_argument("--strict-frames", action="store_true",
                    help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="Table 1: baselines, Social-STGCNN weights and our models on ETH/UCY")
     _add_data(p)
-    p.add_argument("--splits", type=_splits, default=list(SPLITS))
-    p.add_argument("--models", default="pretrained", help="'pretrained' (shipped) or a folder of <split>-<name>.pt")
-    p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--samples", type=int, default=20)
-    p.add_argument("--sampler", choices=["mc", "qmc"], default="mc")
+    p.add_argument("--splits", type=_splits, default="all", help="comma list or 'all'")
+    p.add_argument("--models", default="pretrained",
+                   help="'pretrained' (the shipped models) or a folder of <split>-<name>.pt / <split>-<name>/final.pt")
+    p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth (None: skip them)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sampling seeds, metrics averaged")
+    p.add_argument("--samples", type=POSITIVE_INT, default=20, help="samples per pedestrian (best-of-N)")
+    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
+                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own)")
     p.add_argument("--json", help="write the results here")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="PyTorch CPU threads")
     p.add_argument("--strict-frames", action="store_true",
                    help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")
-    p.add_argument("--input", help="'frame ped_id x y' file; default: the built-in demo scene")
-    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name")
+    p.add_argument("--input", help="'frame ped_id x y' file (None: the built-in demo scene)")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name (see 'agcnn models')")
     p.add_argument("--start-frame", type=float,
                    help="observe the T_obs frames from this one (and score against the following ones); "
-                        "default: the file's last T_obs frames")
-    p.add_argument("--samples", type=int, default=20)
-    p.add_argument("--sampler", choices=["mc", "qmc"], default="mc")
-    p.add_argument("--seed", type=int, default=0)
+                        "None: the file's last T_obs frames")
+    p.add_argument("--samples", type=POSITIVE_INT, default=20, help="sampled futures per pedestrian")
+    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
+                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--out", default="prediction", help="output prefix: writes PREFIX.csv, PREFIX.json, PREFIX.png")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs (never an input)")
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("export", help="export a model's positions → trajectories path to ONNX")
-    p.add_argument("--format", choices=["onnx"], default="onnx")
-    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name")
-    p.add_argument("--samples", type=int, default=20, help="example sample count (the file takes any)")
-    p.add_argument("--out", default="model.onnx")
+    p.add_argument("--format", choices=["onnx"], default="onnx", help="file format")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name (see 'agcnn models')")
+    p.add_argument("--samples", type=POSITIVE_INT, default=20, help="example sample count (the file takes any)")
+    p.add_argument("--out", default="model.onnx", help="ONNX file to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("benchmark", help="latency (median/p99) and throughput of the deployment path, one thread")
     _add_data(p)
-    p.add_argument("--split", default="zara1", help="shipped models and test scenes to time")
+    p.add_argument("--splits", type=_one_split, default="zara1", help="the split whose shipped models and test "
+                                                                     "scenes are timed")
+    p.add_argument("--split", dest="splits", type=_one_split, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--models", nargs="+", default=["deterministic", "probabilistic", "equivariant-probabilistic"],
-                   help="shipped models <split>-<name> to time (default: both heads and the deployment default)")
-    p.add_argument("--throughput-split", default="univ", help="test split for batched throughput")
-    p.add_argument("--repeats", type=int, default=500)
+                   help="shipped models <split>-<name> to time (both heads and the deployment default)")
+    p.add_argument("--throughput-split", default="univ", choices=SPLITS, help="test split for batched throughput")
+    p.add_argument("--repeats", type=POSITIVE_INT, default=500, help="timed calls per measurement")
     p.add_argument("--json", help="write the results here")
     p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("vehicle-view", help="simulate on-vehicle sensing of top-down data (CITR, ETH/UCY)")
     p.add_argument("--citr", help="CITR root (<dir>/<scenario>/*_traj_ped_filtered.csv)")
     p.add_argument("--eth-ucy", help="folder of raw ETH/UCY files (e.g. <data>/raw/all_data), synthetic ego path")
-    p.add_argument("--out", default="data/onvehicle")
-    p.add_argument("--camera-hfov", type=float, default=70.0, help="each of the three front cameras (deg)")
-    p.add_argument("--max-range", type=float, default=30.0, help="m")
-    p.add_argument("--dropout", type=float, default=0.05, help="per-frame miss probability")
-    p.add_argument("--noise", type=float, default=0.05, help="position noise σ (m)")
-    p.add_argument("--max-gap", type=int, default=3, help="longest gap (frames) filled by interpolation")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="data/onvehicle", help="output folder (must not overlap an input)")
+    p.add_argument("--camera-hfov", type=_number(float, 0.0, low_open=True, high=180.0, high_open=False),
+                   default=70.0, help="each of the three front cameras (deg)")
+    p.add_argument("--max-range", type=POSITIVE, default=30.0, help="lidar range, m")
+    p.add_argument("--dropout", type=PROBABILITY, default=0.05, help="per-frame miss probability")
+    p.add_argument("--noise", type=NONNEGATIVE, default=0.05, help="position noise σ (m)")
+    p.add_argument("--max-gap", type=NONNEGATIVE_INT, default=3, help="longest gap (frames) filled by interpolation")
+    p.add_argument("--seed", type=int, default=0, help="seed of dropout and noise")
     p.set_defaults(func=cmd_vehicle_view)
 
     p = sub.add_parser("simulate-log", help="synthetic vehicle logs (ROS 2 bag + ground truth) from real crowds")
@@ -335,30 +483,56 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study; "
                                           "'velocity-window' bounds what a constant-velocity-like path reaches on ETH/UCY")
-    p.add_argument("name", choices=["on-vehicle", "velocity-window"])
-    p.add_argument("--data", help="on-vehicle: output folder of 'agcnn vehicle-view' (default data/onvehicle); "
-                                  f"velocity-window: the ETH/UCY root (default ${DATA_ENV})")
-    p.add_argument("--dataset", default="citr")
-    p.add_argument("--epochs", type=int, default=150)
+    p.add_argument("name", choices=["on-vehicle", "velocity-window", "labelling"],
+                   help="which experiment ('labelling': the labelling pipeline against simulated logs' truth; "
+                        "--data holds train/, val/, test/ from agcnn simulate-log)")
+    p.add_argument("--data", help="on-vehicle: output folder of 'agcnn vehicle-view' (None: data/onvehicle); "
+                                  f"velocity-window: the ETH/UCY root (None: ${DATA_ENV})")
+    p.add_argument("--dataset", default="citr", help="on-vehicle: dataset folder under --data")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=150, help="training epochs of every model")
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
-    p.add_argument("--out", default="runs/on-vehicle")
-    p.add_argument("--json", help="default results/on_vehicle.json or results/velocity_window.json")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
+    p.add_argument("--json", help="None: results/on_vehicle.json or results/velocity_window.json")
+    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
     p.set_defaults(func=cmd_experiment)
 
+    from .labelling.commands import add_label_parser
+
+    add_label_parser(sub)
+
     p = sub.add_parser("report", help="regenerate the README's result tables from results/*.json")
-    p.add_argument("--results", default="results")
-    p.add_argument("--readme", default="README.md")
+    p.add_argument("--results", default="results", help="folder of the result files")
+    p.add_argument("--readme", default="README.md", help="the README to update")
     p.set_defaults(func=cmd_report)
     return parser
+
+
+def _describe(error: BaseException) -> str:
+    """One line for the user: the message, with the exception type where it is not self-explanatory."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    message = " | ".join(lines) or type(error).__name__
+    if isinstance(error, ImportError):
+        return f"{message} (the ONNX path needs onnx and onnxruntime: pip install 'agcnn[onnx]')"
+    if isinstance(error, (ValueError, OSError)):
+        return message
+    return f"{type(error).__name__}: {message}"
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, FileNotFoundError, ValueError) as error:
-        print(f"agcnn {args.command}: error: {error}", file=sys.stderr)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:  # the reader stopped (`agcnn info | head -1`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except KeyboardInterrupt:
+        print(f"agcnn {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # every failure is one line; AGCNN_DEBUG=1 shows the traceback
+        if os.environ.get("AGCNN_DEBUG"):
+            raise
+        print(f"agcnn {args.command}: error: {_describe(error)}", file=sys.stderr)
         return 2
     return 0
 

@@ -7,9 +7,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-import torch
-
-from .checkpoint import PRETRAINED_DIR, load_checkpoint, save_atomic
+from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
 from .data import load_split
 from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_calibration
 from .model import ModelConfig
@@ -45,7 +43,7 @@ def search_alpha(
     for alpha in alphas:
         trial = replace(config, alpha=alpha, epochs=epochs)
         best_path = train(trial, root, out_dir / f"alpha-{alpha:g}", resume=resume)
-        val = torch.load(best_path, map_location="cpu", weights_only=False)["val"]
+        val = read_checkpoint(best_path)["val"]
         trials.append({"alpha": alpha, "epochs": epochs, "val_ade": val["ade"], "val_fde": val["fde"]})
         print(f"  α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
     best = min(trials, key=lambda t: t["val_ade"] + t["val_fde"])
@@ -91,9 +89,8 @@ def train_and_ship(
             alpha = alphas[0]
         config = replace(config, alpha=alpha)
     best_path = train(config, root, run_dir / "main", resume=resume)
-    blob = torch.load(best_path, map_location="cpu", weights_only=False)
+    model, blob = load_checkpoint(best_path)
     train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
-    model, _ = load_checkpoint(best_path)
     correlation_fit = None
     if head == "probabilistic" and fit_correlation:
         val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len)
@@ -110,6 +107,7 @@ def train_and_ship(
         "step_correlation_fit": correlation_fit,
         "model": blob["model"],
         "name": f"{split}-{name}",
+        "time_step": ETH_UCY_TIME_STEP,  # seconds per frame: what the streaming API resamples tracks onto
         "seed": seed,
         "data_fingerprint": {**blob["data_fingerprint"], "test": test_set.fingerprint()},
         "alpha_search": search,

@@ -5,15 +5,21 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .checkpoint import resolve_checkpoint
 from .data import DataError, read_trajectory_file
+from .files import OutputError, atomic_output, check_outputs
 from .metrics import ade_fde
 from .plot import plot_scene
-from .predictor import Predictor
+from .predictor import Prediction, Predictor
+
+OUTPUT_SUFFIXES = (".csv", ".json", ".png")
 
 
 def demo_scene(obs_len: int = 8, pred_len: int = 12) -> np.ndarray:
@@ -31,15 +37,27 @@ def demo_scene(obs_len: int = 8, pred_len: int = 12) -> np.ndarray:
     return np.asarray(sorted(rows))
 
 
-def select_window(
-    data: np.ndarray, obs_len: int, pred_len: int, start_frame: float | None, source: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-    """Pick the observed frames and the pedestrians seen in all of them.
+@dataclass
+class Window:
+    """The observed window of a scene file and what follows it."""
 
-    Returns ped ids (N,), observed (N, T_obs, 2), truth (N, T_pred, 2) or None
-    (only when every chosen pedestrian has all the following frames), future frame ids.
-    """
-    frames = np.unique(data[:, 0])
+    ped_ids: np.ndarray  # (N,) pedestrians present in every observed frame
+    observed: np.ndarray  # (N, T_obs, 2)
+    truth: np.ndarray | None  # (N, T_pred, 2) positions in the following frames, NaN where absent; None: no frames
+    future_frames: np.ndarray  # (T_pred,) frame ids of the forecast steps
+
+    @property
+    def scored(self) -> np.ndarray:
+        """(N,) whether a pedestrian has all T_pred following frames (and can be scored)."""
+        if self.truth is None:
+            return np.zeros(len(self.ped_ids), dtype=bool)
+        return np.isfinite(self.truth).all(axis=(1, 2))
+
+
+def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: float | None, source: str) -> Window:
+    """Pick the observed frames and the pedestrians seen in all of them, and their positions in the
+    ``pred_len`` unique frames that follow (the windowing of the data loader)."""
+    frames, peds = np.unique(data[:, 0]), np.unique(data[:, 1])
     if start_frame is None:
         begin = len(frames) - obs_len
     else:
@@ -49,46 +67,41 @@ def select_window(
         begin = int(hits[0])
     if begin < 0 or begin + obs_len > len(frames):
         raise DataError(f"{source}: needs {obs_len} observed frames from the start frame, has {len(frames) - max(begin, 0)}")
-    window = frames[begin : begin + obs_len]
-    future = frames[begin + obs_len : begin + obs_len + pred_len]
-    peds = [p for p in np.unique(data[:, 1]) if np.isin(window, data[data[:, 1] == p, 0]).all()]
-    if not peds:
+    grid = np.full((len(frames), len(peds), 2), np.nan)  # (frame, pedestrian) → position
+    grid[np.searchsorted(frames, data[:, 0]), np.searchsorted(peds, data[:, 1])] = data[:, 2:4]
+    window = grid[begin : begin + obs_len]
+    present = np.isfinite(window).all(axis=(0, 2))
+    if not present.any():
         raise DataError(f"{source}: no pedestrian is present in all {obs_len} observed frames")
-
-    def track(pid: float, wanted: np.ndarray) -> np.ndarray | None:
-        rows = data[data[:, 1] == pid]
-        lookup = {f: xy for f, xy in zip(rows[:, 0], rows[:, 2:4])}
-        return np.stack([lookup[f] for f in wanted]) if all(f in lookup for f in wanted) else None
-
-    observed = np.stack([track(p, window) for p in peds])
-    truth = None
-    if len(future) == pred_len:
-        futures = [track(p, future) for p in peds]
-        truth = None if any(f is None for f in futures) else np.stack(futures)
+    future = grid[begin + obs_len : begin + obs_len + pred_len][:, present]
+    truth = None if len(future) == 0 else np.full((pred_len, int(present.sum()), 2), np.nan)
+    if truth is not None:
+        truth[: len(future)] = future
     step = np.median(np.diff(frames)) if len(frames) > 1 else 1.0
-    future_frames = window[-1] + step * np.arange(1, pred_len + 1)
-    return np.asarray(peds), observed, truth, future_frames
+    last = frames[begin + obs_len - 1]
+    return Window(ped_ids=peds[present], observed=window[:, present].swapaxes(0, 1),
+                  truth=None if truth is None else truth.swapaxes(0, 1),
+                  future_frames=last + step * np.arange(1, pred_len + 1))
 
 
-def run_predict(args: argparse.Namespace) -> None:
-    predictor = Predictor.from_checkpoint(args.model, num_samples=args.samples, sampler=args.sampler, seed=args.seed)
-    obs_len, pred_len = predictor.config.obs_len, predictor.config.pred_len
-    if args.input:
-        data, source = read_trajectory_file(args.input), args.input
-        start = args.start_frame
-    else:
-        data, source = demo_scene(obs_len, pred_len), "demo scene"
-        start = 0.0 if args.start_frame is None else args.start_frame
-    peds, observed, truth, future_frames = select_window(data, obs_len, pred_len, start, source)
-    prediction = predictor.predict(observed)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+def output_paths(prefix: str) -> list[Path]:
+    """PREFIX.csv, PREFIX.json, PREFIX.png; a prefix ending in one of those suffixes is taken without it."""
+    if not prefix.strip():
+        raise OutputError("--out is empty: give a file prefix such as results/prediction")
+    base = Path(prefix)
+    if prefix.endswith(("/", os.sep)) or base.is_dir():
+        raise OutputError(f"--out {prefix} is a directory: give a file prefix such as {base / 'prediction'}")
+    if base.suffix in OUTPUT_SUFFIXES:
+        base = base.with_suffix("")
+    return [base.parent / (base.name + suffix) for suffix in OUTPUT_SUFFIXES]
 
-    with open(out.with_suffix(".csv"), "w", newline="") as handle:
+
+def _write_csv(path: Path, peds: np.ndarray, frames: np.ndarray, prediction: Prediction) -> None:
+    with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["frame", "ped_id", "x", "y", "sample"])
         for i, pid in enumerate(peds):
-            for t, frame in enumerate(future_frames):
+            for t, frame in enumerate(frames):
                 writer.writerow([f"{frame:g}", f"{pid:g}", f"{prediction.point[i, t, 0]:.4f}",
                                  f"{prediction.point[i, t, 1]:.4f}", "point"])
                 if prediction.samples is not None:
@@ -96,20 +109,49 @@ def run_predict(args: argparse.Namespace) -> None:
                         x, y = prediction.samples[k, i, t]
                         writer.writerow([f"{frame:g}", f"{pid:g}", f"{x:.4f}", f"{y:.4f}", k])
 
+
+def run_predict(args: argparse.Namespace) -> None:
+    csv_path, json_path, png_path = output_paths(args.out)
+    inputs = [Path(args.input)] if args.input else []
+    model_path = resolve_checkpoint(args.model)
+    check_outputs([csv_path, json_path, png_path], inputs + [model_path], force=args.force)
+    predictor = Predictor.from_checkpoint(model_path, num_samples=args.samples, sampler=args.sampler, seed=args.seed)
+    obs_len, pred_len = predictor.config.obs_len, predictor.config.pred_len
+    if args.input:
+        data, source = read_trajectory_file(args.input), args.input
+        start = args.start_frame
+    else:
+        data, source = demo_scene(obs_len, pred_len), "demo scene"
+        start = 0.0 if args.start_frame is None else args.start_frame
+    window = select_window(data, obs_len, pred_len, start, source)
+    peds, scored = window.ped_ids, window.scored
+    prediction = predictor.predict(window.observed)
+
     summary: dict = {"source": source, "model": args.model, "head": predictor.config.head,
-                     "ped_ids": peds.tolist(), "frames": future_frames.tolist(), "point": prediction.point.tolist()}
-    if prediction.samples is not None:
+                     "ped_ids": peds.tolist(), "frames": window.future_frames.tolist(),
+                     "point": prediction.point.tolist(), "scored_ped_ids": peds[scored].tolist(),
+                     "unscored_ped_ids": peds[~scored].tolist()}
+    if prediction.samples is not None and prediction.position_cov is not None:
         summary["samples"] = prediction.samples.tolist()
         summary["position_cov"] = prediction.position_cov.tolist()
-    if truth is not None:
-        ade, fde = ade_fde(torch.as_tensor(prediction.point).transpose(0, 1), torch.as_tensor(truth).transpose(0, 1))
-        summary["ade"], summary["fde"] = float(ade.mean()), float(fde.mean())
-    out.with_suffix(".json").write_text(json.dumps(summary) + "\n")
     title = f"{args.model} on {Path(source).name}"
-    if truth is not None:
-        title += f"  (ADE {summary['ade']:.2f} m, FDE {summary['fde']:.2f} m)"
-    plot_scene(observed, out.with_suffix(".png"), point=prediction.point, samples=prediction.samples,
-               truth=truth, title=title)
-    print(f"{len(peds)} pedestrians from {source}; wrote {out.with_suffix('.csv')}, {out.with_suffix('.json')}, "
-          f"{out.with_suffix('.png')}" + (f"; ADE/FDE {summary['ade']:.2f}/{summary['fde']:.2f}" if truth is not None else ""))
+    notes = []
+    if window.truth is None:
+        notes.append("no frames follow the observed window: nothing to score")
+    elif not scored.all():
+        missing = ", ".join(f"{p:g}" for p in peds[~scored])
+        notes.append(f"not scored (lack the {pred_len} following frames): pedestrian(s) {missing}")
+    if window.truth is not None and scored.any():
+        point, truth = torch.as_tensor(prediction.point[scored]), torch.as_tensor(window.truth[scored])
+        ade, fde = ade_fde(point.transpose(0, 1), truth.transpose(0, 1))
+        summary["ade"], summary["fde"] = float(ade.mean()), float(fde.mean())
+        title += f"  (ADE {summary['ade']:.2f} m, FDE {summary['fde']:.2f} m, {int(scored.sum())} scored)"
+        notes.insert(0, f"ADE/FDE {summary['ade']:.2f}/{summary['fde']:.2f} over {int(scored.sum())} of {len(peds)}")
 
+    with atomic_output(csv_path) as csv_tmp, atomic_output(json_path) as json_tmp, atomic_output(png_path) as png_tmp:
+        _write_csv(csv_tmp, peds, window.future_frames, prediction)
+        json_tmp.write_text(json.dumps(summary) + "\n")
+        plot_scene(window.observed, png_tmp, point=prediction.point, samples=prediction.samples,
+                   truth=window.truth, title=title)
+    print(f"{len(peds)} pedestrians from {source}; wrote {csv_path}, {json_path}, {png_path}"
+          + "".join(f"; {note}" for note in notes))

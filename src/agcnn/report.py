@@ -8,10 +8,9 @@ import statistics
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .anchors import load_social_stgcnn
-from .checkpoint import PRETRAINED_DIR, load_checkpoint
+from .checkpoint import PRETRAINED_DIR, load_checkpoint, read_checkpoint
 from .data import load_split
 from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_calibration
 from .gaussian import region_probability
@@ -42,8 +41,12 @@ SPLIT_LABELS = {"eth": "ETH", "hotel": "Hotel", "univ": "Univ", "zara1": "Zara1"
 def _model_files(models: str | Path, split: str) -> dict[str, Path]:
     """Models of ``split`` in a folder: shipped-style ``<split>-<name>.pt`` or run dirs ``<split>-<name>/final.pt``."""
     folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--models {models}: no such folder")
     found = {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
     found.update({p.parent.name[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*/final.pt"))})
+    if not found:  # evaluating only the baselines would look like a result
+        raise FileNotFoundError(f"--models {models}: no {split}-<name>.pt or {split}-<name>/final.pt in it")
     return found
 
 
@@ -58,6 +61,7 @@ def evaluate_table(
 ) -> dict:
     """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split."""
     per_split: dict[str, dict[str, dict]] = {}
+    model_files = {split: _model_files(models, split) for split in splits}  # a bad --models fails before any work
     for split in splits:
         scenes = load_split(root, split, "test")
         rows: dict[str, dict] = {}
@@ -67,7 +71,7 @@ def evaluate_table(
             model = load_social_stgcnn(Path(anchors) / split / "val_best.pth")
             rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[ANCHOR]["permutation"] = permutation_sensitivity(model, scenes)
-        for name, path in _model_files(models, split).items():
+        for name, path in model_files[split].items():
             model, _ = load_checkpoint(path)
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
@@ -280,7 +284,7 @@ def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
     """Training time of every shipped model (epochs + data preparation, from its checkpoint), minutes:seconds."""
     times: dict[str, dict[str, float]] = {}
     for path in sorted(models_dir.glob("*.pt")):
-        blob = torch.load(path, map_location="cpu", weights_only=False)
+        blob = read_checkpoint(path)
         split = blob["train_config"]["split"]
         times.setdefault(path.stem[len(split) + 1 :], {})[split] = blob["train_seconds"]
     splits = [s for s in SPLIT_LABELS if any(s in row for row in times.values())]

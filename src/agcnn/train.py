@@ -12,7 +12,7 @@ import torch
 from tqdm import tqdm
 
 from . import __version__
-from .checkpoint import save_atomic
+from .checkpoint import read_checkpoint, save_atomic
 from .data import Batch, SceneSet, batch_order, load_split, make_batch
 from .evaluate import evaluate, network_forecaster
 from .forecast import point_forecast, run_network
@@ -146,9 +146,13 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
 
     if resume and last_path.exists():
-        state = torch.load(last_path, map_location="cpu", weights_only=False)
+        state = read_checkpoint(last_path)  # weights only: a planted last.pt cannot run code
         if TrainConfig.from_dict(state["train_config"]) != config:  # fields added since take their defaults
             raise ValueError(f"{last_path} was written with another configuration; use a new --out or --no-resume")
+        data = {"train": train_set.fingerprint(), "val": val_set.fingerprint()}
+        if state.get("data_fingerprint") != data:
+            raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
+                             f"now {data}); use a new --out or --no-resume")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])

@@ -1,0 +1,198 @@
+"""Untrusted checkpoints: no code runs on load, names cannot be hijacked, weights and config are verified."""
+
+import ast
+import math
+import os
+
+import pytest
+import torch
+from conftest import REPO
+
+from agcnn.checkpoint import (
+    DEFAULT_MODEL,
+    PRETRAINED_DIR,
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint,
+    resolve_checkpoint,
+    save_atomic,
+    upgrade_checkpoint,
+    weights_digest,
+)
+from agcnn.cli import main
+from agcnn.model import AttentionalGCNN, ModelConfig
+from agcnn.predictor import Predictor
+
+
+class Payload:
+    """Unpickling this calls open(marker, "w"): the file appears only if pickle code runs."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.fixture
+def evil(tmp_path):
+    """A checkpoint-shaped file whose unpickling would create ``marker``; returns (path, marker)."""
+    marker = tmp_path / "PWNED"
+    model = AttentionalGCNN(ModelConfig())
+    path = tmp_path / "evil.pt"
+    torch.save({"model_config": model.config.to_dict(), "model": model.state_dict(), "extra": Payload(marker)}, path)
+    return path, marker
+
+
+def _one_error_line(capsys, command: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_the_payload_really_runs_under_plain_pickle(evil):
+    path, marker = evil  # the test's premise: a weights_only=False load would execute it
+    torch.load(path, weights_only=False)
+    assert marker.exists()
+
+
+def test_python_api_refuses_a_malicious_checkpoint(evil):
+    path, marker = evil
+    with pytest.raises(CheckpointError, match="refused: it holds Python objects"):
+        Predictor.from_checkpoint(path)
+    with pytest.raises(CheckpointError, match="refused"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("command", [
+    ["info", "--model", "{evil}"],
+    ["info", "--checkpoint", "{evil}"],  # the old spelling, kept as a hidden alias
+    ["predict", "--model", "{evil}", "--out", "{tmp}/pred"],
+    ["export", "--model", "{evil}", "--out", "{tmp}/m.onnx"],
+])
+def test_cli_refuses_a_malicious_checkpoint(evil, tmp_path, capsys, command):
+    path, marker = evil
+    argv = [a.format(evil=path, tmp=tmp_path) for a in command]
+    assert main(argv) == 2
+    assert "refused" in _one_error_line(capsys, command[0])
+    assert not marker.exists() and not list(tmp_path.glob("pred*")) and not (tmp_path / "m.onnx").exists()
+
+
+def test_evaluate_refuses_a_malicious_model_in_the_folder(evil, tmp_path, data_root, capsys):
+    path, marker = evil
+    models = tmp_path / "models"
+    models.mkdir()
+    os.replace(path, models / "zara1-probabilistic.pt")
+    assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(models), "--seeds", "0"]) == 2
+    assert "refused" in _one_error_line(capsys, "evaluate")
+    assert not marker.exists()
+
+
+def test_train_resume_refuses_a_planted_last_pt(evil, tmp_path, data_root, capsys):
+    path, marker = evil
+    run = tmp_path / "runs" / "zara1-probabilistic" / "main"
+    run.mkdir(parents=True)
+    os.replace(path, run / "last.pt")
+    assert main(["train", "--data", str(data_root), "--splits", "zara1", "--epochs", "1", "--limit-scenes", "8",
+                 "--out", str(tmp_path / "runs")]) == 2
+    assert "last.pt: refused" in _one_error_line(capsys, "train")
+    assert not marker.exists()
+
+
+def test_torch_load_is_called_once_in_the_package_weights_only():
+    calls = []
+    for path in sorted((REPO / "src").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and ast.unparse(node.func) == "torch.load":
+                calls.append((path.relative_to(REPO / "src").as_posix(), node.lineno,
+                              {k.arg: ast.unparse(k.value) for k in node.keywords}.get("weights_only")))
+    assert [(file, weights_only) for file, _, weights_only in calls] == [("agcnn/checkpoint.py", "True")], \
+        f"every load must go through agcnn.checkpoint.read_checkpoint: {calls}"
+
+
+def test_shipped_models_load_weights_only_with_digest_and_time_step():
+    names = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
+    assert len(names) == 30
+    for name in names:
+        blob = torch.load(PRETRAINED_DIR / f"{name}.pt", map_location="cpu", weights_only=True)
+        assert blob["weights_sha256"] == weights_digest(blob["model"]) and blob["time_step"] == 0.4
+        load_checkpoint(name)
+
+
+def test_a_file_in_the_working_directory_cannot_replace_a_shipped_model(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    impostor = AttentionalGCNN(ModelConfig(head="deterministic"))
+    save_atomic({"model_config": impostor.config.to_dict(), "model": impostor.state_dict()}, tmp_path / DEFAULT_MODEL)
+    assert resolve_checkpoint(DEFAULT_MODEL) == PRETRAINED_DIR / f"{DEFAULT_MODEL}.pt"
+    assert load_checkpoint(DEFAULT_MODEL)[0].config.head == "probabilistic"
+    assert resolve_checkpoint(f"./{DEFAULT_MODEL}").resolve() == tmp_path / DEFAULT_MODEL  # a path must look like one
+    for name in ("..", "x..y", "-rf", "zara1 probabilistic", "no-such-model"):
+        with pytest.raises(FileNotFoundError, match="no shipped model named"):
+            resolve_checkpoint(name)
+    with pytest.raises(FileNotFoundError, match="no checkpoint file"):  # '../../x' is a path, and not a file
+        resolve_checkpoint("../../pretrained/zara1-probabilistic")
+
+
+def _saved(tmp_path, name="m.pt", **config):
+    model = AttentionalGCNN(ModelConfig())
+    path = tmp_path / name
+    save_atomic({"model_config": {**model.config.to_dict(), **config}, "model": model.state_dict()}, path)
+    return path
+
+
+def test_modified_weights_or_a_missing_digest_are_refused(tmp_path):
+    path = _saved(tmp_path)
+    blob = torch.load(path, weights_only=True)
+    blob["model"]["txpcnn.output.bias"][0] += 1e-3  # one weight changed, digest kept
+    torch.save(blob, path)
+    with pytest.raises(CheckpointError, match="do not match their weights_sha256"):
+        load_checkpoint(path)
+
+    del blob["weights_sha256"]  # an old checkpoint: refused until the user vouches for it
+    torch.save(blob, path)
+    with pytest.raises(CheckpointError, match="upgrade-checkpoint"):
+        load_checkpoint(path)
+    assert main(["upgrade-checkpoint", str(path), "--time-step", "0.1"]) == 0
+    model, meta = load_checkpoint(path)
+    assert meta["time_step"] == 0.1
+    assert torch.equal(model.state_dict()["txpcnn.output.bias"], blob["model"]["txpcnn.output.bias"])
+    with pytest.raises(CheckpointError, match="do not match"):  # upgrading never launders a tampered file
+        tampered = read_checkpoint(path)
+        tampered["model"]["txpcnn.output.bias"][0] += 1.0
+        torch.save(tampered, path)
+        upgrade_checkpoint(path)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("step_correlation", 1.0, r"step_correlation must be a number in \[0, 1\)"),
+    ("step_correlation", -0.1, "step_correlation"),
+    ("step_correlation", math.nan, "step_correlation"),
+    ("step_correlation", "0.5", "step_correlation"),
+    ("position_scale", [1.0] * 11, "position_scale needs 12"),
+    ("position_scale", [1.0] * 11 + [math.nan], "position_scale"),
+    ("position_scale", [1.0] * 11 + [math.inf], "position_scale"),
+    ("position_scale", ["a"] * 12, "position_scale must be a list of numbers"),
+    ("cholesky_jitter", 0.1, r"unknown field\(s\) \['cholesky_jitter'\]"),
+])
+def test_a_bad_config_is_refused_naming_the_field(tmp_path, field, value, message):
+    path = _saved(tmp_path, **{field: value})
+    with pytest.raises(CheckpointError, match=message):
+        load_checkpoint(path)
+
+
+def test_weights_of_the_wrong_shape_are_one_clear_error(tmp_path, capsys):
+    path = _saved(tmp_path, obs_len=6)
+    with pytest.raises(CheckpointError, match="weights do not fit its model_config"):
+        load_checkpoint(path)
+    assert main(["info", "--model", str(path)]) == 2
+    assert "size mismatch" in _one_error_line(capsys, "info")
+
+
+def test_truncated_and_non_checkpoint_files_are_one_clear_error(tmp_path, capsys):
+    source = (PRETRAINED_DIR / f"{DEFAULT_MODEL}.pt").read_bytes()
+    for name, payload in (("cut.pt", source[: len(source) // 2]), ("empty.pt", b""), ("text.pt", b"hello")):
+        (tmp_path / name).write_bytes(payload)
+        assert main(["predict", "--model", str(tmp_path / name), "--out", str(tmp_path / "p")]) == 2
+        assert f"{name}: not a readable checkpoint" in _one_error_line(capsys, "predict")
