@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from .data import PHASES, read_trajectory_file
+from .files import OutputError, overlaps
 from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
@@ -82,16 +85,59 @@ def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
             yield path.stem, path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
 
 
+def _entries(folder: Path) -> set[str]:
+    """Every file or link under ``folder``, relative to its parent (as a manifest lists them)."""
+    return {str(p.relative_to(folder.parent)) for p in folder.rglob("*") if p.is_symlink() or not p.is_dir()}
+
+
+def _check_replaceable(out: Path, name: str) -> None:
+    """A rebuild may replace ``<out>/<name>`` and ``<out>/<name>-full`` only if every file in them is listed
+    in the manifest (``files`` of ``<out>/<name>/summary.json``) of the run that wrote them."""
+    targets = [t for t in (out / name, out / f"{name}-full") if t.exists() or t.is_symlink()]
+    if not targets:
+        return
+    try:
+        listed = set(json.loads((out / name / "summary.json").read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise OutputError(f"{targets[0]} exists and was not written by agcnn vehicle-view (no summary.json file "
+                          "list); move it or choose another --out") from None
+    foreign = sorted(set().union(*(_entries(t) for t in targets)) - listed)
+    if foreign:
+        raise OutputError(f"{out} holds files agcnn vehicle-view did not write ({', '.join(foreign[:5])}"
+                          f"{', …' if len(foreign) > 5 else ''}); move them or choose another --out")
+
+
 def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None = None,
                   eth_ucy: Path | None = None, seed: int = 0) -> dict:
-    """Run the sensor model over every clip and write the visible-only and full datasets."""
-    hidden_rows, per_clip = [], []
-    counts = np.zeros(len(HIDDEN_REASONS))
+    """Run the sensor model over every clip and write the visible-only and full datasets.
+
+    Everything is built in a temporary folder beside the target and swapped in at the end, so an
+    interrupted run leaves the previous dataset as it was; ``summary.json`` lists every file written
+    (the manifest), and a rebuild replaces only folders whose files all appear in it.
+    """
+    for source in (citr, eth_ucy):
+        if source is not None and overlaps(out, source):
+            raise OutputError(f"--out {out} overlaps the input {source}; choose an output folder outside it")
+    _check_replaceable(out, name)
     clips = list(_clips(citr, eth_ucy, config))
     if not clips:
         raise ValueError("no source clips found (CITR: <dir>/*/*_traj_ped_filtered.csv; ETH/UCY: <dir>/*.txt)")
-    for folder in (out / name, out / f"{name}-full"):  # a rebuild must not keep clips of an earlier split
-        shutil.rmtree(folder, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=out, prefix=f".{name}.building-"))
+    try:
+        summary = _build(staging, name, config, clips, seed)
+        for target in (out / name, out / f"{name}-full"):  # old folder into the staging area, new one into place
+            if target.exists() or target.is_symlink():
+                os.replace(target, staging / f"previous-{target.name}")
+            os.replace(staging / target.name, target)
+    finally:
+        shutil.rmtree(staging)  # ours: the previous run's files (checked against its manifest) or a failed build
+    return summary
+
+
+def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -> dict:
+    hidden_rows, per_clip = [], []
+    counts = np.zeros(len(HIDDEN_REASONS))
     offsets, totals = session_offsets([c[0] for c in clips], [c[3].shape[0] for c in clips])
     for index, (session, clip, ped_ids, positions, platform, kind) in enumerate(clips):
         view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
@@ -107,12 +153,16 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
                          "pedestrians": len(ped_ids), "tracks": view.tracks, "interpolated": view.interpolated})
         print(f"{clip}: {kind} platform, {len(ped_ids)} pedestrians → {view.tracks} tracks, "
               f"{view.summary['visible']:.0%} visible", flush=True)
+    for folder in (name, f"{name}-full"):
+        (out / folder).mkdir(parents=True, exist_ok=True)
     with open(out / name / "hidden.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["clip", "frame", "ped_id", "reason"])
         writer.writerows(hidden_rows)
+    files = sorted(_entries(out / name) | _entries(out / f"{name}-full") | {f"{name}/summary.json"})
     summary = {"sensor": asdict(config), "seed": seed, "split_fractions": SPLIT_FRACTIONS,
-               "fractions": {r: float(c / counts.sum()) for r, c in zip(HIDDEN_REASONS, counts)}, "clips": per_clip}
+               "fractions": {r: float(c / counts.sum()) for r, c in zip(HIDDEN_REASONS, counts)}, "clips": per_clip,
+               "files": files}
     (out / name / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
@@ -140,7 +190,7 @@ RECALIBRATED = ("probabilistic", "probabilistic-position-nll")  # also evaluated
 def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed: int = 0,
                    seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
     """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
-    from .checkpoint import load_checkpoint, save_calibrated
+    from .checkpoint import load_checkpoint, save_calibrated, upgrade_checkpoint
     from .data import load_split
     from .evaluate import (
         baseline_forecaster,
@@ -157,11 +207,13 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     test = load_split(root, name, "test", OBS_LEN, PRED_LEN, min_peds=1)
     rows = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
     val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
+    time_step = 1.0 / SensorConfig().rate_hz  # seconds per frame of the vehicle-view data, kept in every checkpoint
     for model_name, (source, head, nll_on, overrides) in EXPERIMENT_MODELS.items():
         config = TrainConfig(split=name if source == "visible" else f"{name}-full",
                              model=ModelConfig(head=head, obs_len=OBS_LEN, pred_len=PRED_LEN, **overrides),
                              epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
         best = train(config, root, out_dir / model_name)
+        upgrade_checkpoint(best, time_step=time_step)
         model, _ = load_checkpoint(best)
         if head == "probabilistic":  # as agcnn train does: the steps' noise correlation, fit on validation
             correlation, _ = fit_step_correlation(model, val)
@@ -172,7 +224,7 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
             rows[model_name] = evaluate(network_forecaster(model), test, seeds=seeds)
         if model_name in RECALIBRATED:  # the same model, covariances rescaled per step on validation
             recalibrated = with_calibration(model, position_scale=tuple(coverage_scales(model, val).tolist()))
-            save_calibrated(recalibrated, best, out_dir / model_name / "recalibrated.pt")
+            save_calibrated(recalibrated, best, out_dir / model_name / "recalibrated.pt", time_step=time_step)
             forecaster = network_forecaster(recalibrated)
             rows[f"{model_name}-recalibrated"] = {**evaluate(forecaster, test, seeds=seeds),
                                                    **coverage_intervals(forecaster, test),

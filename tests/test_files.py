@@ -1,0 +1,208 @@
+"""Files a command writes or deletes: never an input, never a file it did not create, never half a result."""
+
+import hashlib
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from conftest import write_rows
+from test_vehicle import _write_citr_clip
+
+from agcnn import onvehicle
+from agcnn.cli import main
+
+
+def _snapshot(root):
+    """Every file under ``root`` → SHA-256 of its bytes (links by their target)."""
+    return {p.relative_to(root).as_posix(): (str(p.readlink()) if p.is_symlink() else hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in sorted(root.rglob("*")) if p.is_symlink() or p.is_file()}
+
+
+def _error(capsys, command):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
+    return err[0]
+
+
+@pytest.fixture
+def scene(tmp_path):
+    rows = [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(20) for p in (1, 2)]
+    return write_rows(tmp_path / "scene.txt", rows)
+
+
+def _predict(scene, out, *extra):
+    return main(["predict", "--input", str(scene), "--start-frame", "0", "--samples", "3", "--out", str(out), *extra])
+
+
+def test_predict_never_overwrites_its_input(tmp_path, capsys):
+    rows = [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(20) for p in (1, 2)]
+    scene = write_rows(tmp_path / "scene.csv", rows)
+    before = scene.read_bytes()
+    for extra in ([], ["--force"]):
+        assert _predict(scene, tmp_path / "scene", *extra) == 2
+        assert "is an input of this command" in _error(capsys, "predict")
+        assert scene.read_bytes() == before and not (tmp_path / "scene.json").exists()
+
+
+def test_predict_refuses_existing_outputs_without_force(tmp_path, scene, capsys):
+    assert _predict(scene, tmp_path / "run") == 0
+    capsys.readouterr()
+    first = (tmp_path / "run.json").read_bytes()
+    (tmp_path / "run.json").write_text("mine")
+    assert _predict(scene, tmp_path / "run") == 2
+    assert "run.csv exists; pass --force" in _error(capsys, "predict")
+    assert (tmp_path / "run.json").read_text() == "mine"
+    assert _predict(scene, tmp_path / "run", "--force") == 0
+    assert (tmp_path / "run.json").read_bytes() == first  # the same seed gives the same forecast
+
+
+def test_predict_output_names(tmp_path, scene, capsys):
+    assert _predict(scene, tmp_path / "results" / "run.v2") == 0  # no with_suffix truncation to run.csv
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["run.v2.csv", "run.v2.json", "run.v2.png"]
+    assert _predict(scene, tmp_path / "named.json") == 0  # an output suffix is taken as the prefix's end
+    assert (tmp_path / "named.csv").exists() and not (tmp_path / "named.json.csv").exists()
+    capsys.readouterr()
+    assert _predict(scene, "") == 2
+    assert "--out is empty" in _error(capsys, "predict")
+    assert _predict(scene, tmp_path / "results") == 2
+    assert "is a directory" in _error(capsys, "predict")
+
+
+def test_predict_refuses_to_write_through_a_symlink(tmp_path, scene, capsys):
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    (tmp_path / "link.csv").symlink_to(target)
+    for extra in ([], ["--force"]):
+        assert _predict(scene, tmp_path / "link", *extra) == 2
+        assert "is a symbolic link" in _error(capsys, "predict")
+    assert target.read_text() == "keep me" and not (tmp_path / "link.json").exists()
+
+
+def test_predict_writes_all_outputs_or_none(tmp_path, scene, monkeypatch):
+    import agcnn.predict
+
+    def broken_plot(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(agcnn.predict, "plot_scene", broken_plot)
+    assert _predict(scene, tmp_path / "run") == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.txt"]  # no CSV/JSON, no temporary file
+
+
+def _citr(tmp_path, clips=("demo_01",)):
+    scenario = tmp_path / "citr" / "scenario"
+    scenario.mkdir(parents=True, exist_ok=True)
+    for name in clips:
+        _write_citr_clip(scenario, name, np.arange(0, 300))
+    return tmp_path / "citr"
+
+
+def _vehicle_view(citr, out):
+    return main(["vehicle-view", "--citr", str(citr), "--out", str(out), "--dropout", "0"])
+
+
+@pytest.mark.parametrize("where", ["equal", "parent", "inside"])
+def test_vehicle_view_refuses_an_output_overlapping_an_input(tmp_path, capsys, where):
+    citr = _citr(tmp_path)
+    out = {"equal": citr, "parent": tmp_path, "inside": citr / "scenario" / "out"}[where]
+    before = _snapshot(tmp_path)
+    assert _vehicle_view(citr, out) == 2
+    assert "overlaps the input" in _error(capsys, "vehicle-view")
+    assert _snapshot(tmp_path) == before
+
+
+def test_vehicle_view_replaces_only_what_it_wrote(tmp_path, capsys):
+    citr = _citr(tmp_path, ("demo_01", "demo_02"))
+    out = tmp_path / "data"
+    (out / "eth_ucy").mkdir(parents=True)
+    (out / "eth_ucy" / "a.txt").write_text("a split of mine")
+    (out / "notes.txt").write_text("my notes")
+    assert _vehicle_view(citr, out) == 0
+    manifest = json.loads((out / "citr" / "summary.json").read_text())["files"]
+    assert set(manifest) == {p for p in _snapshot(out) if p.startswith(("citr/", "citr-full/"))}
+    assert (out / "notes.txt").read_text() == "my notes" and (out / "eth_ucy" / "a.txt").exists()
+
+    for path in (citr / "scenario").glob("demo_02_*"):  # a rebuild drops demo_02: only its files go
+        path.unlink()
+    assert _vehicle_view(citr, out) == 0
+    assert not list(out.glob("*/*/demo_02.txt")) and list(out.glob("citr/*/demo_01.txt"))
+    assert (out / "notes.txt").read_text() == "my notes" and (out / "eth_ucy" / "a.txt").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+    (out / "citr-full" / "test" / "mine.txt").write_text("added by hand")  # not in the manifest
+    before = _snapshot(out)
+    capsys.readouterr()
+    assert _vehicle_view(citr, out) == 2
+    assert "citr-full/test/mine.txt" in _error(capsys, "vehicle-view")
+    assert _snapshot(out) == before
+
+
+def test_vehicle_view_refuses_a_folder_it_did_not_write(tmp_path, capsys):
+    citr = _citr(tmp_path)
+    out = tmp_path / "data"
+    (out / "citr-full").mkdir(parents=True)
+    (out / "citr-full" / "raw.csv").write_text("someone's data")
+    assert _vehicle_view(citr, out) == 2
+    assert "was not written by agcnn vehicle-view" in _error(capsys, "vehicle-view")
+    assert (out / "citr-full" / "raw.csv").read_text() == "someone's data"
+
+
+def test_an_interrupted_rebuild_keeps_the_previous_dataset(tmp_path, monkeypatch):
+    citr = _citr(tmp_path)
+    out = tmp_path / "data"
+    assert _vehicle_view(citr, out) == 0
+    before = _snapshot(out)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(onvehicle, "vehicle_view", interrupted)
+    assert _vehicle_view(citr, out) == 130
+    assert _snapshot(out) == before
+
+
+def test_download_never_overwrites_other_contents(tmp_path, capsys):
+    archive = tmp_path / "repo.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("Social-STGCNN-master/datasets/zara1/test/a.txt", "0\t1\t1.0\t2.0\n")
+        zf.writestr("Social-STGCNN-master/datasets/zara1/train/b.txt", "0\t1\t1.0\t2.0\n")
+    out = tmp_path / "data"
+    assert main(["download", "--archive", str(archive), "--out", str(out)]) == 0
+    assert main(["download", "--archive", str(archive), "--out", str(out)]) == 0  # same bytes: nothing to do
+    (out / "zara1" / "train" / "b.txt").write_text("edited")
+    (out / "zara1" / "test" / "a.txt").unlink()
+    capsys.readouterr()
+    assert main(["download", "--archive", str(archive), "--out", str(out)]) == 2
+    assert "b.txt exists with other contents" in _error(capsys, "download")
+    assert (out / "zara1" / "train" / "b.txt").read_text() == "edited"
+    assert not (out / "zara1" / "test" / "a.txt").exists()  # refused before anything was written
+
+
+def test_export_refuses_an_existing_file_without_force(tmp_path, capsys):
+    out = tmp_path / "model.onnx"
+    out.write_text("mine")
+    assert main(["export", "--out", str(out)]) == 2
+    assert "exists; pass --force" in _error(capsys, "export")
+    assert out.read_text() == "mine"
+
+
+def test_no_command_deletes_or_changes_a_file_it_did_not_create(tmp_path, scene, capsys):
+    """A user's folder with data, notes and earlier results; every writing command pointed at it."""
+    citr = _citr(tmp_path / "inputs")
+    home = tmp_path / "home"
+    for rel, text in {"notes.txt": "n", "citr/readme.txt": "r", "eth_ucy/zara1/test/a.txt": "0\t1\t0\t0\n",
+                      "pred.csv": "mine", "model.onnx": "mine"}.items():
+        (home / rel).parent.mkdir(parents=True, exist_ok=True)
+        (home / rel).write_text(text)
+    before, inputs = _snapshot(home), _snapshot(citr)
+    commands = [
+        ["vehicle-view", "--citr", str(citr), "--out", str(home)],
+        ["vehicle-view", "--citr", str(citr), "--out", str(citr)],
+        ["predict", "--input", str(scene), "--samples", "2", "--out", str(home / "pred")],
+        ["export", "--out", str(home / "model.onnx")],
+    ]
+    for argv in commands:
+        assert main(argv) == 2, argv
+        capsys.readouterr()
+    assert _snapshot(home) == before and _snapshot(citr) == inputs
