@@ -4,6 +4,7 @@ and a short `agcnn simulate-log` run on a real CITR clip read back from its bag.
 import csv
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -221,3 +222,24 @@ def test_lidar_azimuth_cull_matches_brute_force():
     np.testing.assert_array_equal(culled.kind, full.kind)
     np.testing.assert_array_equal(culled.index, full.index)
     np.testing.assert_array_equal(culled.t, full.t)
+
+
+def test_simulate_log_eth_ucy_test_phase_set(tmp_path, data_root):
+    """Without --clip: one log per ETH/UCY file of the test phase (its last fifth in time), with an index."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for name in ("biwi_hotel.txt", "crowds_zara01.txt"):  # two of the eight files keep the test short
+        shutil.copy(data_root / "raw" / "all_data" / name, raw / name)
+    out = tmp_path / "logs"
+    assert main(["simulate-log", "--eth-ucy", str(raw), "--phase", "test", "--seconds", "0.3", "--out", str(out),
+                 "--storage", "mcap", "--nan-fraction", "0.01"]) == 0
+    index = json.loads((out / "index.json").read_text())
+    assert index["phase"] == "test" and sorted(entry["log"] for entry in index["logs"]) == ["biwi_hotel", "crowds_zara01"]
+    meta = json.loads((out / "crowds_zara01" / "truth" / "meta.json").read_text())
+    whole = find_sources(None, raw, "all", "crowds_zara01")[0]
+    assert meta["sweeps"] == 3 and meta["source"]["platform"] == "synthetic"
+    assert meta["source"]["frames"][0] == pytest.approx(0.8 * whole.end, abs=1)  # the test part starts at 4/5
+    with rosio.BagReader(out / "crowds_zara01" / "bag") as reader:
+        clouds = [m for _, _, m in reader.messages(["/velodyne_points"])]
+    assert len(clouds) == 3 and not any(c.is_dense for c in clouds)
+    assert np.isnan(rosio.read_pointcloud2(clouds[0])[:, 0]).any()

@@ -93,7 +93,8 @@ def project(points: np.ndarray, k: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(front[:, None], pixels.reshape(-1, 2), np.nan)
 
 
-def _ped_geometry(scene: Scene, positions: np.ndarray, present: np.ndarray, eye: np.ndarray):
+def _ped_geometry(scene: Scene, positions: np.ndarray, present: np.ndarray,
+                  eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outline points (T, 16, 3) of each present pedestrian's cylinder and sight samples (T, 15, 3) on its axial plane."""
     xy, r, h = positions[present], scene.radius[present], scene.height[present]
     angle = np.linspace(0, 2 * np.pi, 8, endpoint=False)
@@ -110,7 +111,7 @@ def _ped_geometry(scene: Scene, positions: np.ndarray, present: np.ndarray, eye:
     return outline, np.dstack([sample_xy, sample_z])
 
 
-def _poster_geometry(scene: Scene):
+def _poster_geometry(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Corners (Q, 4, 3) of the printed figure on each poster and sight samples (Q, 15, 3) on it."""
     boards, cfg = scene.posters, scene.config
     lateral = np.stack([-np.sin(boards.yaw), np.cos(boards.yaw)], -1)  # (Q, 2)
@@ -133,7 +134,8 @@ class Rig:
         self.k, self.d = camera.k, camera.d
 
     def _targets(self, outline: np.ndarray, samples: np.ndarray, eye: np.ndarray, rotation: np.ndarray,
-                 kind: int, index: np.ndarray, cylinders: Cylinders, boards: Boards):
+                 kind: int, index: np.ndarray, cylinders: Cylinders,
+                 boards: Boards) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Full-extent boxes (T, 4) x0 y0 x1 y1, whether each may fire, visible share and distance of T targets."""
         t, m, s = outline.shape[0], outline.shape[1], samples.shape[1]
         cam = self.camera

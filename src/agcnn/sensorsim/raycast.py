@@ -118,10 +118,11 @@ def cast(origins: np.ndarray, directions: np.ndarray, cylinders: Cylinders, boar
     t_all = np.concatenate([t_ground[:, None], t_cylinder[:, None], _board_t(o, d, boards)], axis=1)
     best = np.argmin(t_all, axis=1)
     t = t_all[np.arange(len(d)), best]
-    cyl_kind = cylinders.kind[cylinder] if len(cylinders.xy) else np.full(len(d), NONE)
-    cyl_index = cylinders.index[cylinder] if len(cylinders.xy) else np.full(len(d), -1)
-    kinds = np.column_stack([np.full(len(d), GROUND), cyl_kind, np.broadcast_to(boards.kind, (len(d), len(boards.kind)))])
-    indices = np.column_stack([np.zeros(len(d)), cyl_index, np.broadcast_to(boards.index, (len(d), len(boards.index)))])
-    kind, index = kinds[np.arange(len(d)), best].astype(np.int64), indices[np.arange(len(d)), best].astype(np.int64)
+    # column 0 the ground, 1 the nearest cylinder, 2.. the boards
+    kind = np.full(len(d), GROUND, dtype=np.int64)
+    index = np.zeros(len(d), dtype=np.int64)
+    on_cylinder, on_board = best == 1, best >= 2
+    kind[on_cylinder], index[on_cylinder] = cylinders.kind[cylinder[on_cylinder]], cylinders.index[cylinder[on_cylinder]]
+    kind[on_board], index[on_board] = boards.kind[best[on_board] - 2], boards.index[best[on_board] - 2]
     missed = np.isinf(t) | (t > max_range)
     return Hits(t=np.where(missed, np.inf, t), kind=np.where(missed, NONE, kind), index=np.where(missed, -1, index))

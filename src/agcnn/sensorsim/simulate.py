@@ -45,6 +45,8 @@ class SimConfig:
     storage: str = "sqlite3"
 
     def __post_init__(self) -> None:
+        if self.min_points < 1:
+            raise ValueError(f"min_points must be at least 1, got {self.min_points}")
         if self.lidar.rate_hz != SensorConfig().rate_hz or self.camera.rate_hz != FRAMES_PER_SWEEP * self.lidar.rate_hz:
             raise ValueError(f"simulate-log runs the lidar at {SensorConfig().rate_hz} Hz (the vehicle-view rate) "
                              f"and the cameras at {FRAMES_PER_SWEEP}× that")
@@ -101,6 +103,8 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
     topics = topics or Topics()
     if len(topics.cameras) != len(config.camera.yaws_deg):
         raise ValueError(f"{len(topics.cameras)} camera topics for {len(config.camera.yaws_deg)} cameras")
+    if seconds is not None and seconds <= 0:
+        raise ValueError(f"seconds must be positive, got {seconds}")
     end = source.end if seconds is None else min(source.end, source.begin + max(1, round(seconds * config.lidar.rate_hz)))
     frames = np.arange(source.begin, end)
     positions, platform = source.positions, source.platform
