@@ -18,7 +18,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..checkpoint import save_atomic
+from ..checkpoint import read_checkpoint, save_atomic
 from ..data import DataError
 
 GRID = 16  # voxels per side
@@ -180,7 +180,7 @@ def load_classifier(path: str | os.PathLike | None = None) -> tuple[ClusterNet, 
     path = Path(path) if path is not None else SHIPPED
     if not path.exists():
         raise FileNotFoundError(f"{path}: no classifier weights (train them with 'agcnn label train-classifier')")
-    blob = torch.load(path, map_location="cpu", weights_only=False)
+    blob = read_checkpoint(path)  # weights only: a classifier file cannot run code (issue 9 item 1)
     try:
         model = ClusterNet(ClassifierConfig(**blob["config"]))
         model.load_state_dict(blob["state_dict"])
