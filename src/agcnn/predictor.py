@@ -29,6 +29,7 @@ from .gaussian import SAMPLERS, StepGaussians, position_covariance, standard_nor
 from .model import AttentionalGCNN
 
 BACKENDS = ("torch", "onnx")
+COVARIANCE_LIMIT = 1e37  # m², safely inside float32 (3.4e38): larger covariance bounds count as not finite
 DEFAULT_TIME_STEP = 0.4  # seconds per model step of the ETH/UCY models, for checkpoints without "time_step"
 
 
@@ -104,16 +105,20 @@ class Prediction:
         return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
 
     def finite(self) -> np.ndarray:
-        """(N,) whether every number of each pedestrian's forecast (covariances included) is finite."""
+        """(N,) whether every number of each pedestrian's forecast is finite, covariances included.
+
+        The covariances are not computed for this: every entry of a step or position covariance is at
+        most (Σ_t max σ_t)² times the largest ``position_scale`` (|ρ| ≤ 1, AR(1) weights ≤ 1), so a bound
+        below ``COVARIANCE_LIMIT`` proves them finite in float32; a forecast above it counts as not finite.
+        """
         ok = np.isfinite(self.point).all(axis=(1, 2))
         if self.samples is not None:
             ok &= np.isfinite(self.samples).all(axis=(0, 2, 3))
         if self.raw is not None:
             with np.errstate(all="ignore"):
                 ok &= np.isfinite(self.raw).all(axis=(0, 2))
-                for cov in (self.step_cov, self.position_cov):
-                    if cov is not None:
-                        ok &= np.isfinite(cov).all(axis=(1, 2, 3))
+                spread = np.exp(self.raw[..., 2:4].astype(np.float64)).max(-1).sum(0) ** 2  # (N,)
+                ok &= spread * max(self.position_scale or (1.0,)) < COVARIANCE_LIMIT
         return ok
 
     def track(self, index: int, timestamps: np.ndarray | None = None, coasted: bool = False) -> Prediction:
@@ -355,10 +360,10 @@ class Predictor:
         first, last = first_and_last(state.times, state.xy)
         ready = np.nonzero((first <= grid[0] + 1e-9) & (last > first))[0]
         xy, first, last = state.xy[ready], first[ready], last[ready]
-        values = interpolate(state.times, xy, np.maximum(grid[None], first[:, None]))  # clip float rounding
-        # past the last detection (a missed detection, at most max_gap ago): continue at the last velocity
         back = np.minimum(step, last - first)
-        ends = interpolate(state.times, xy, np.stack([last - back, last], axis=1))
+        query = np.concatenate([np.maximum(grid[None], first[:, None]), np.stack([last - back, last], axis=1)], 1)
+        values, ends = np.split(interpolate(state.times, xy, query), [obs_len], axis=1)  # clipped: float rounding
+        # past the last detection (a missed detection, at most max_gap ago): continue at the last velocity
         velocity = (ends[:, 1] - ends[:, 0]) / back[:, None]
         coast = (grid[None] - last[:, None]).clip(0)[..., None]
         values = np.where(coast > 0, ends[:, 1:2] + coast * velocity[:, None], values)
