@@ -1,13 +1,17 @@
 import json
+from dataclasses import replace
 
 import pytest
 import torch
 
+from agcnn.batching import PreparedScenes, random_similarities, transformed, validation_metrics
 from agcnn.checkpoint import load_checkpoint, save_atomic
 from agcnn.data import load_split, make_batch
+from agcnn.evaluate import evaluate, network_forecaster
 from agcnn.forecast import run_network
-from agcnn.model import ModelConfig
-from agcnn.train import TrainConfig, random_similarity, train
+from agcnn.graph import build_graph
+from agcnn.model import AttentionalGCNN, ModelConfig
+from agcnn.train import TrainConfig, train
 
 
 def _config(**kw):
@@ -44,31 +48,96 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, data_root):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def _positions(batch):  # (B, N, T, 2)
+    return batch.positions.permute(0, 3, 2, 1)
+
+
 def test_augmentation_is_a_per_scene_similarity(data_root):
     scenes = load_split(data_root, "zara1", "test")
-    batch = make_batch(scenes, list(range(16)))
+    prepared = PreparedScenes(scenes, "npa", "laplacian")
+    batch = prepared.batch(torch.arange(40))
     generator = torch.Generator().manual_seed(0)
 
     def pairwise(positions):  # every distance between any two points of a scene, (B, M, M)
         flat = positions.flatten(1, 2)
         return torch.cdist(flat, flat, compute_mode="donot_use_mm_for_euclid_dist")
 
-    before = pairwise(batch.positions)
-    real = (batch.mask[:, :, None] & torch.ones_like(batch.positions[..., 0], dtype=torch.bool)).flatten(1)
+    before = pairwise(_positions(batch))
+    real = (batch.mask[:, :, None] & torch.ones_like(_positions(batch)[..., 0], dtype=torch.bool)).flatten(1)
     real_pairs = real[:, :, None] & real[:, None, :] & (before > 1e-3)
 
-    rotated = random_similarity(batch, generator)
-    assert torch.allclose(pairwise(rotated.positions), before, atol=1e-3)  # rotation only: a rigid motion
+    rotated = transformed(batch, random_similarities(len(batch.mask), generator), "npa", "laplacian")
+    assert torch.allclose(pairwise(_positions(rotated)), before, atol=1e-3)  # rotation only: a rigid motion
     assert not torch.allclose(rotated.positions, batch.positions)
+    assert rotated.adjacency is batch.adjacency  # rotation-invariant: kept
+    # the kept graph is the one built from the rotated scenes
+    rebuilt = build_graph(_positions(rotated)[:, :, :8], rotated.mask, "npa", "laplacian")[1]
+    assert torch.allclose(rebuilt, batch.adjacency, atol=1e-5)
 
-    scaled = random_similarity(batch, generator, scale=2.0)
-    ratio = torch.where(real_pairs, pairwise(scaled.positions) / before.clamp(min=1e-3), float("nan"))
+    unbuilt = PreparedScenes(scenes, "npa", "laplacian", graph=False).batch(torch.arange(40))
+    scaled = transformed(unbuilt, random_similarities(len(batch.mask), generator, scale=2.0), "npa", "laplacian")
+    ratio = torch.where(real_pairs, pairwise(_positions(scaled)) / before.clamp(min=1e-3), float("nan"))
     per_scene = ratio.flatten(1).nanmean(1)
     # one factor per scene, within [1/2, 2], and different between scenes
     assert torch.allclose(ratio.flatten(1).nan_to_num(0), (per_scene[:, None] * real_pairs.flatten(1)), atol=1e-3)
     assert ((per_scene >= 0.5 - 1e-4) & (per_scene <= 2.0 + 1e-4)).all()
     assert per_scene.std() > 0.1
-    assert torch.equal(scaled.mask, batch.mask) and scaled.obs_len == batch.obs_len
+    # NPA is not scale-invariant: the graph is built from the scaled scenes
+    expected = build_graph(_positions(scaled)[:, :, :8], scaled.mask, "npa", "laplacian")[1]
+    assert scaled.adjacency is not None and torch.allclose(scaled.adjacency, expected)
+    assert not torch.allclose(scaled.adjacency, batch.adjacency, atol=1e-3)
+    assert torch.equal(scaled.mask, batch.mask)
+
+
+@pytest.mark.parametrize("kernel", ["npa", "stgcnn"])
+def test_prepared_batches_equal_batches_built_from_positions(data_root, kernel):
+    scenes = load_split(data_root, "zara1", "val")
+    prepared = PreparedScenes(scenes, kernel, "laplacian")
+    indices = torch.tensor([5, 300, 17, 120, 599, 42])  # several sizes
+    batch = prepared.batch(indices)
+    # the batch groups its scenes by size: match each row to its scene by size and steps
+    order = indices[torch.argsort(scenes.sizes[indices], stable=True)]
+    reference = make_batch(scenes, order)
+    nodes, adjacency = build_graph(reference.obs, reference.mask, kernel, "laplacian")
+    assert torch.equal(batch.mask, reference.mask)
+    assert torch.allclose(batch.nodes, nodes, atol=1e-5)
+    assert torch.allclose(batch.adjacency, adjacency, atol=1e-5)
+    truth = torch.diff(reference.positions[:, :, 7:], dim=2).transpose(1, 2)
+    assert torch.allclose(batch.future_steps, truth, atol=1e-5)
+
+
+@pytest.mark.parametrize("head", ["probabilistic", "deterministic"])
+def test_validation_metrics_match_the_evaluator(data_root, head):
+    scenes = load_split(data_root, "zara1", "val")
+    torch.manual_seed(3)
+    model = AttentionalGCNN(ModelConfig(head=head))
+    model.train()
+    prepared = PreparedScenes(scenes, "npa", "laplacian")
+    for batch in prepared.epoch(128, torch.Generator().manual_seed(0))[:3]:  # running statistics away from init
+        model(batch.nodes, batch.adjacency, batch.mask)
+    fast = validation_metrics(model, prepared.fixed(batch_size=256))
+    slow = evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,))
+    assert set(fast) == ({"ade", "fde", "nll", "position_nll"} if head == "probabilistic" else {"ade", "fde"})
+    for name, value in fast.items():
+        assert value == pytest.approx(slow[name], rel=1e-4, abs=1e-5), name
+
+
+def test_epochs_cover_every_scene_once_in_near_equal_batches(data_root):
+    scenes = _subset_scenes(data_root, 300)
+    prepared = PreparedScenes(scenes, "npa", "laplacian")
+    generator = torch.Generator().manual_seed(0)
+    first = prepared.epoch(128, generator)
+    assert sorted(len(b.mask) for b in first) == [100, 100, 100]  # ⌈300 / 128⌉ = 3 batches, none a remainder
+    assert sum(int(b.mask.sum()) for b in first) == scenes.num_peds
+    assert [b.positions.shape for b in prepared.epoch(128, generator)] != [b.positions.shape for b in first]
+
+
+def _subset_scenes(data_root, count):
+    scenes = load_split(data_root, "zara1", "train")
+    end = int(scenes.starts[count])
+    return replace(scenes, positions=scenes.positions[:end], starts=scenes.starts[: count + 1],
+                   ped_ids=scenes.ped_ids[:end], first_frames=scenes.first_frames[:count],
+                   scene_files=scenes.scene_files[:count])
 
 
 def test_train_config_rejects_bad_fields():

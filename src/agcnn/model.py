@@ -148,7 +148,10 @@ class STGCNN(nn.Module):
         h = torch.einsum("bctw,btvw->bctv", self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w
         h = self.act_in(self.bn_in(h, mask))
         h = self.dropout(self.bn_out(self.temporal_conv(h), mask))
-        return _masked(self.act_out(h + residual), mask)
+        out = _masked(self.act_out(h + residual), mask)
+        if self.training:  # time innermost: TXP-CNN's input (time as channels) is then channels-last, 2× faster
+            out = out.transpose(2, 3).contiguous().transpose(2, 3)
+        return out
 
 
 class TXPCNN(nn.Module):

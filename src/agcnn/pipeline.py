@@ -19,6 +19,14 @@ VARIANTS = {
     # the Social-STGCNN baseline as published: its kernel, no velocity prior
     "stgcnn": {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False},
     "npa-literal": {"graph_kernel": "npa-literal"},
+    # beyond the paper (README, "A forecaster worth learning"): each pedestrian in its own heading frame,
+    # Gaussians of the positions moved by one latent per pedestrian, quantized joint samples, wider ST-GCNN
+    "heading": {"equivariant": True, "frame": "heading", "uncertainty": "positions", "sampler": "quantized"},
+}
+# training recipe of a variant where it is not the paper's (SGD 0.01 / Adam 0.0015, constant), per head
+TRAINING = {
+    "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine"},
+                "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine"}},
 }
 
 
@@ -78,7 +86,8 @@ def train_and_ship(
     name = model_name(head, variant, nll_on)
     run_dir = out_dir / f"{split}-{name}"
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
-                         limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on)
+                         limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on,
+                         **TRAINING.get(variant, {}).get(head, {}))
     search = None
     alphas = alphas or [config.alpha]
     if head == "deterministic":
@@ -92,7 +101,7 @@ def train_and_ship(
     model, blob = load_checkpoint(best_path)
     train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
     correlation_fit = None
-    if head == "probabilistic" and fit_correlation:
+    if head == "probabilistic" and fit_correlation and model.config.uncertainty == "steps":
         val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len)
         correlation, scores = fit_step_correlation(model, val_set)
         correlation_fit = {"chosen": correlation, "val_position_nll": scores}

@@ -12,10 +12,20 @@ import numpy as np
 from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint, read_checkpoint
 from .data import load_split
-from .evaluate import baseline_forecaster, evaluate, network_forecaster, permutation_sensitivity, with_calibration
+from .evaluate import (
+    SAMPLED_BASELINES,
+    baseline_forecaster,
+    evaluate,
+    fit_baseline_scale,
+    network_forecaster,
+    permutation_sensitivity,
+    with_calibration,
+)
 from .gaussian import region_probability
 
-BASELINES = {"linear": "Linear", "cv": "Constant velocity", "cv-sampled": "Constant velocity, sampled (σ 0.3)"}
+BASELINES = {"linear": "Linear", "cv": "Constant velocity",
+             "cv-sampled": "Constant velocity, velocity axes scaled (σ on validation)",
+             "cv-spread": "Constant velocity, observed speed spread (scale on validation)"}
 ANCHOR = "social-stgcnn-official"
 INDEPENDENT = "-independent"  # a model with fitted step correlation, evaluated with independent steps instead
 LABELS = {
@@ -31,6 +41,9 @@ LABELS = {
     "equivariant-deterministic": "Ours, deterministic, equivariant TXP",
     "equivariant-probabilistic-position-nll": "Ours, probabilistic, equivariant TXP, trained on position NLL",
     "npa-literal-probabilistic": "Ours, probabilistic, NPA as printed (ablation)",
+    "heading-probabilistic": "Ours, heading frame, position Gaussians, quantized joint samples",
+    "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians, random samples",
+    "heading-deterministic": "Ours, deterministic, heading frame",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
@@ -56,25 +69,35 @@ def evaluate_table(
     models: str | Path = "pretrained",
     anchors: str | Path | None = None,
     seeds: tuple[int, ...] = (0, 1, 2),
-    sampler: str = "mc",
+    sampler: str | None = None,
     num_samples: int = 20,
 ) -> dict:
-    """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split."""
+    """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split.
+
+    ``sampler`` None: each model draws its own way (``ModelConfig.sampler``), and a model that does not draw
+    Monte-Carlo samples gets a second row ``<name>-mc`` that does."""
     per_split: dict[str, dict[str, dict]] = {}
     model_files = {split: _model_files(models, split) for split in splits}  # a bad --models fails before any work
     for split in splits:
         scenes = load_split(root, split, "test")
         rows: dict[str, dict] = {}
         for name in BASELINES:
-            rows[name] = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples), scenes, seeds)
+            scale, fit = None, None
+            if name in SAMPLED_BASELINES:  # the spread is chosen on validation, as a model's hyper-parameters
+                scale, fit = fit_baseline_scale(name, load_split(root, split, "val"), num_samples)
+            rows[name] = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples, scale=scale), scenes, seeds)
+            if fit is not None:
+                rows[name]["scale_fit"] = {"chosen": scale, "val_bon_ped_ade_plus_fde": fit}
         if anchors is not None:
             model = load_social_stgcnn(Path(anchors) / split / "val_best.pth")
-            rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
+            rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler or "mc"), scenes, seeds)
             rows[ANCHOR]["permutation"] = permutation_sensitivity(model, scenes)
         for name, path in model_files[split].items():
             model, _ = load_checkpoint(path)
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
+            if sampler is None and model.config.head == "probabilistic" and model.config.sampler != "mc":
+                rows[name + "-mc"] = evaluate(network_forecaster(model, num_samples, "mc"), scenes, seeds)
             if model.config.step_correlation:  # what the fitted step correlation changes
                 independent = with_calibration(model, step_correlation=0.0)
                 rows[name + INDEPENDENT] = evaluate(network_forecaster(independent, num_samples, sampler), scenes, seeds)
@@ -173,7 +196,7 @@ def format_table(results: dict) -> str:
     """Markdown: (1) best-of-N per pedestrian, (1b) per scene, NLL, (2) single-path ADE/FDE."""
     first = next(iter(results["splits"].values()))
     sampled = [m for m in LABELS if m in first and "bon_ped_ade" in first[m]]
-    with_nll = [m for m in LABELS if m in first and "nll" in first[m]]
+    with_nll = [m for m in LABELS if m in first and "position_nll" in first[m]]
     point = [m for m in LABELS if m in first and "ade" in first[m]]
     k = results["protocol"]["samples"]
     lines = _table(results, f"(1) ADE/FDE, best of {k}, per pedestrian", "bon_ped_ade", "bon_ped_fde", sampled)
@@ -185,11 +208,11 @@ def format_table(results: dict) -> str:
 
 def _nll_table(results: dict, methods: list[str]) -> list[str]:
     splits = list(results["splits"])
-    lines = ["| NLL of the truth (nats/step) | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " | Average |",
-             "|" + "---|" * (len(splits) + 2)]
+    lines = ["| NLL of the true positions (nats/step) | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits)
+             + " | Average |", "|" + "---|" * (len(splits) + 2)]
     for m in methods:
-        cells = [f"{results['splits'][s][m]['nll']:.2f}" for s in splits]
-        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + f" | {results['average'][m]['nll']:.2f} |")
+        cells = [f"{results['splits'][s][m]['position_nll']:.2f}" for s in splits]
+        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + f" | {results['average'][m]['position_nll']:.2f} |")
     return lines
 
 
@@ -228,7 +251,9 @@ def format_calibration(results: dict) -> str:
     pred_len = results["protocol"]["pred_len"]
     curves = calibration_curves(results)
     lines = ["| five-split average | NLL of the step displacements | NLL of the positions |", "|---|---|---|"]
-    lines += [f"| {label} | {metrics['nll']:.2f} | {metrics['position_nll']:.2f} |" for label, metrics in curves.items()]
+    lines += [f"| {label} | {metrics['nll']:.2f} | {metrics['position_nll']:.2f} |" if "nll" in metrics
+              else f"| {label} | – (a head of position Gaussians) | {metrics['position_nll']:.2f} |"
+              for label, metrics in curves.items()]
     return "\n".join(lines) + "\n\n" + format_coverage(curves, pred_len)
 
 
@@ -309,6 +334,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
         ("onvehicle_seeds", ["on_vehicle.json", "on_vehicle_seed1.json", "on_vehicle_seed2.json"], format_seed_check),
+        ("labelling", ["labelling.json"], format_labelling),
     ]
     text, updated = readme.read_text(), []
     for name, files, formatter in sections:
@@ -407,3 +433,36 @@ def plot_reliability(results: dict, path: Path) -> None:
     curves = {ONVEHICLE_LABELS[n]: results["rows"][n] for n in names if n in results["rows"]}
     reliability_plot(curves, results["pred_len"], path, "Calibration on visible-only test inputs (grey: nominal)",
                      step_label="prediction step (0.1 s)")
+
+
+# --- the labelling pipeline (labelling.experiment.run_experiment) ---------------------------------
+
+LABELLING_METHODS = {"cnn": "3D CNN (shipped)", "geometric": "geometric rule (PCA thickness, width, height)",
+                     "none": "no classifier (2D detector only)"}
+
+
+def format_labelling(results: dict) -> str:
+    """Tracking, classifier, speed and the on-vehicle model on auto-labels versus on the truth."""
+    lines = ["| classifier | truth | MOTA | IDF1 | ID switches | precision | recall | position error median / 95 % (m) "
+             "| sweeps/s (one core) |", "|---|---|---|---|---|---|---|---|---|"]
+    for method, label in LABELLING_METHODS.items():
+        for truth, name in (("visible", "visible (lidar or camera)"), ("camera_visible", "visible to a camera")):
+            t = results["tracking"][method][truth]
+            lines.append(f"| {label} | {name} | {t['mota']:.3f} | {t['idf1']:.3f} | {int(t['num_switches'])} | "
+                         f"{t['precision']:.3f} | {t['recall']:.3f} | {t['position_error_median_m']:.3f} / "
+                         f"{t['position_error_p95_m']:.3f} | {results['speed'][method]['sweeps_per_second']:.1f} |")
+    lines += ["", "| classifier | poster detections rejected | pedestrian detections kept |", "|---|---|---|"]
+    for method, label in LABELLING_METHODS.items():
+        c = results["classifier"][method]
+        lines.append(f"| {label} | {100 * c['poster_rejected']:.1f} % of {c['posters']} | "
+                     f"{100 * c['pedestrians_kept']:.1f} % of {c['pedestrians']} |")
+    ov = results["on_vehicle"]
+    lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs), tested on the truth "
+              f"({ov['test']['scenes']} scenes) | ADE/FDE | best of 20 per pedestrian | 2σ coverage at 0.4 / 1.2 s |",
+              "|---|---|---|---|"]
+    for name, label in (("auto", "trained on auto-labels"), ("truth", "trained on the ground truth")):
+        r = ov["rows"][name]
+        lines.append(f"| {label} | {r['ade']:.3f}/{r['fde']:.3f} | {r['bon_ped_ade']:.3f}/{r['bon_ped_fde']:.3f} | "
+                     f"{100 * r['coverage_2sigma@4']:.0f} % / {100 * r['coverage_2sigma@12']:.0f} % |")
+    lines += ["", f"ADE on auto-labels / ADE on the truth: {ov['ade_ratio']:.3f}."]
+    return "\n".join(lines)

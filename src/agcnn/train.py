@@ -1,4 +1,4 @@
-"""Training loop: padded batches of scenes, best-on-validation checkpoint, resumable, logged."""
+"""Training loop: batches prepared once (``batching.py``), best-on-validation checkpoint, resumable, logged."""
 
 from __future__ import annotations
 
@@ -12,14 +12,21 @@ import torch
 from tqdm import tqdm
 
 from . import __version__
+from .batching import GraphBatch, PreparedScenes, random_similarities, transformed, validation_metrics
 from .checkpoint import read_checkpoint, save_atomic
-from .data import Batch, SceneSet, batch_order, load_split, make_batch
-from .evaluate import evaluate, network_forecaster
-from .forecast import point_forecast, run_network
-from .losses import NonFiniteLossError, cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
+from .data import SceneSet, load_split
+from .losses import (
+    NonFiniteLossError,
+    cde_loss,
+    gaussian_nll_loss,
+    gaussian_position_nll_loss,
+    position_gaussian_nll_loss,
+)
 from .model import AttentionalGCNN, ModelConfig, count_parameters
 
 NLL_TARGETS = ("steps", "positions")
+OPTIMIZERS = ("sgd", "adam")
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -29,6 +36,8 @@ class TrainConfig:
     epochs: int = 150
     batch_size: int = 128
     lr: float | None = None  # default by head: SGD 0.01 (probabilistic), Adam 0.0015 (deterministic)
+    optimizer: str | None = None  # "sgd" or "adam"; None: the paper's by head (SGD probabilistic, Adam deterministic)
+    schedule: str = "constant"  # learning rate over the epochs: "constant" (the paper) or "cosine" decay to 0
     alpha: float = 0.5  # L_cde weight of the average-displacement term
     nll_on: str = "steps"  # probabilistic head: NLL of the step displacements (the paper) or of the "positions"
     seed: int = 0
@@ -41,6 +50,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.nll_on not in NLL_TARGETS:
             raise ValueError(f"nll_on must be one of {NLL_TARGETS}, got {self.nll_on!r}")
+        if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must lie in [0, 1], got {self.alpha}")
         if self.augment_scale is not None and self.augment_scale < 1.0:
@@ -64,48 +77,42 @@ class TrainConfig:
 
 
 def _optimizer(config: TrainConfig, model: AttentionalGCNN) -> torch.optim.Optimizer:
-    if config.model.head == "probabilistic":
+    kind = config.optimizer or ("sgd" if config.model.head == "probabilistic" else "adam")
+    if kind == "sgd":
         return torch.optim.SGD(model.parameters(), lr=config.learning_rate)
     return torch.optim.Adam(model.parameters(), lr=config.learning_rate)
 
 
-def random_similarity(batch: Batch, generator: torch.Generator, scale: float | None = None) -> Batch:
-    """Rotate every scene of the batch about the origin by its own uniform random angle and, if ``scale``
-    is given, scale it by a log-uniform factor in [1/scale, scale] (faster and slower walkers, wider and
-    tighter crowds)."""
-    count = batch.positions.shape[0]
-    angle = torch.rand(count, generator=generator) * (2 * math.pi)
-    factor = torch.ones(count)
-    if scale is not None:
-        factor = torch.exp((2 * torch.rand(count, generator=generator) - 1) * math.log(scale))
-    cos, sin = angle.cos() * factor, angle.sin() * factor
-    rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2)
-    positions = torch.einsum("bij,bntj->bnti", rotation, batch.positions)
-    return replace(batch, positions=positions)
+def epoch_learning_rate(config: TrainConfig, epoch: int) -> float:
+    """The learning rate of ``epoch``: a pure function of it, so a resumed run continues the same schedule."""
+    if config.schedule == "cosine":
+        return 0.5 * config.learning_rate * (1.0 + math.cos(math.pi * epoch / config.epochs))
+    return config.learning_rate
 
 
-def batch_loss(model: AttentionalGCNN, batch: Batch, config: TrainConfig) -> torch.Tensor:
-    """Training loss of one batch: Gaussian NLL of displacements (or positions), or L_cde on positions."""
-    raw = run_network(model, batch.obs, batch.mask)
-    truth = batch.future.transpose(1, 2)  # (B, T, N, 2)
+def batch_loss(model: AttentionalGCNN, batch: GraphBatch, config: TrainConfig) -> torch.Tensor:
+    """Training loss of one batch: Gaussian NLL of displacements (or positions), or L_cde on positions
+    (as offsets from the last observation: the loss is translation-invariant)."""
+    raw = model(batch.nodes, batch.adjacency, batch.mask)
+    truth_steps = batch.future_steps  # (B, T, N, 2)
     if model.config.head == "probabilistic":
-        pred_len = model.config.pred_len
-        truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
+        if model.config.uncertainty == "positions":
+            return position_gaussian_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
         if config.nll_on == "positions":
             return gaussian_position_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
         return gaussian_nll_loss(raw, truth_steps, batch.mask)
-    return cde_loss(point_forecast(raw, batch.obs), truth, batch.mask, config.alpha)
+    return cde_loss(raw[..., :2].cumsum(dim=1), truth_steps.cumsum(dim=1), batch.mask, config.alpha)
 
 
-def validation_score(model: AttentionalGCNN, scenes: SceneSet, nll_on: str = "steps") -> dict[str, float]:
+def validation_score(model: AttentionalGCNN, batches: list[GraphBatch], nll_on: str = "steps") -> dict[str, float]:
     """Validation metrics; ``score`` (lower is better) is the NLL the model is trained on (probabilistic)
     or ADE + FDE (deterministic)."""
-    metrics = evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,), batch_size=512)
+    metrics = validation_metrics(model, batches)
     if model.config.head == "deterministic":
         score = metrics["ade"] + metrics["fde"]
     else:
-        score = metrics["position_nll" if nll_on == "positions" else "nll"]
-    return {"score": score, **{k: metrics[k] for k in ("ade", "fde", "nll", "position_nll") if k in metrics}}
+        score = metrics["position_nll" if nll_on == "positions" or "nll" not in metrics else "nll"]
+    return {"score": score, **metrics}
 
 
 def _subset(scenes: SceneSet, count: int | None) -> SceneSet:
@@ -137,6 +144,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
                 config.limit_scenes)
         for phase in ("train", "val")
     )
+    kernel, normalisation = mc.graph_kernel, mc.normalisation
+    rescaled = config.augment and config.augment_scale is not None  # NPA is not scale-invariant: graph per batch
+    train_data = PreparedScenes(train_set, kernel, normalisation, graph=not rescaled)
+    val_batches = PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)
     prepare_seconds = time.perf_counter() - prepare_start
 
     torch.manual_seed(config.seed)
@@ -173,11 +184,13 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     for epoch in bar:
         epoch_start = time.perf_counter()
         model.train()
-        total, batches = 0.0, 0
-        for index, indices in enumerate(batch_order(train_set, config.batch_size, shuffle=True, generator=generator)):
-            batch = make_batch(train_set, indices)
+        for group in optimizer.param_groups:
+            group["lr"] = epoch_learning_rate(config, epoch)
+        losses = []
+        for index, batch in enumerate(train_data.epoch(config.batch_size, generator)):
             if config.augment:
-                batch = random_similarity(batch, generator, config.augment_scale)
+                similarities = random_similarities(len(batch.mask), generator, config.augment_scale)
+                batch = transformed(batch, similarities, kernel, normalisation)
             loss = batch_loss(model, batch, config)
             if not torch.isfinite(loss):
                 raise NonFiniteLossError(f"epoch {epoch}, batch {index}: the training loss is {loss.item()}; "
@@ -185,15 +198,16 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if config.clip_grad is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad, foreach=True)
             optimizer.step()
-            total, batches = total + loss.item(), batches + 1
-        val = validation_score(model, val_set, config.nll_on)
+            losses.append(loss.detach())
+        val = validation_score(model, val_batches, config.nll_on)
         if val["score"] < best["score"]:
             best = {"epoch": epoch, **val}
             save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
-        record = {"epoch": epoch, "train_loss": total / batches, **{f"val_{k}": v for k, v in val.items()},
-                  "best_epoch": best["epoch"], "seconds": time.perf_counter() - epoch_start}
+        record = {"epoch": epoch, "train_loss": float(torch.stack(losses).mean()),
+                  **{f"val_{k}": v for k, v in val.items()}, "best_epoch": best["epoch"],
+                  "seconds": time.perf_counter() - epoch_start}
         with open(log_path, "a", encoding="utf-8") as log:
             log.write(json.dumps(record) + "\n")
         save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
