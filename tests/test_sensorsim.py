@@ -16,7 +16,7 @@ from agcnn.sensorsim.cameras import CameraConfig, DetectorConfig, Rig, project
 from agcnn.sensorsim.lidar import LidarConfig, cylinder_pairs, ray_directions, sensor_pose, sweep
 from agcnn.sensorsim.raycast import GROUND, NONE, PERSON, POLE, POSTER, WALL, Boards, Cylinders, cast
 from agcnn.sensorsim.scene import Scene, WorldConfig
-from agcnn.sensorsim.simulate import find_sources
+from agcnn.sensorsim.simulate import find_sources, load_clips, select
 
 CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
 
@@ -137,8 +137,9 @@ def test_detector_sees_front_person_and_poster_not_the_hidden_one():
 def test_phases_partition_each_clip():
     if not CITR.exists():
         pytest.skip(f"CITR data not at {CITR} (set AGCNN_CITR)")
-    whole = find_sources(CITR, None, "all", "front_interaction_01")[0]
-    parts = [find_sources(CITR, None, phase) for phase in ("train", "val", "test")]
+    clips = load_clips(CITR, None)
+    whole = select(clips, "all", "front_interaction_01")[0]
+    parts = [select(clips, phase) for phase in ("train", "val", "test")]
     spans = [(s.begin, s.end) for p in parts for s in p if s.clip == "front_interaction_01"]
     assert sum(e - b for b, e in spans) == whole.end - whole.begin
     # vehicle-view's split: each session's last fifth is test, so every session has a test log

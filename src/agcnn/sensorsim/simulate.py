@@ -15,7 +15,7 @@ import shutil
 import tempfile
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -64,33 +64,44 @@ class Source:
     platform: Platform
     platform_kind: str
     offset: int  # the clip's first frame on its session's time axis
+    session_frames: int  # the session's length, which the phases split by time
     phase: str
     begin: int
     end: int
 
 
-def find_sources(citr: Path | None, eth_ucy: Path | None, phase: str = "all", clip: str | None = None) -> list[Source]:
-    """The clips (or one clip) with frames in ``phase`` ("train", "val", "test" or "all")."""
+def load_clips(citr: Path | None, eth_ucy: Path | None) -> list[Source]:
+    """Every clip whole (phase "all"), read and resampled to 10 Hz by vehicle-view's readers."""
     dataset = "citr" if citr is not None else "eth_ucy"
     clips = list(_clips(citr, eth_ucy, SensorConfig()))
     if not clips:
         raise ValueError("no source clips found (CITR: <dir>/*/*_traj_ped_filtered.csv; ETH/UCY: <dir>/*.txt)")
     offsets, totals = session_offsets([c[0] for c in clips], [c[3].shape[0] for c in clips])
-    if clip is not None and clip not in [c[1] for c in clips]:
-        raise ValueError(f"clip {clip!r} not found; clips: {', '.join(c[1] for c in clips)}")
+    return [Source(dataset, session, name, ped_ids, positions, platform, kind, offset, total, "all", 0, positions.shape[0])
+            for (session, name, ped_ids, positions, platform, kind), offset, total in zip(clips, offsets, totals)]
+
+
+def select(clips: list[Source], phase: str = "all", clip: str | None = None) -> list[Source]:
+    """The clips (or one clip) cut to their frames in ``phase`` ("train", "val", "test" or "all")."""
+    if clip is not None and clip not in [c.clip for c in clips]:
+        raise ValueError(f"clip {clip!r} not found; clips: {', '.join(c.clip for c in clips)}")
     sources = []
-    for (session, name, ped_ids, positions, platform, kind), offset, total in zip(clips, offsets, totals):
-        if clip is not None and name != clip:
+    for source in clips:
+        if clip is not None and source.clip != clip:
             continue
-        frames = np.arange(positions.shape[0])
+        frames = np.arange(source.begin, source.end)
         if phase != "all":
-            frames = frames[_phase_of(offset + frames, total) == PHASES.index(phase)]
+            frames = frames[_phase_of(source.offset + frames, source.session_frames) == PHASES.index(phase)]
         if len(frames):
-            sources.append(Source(dataset, session, name, ped_ids, positions, platform, kind, offset, phase,
-                                  int(frames[0]), int(frames[-1]) + 1))
+            sources.append(replace(source, phase=phase, begin=int(frames[0]), end=int(frames[-1]) + 1))
     if not sources:
         raise ValueError(f"no frames of {clip or 'any clip'} in phase {phase!r}")
     return sources
+
+
+def find_sources(citr: Path | None, eth_ucy: Path | None, phase: str = "all", clip: str | None = None) -> list[Source]:
+    """``select(load_clips(citr, eth_ucy), phase, clip)``."""
+    return select(load_clips(citr, eth_ucy), phase, clip)
 
 
 def _lerp(a: np.ndarray, b: np.ndarray, frac: float) -> np.ndarray:
@@ -147,7 +158,7 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
         meta = {"source": {"dataset": source.dataset, "session": source.session, "clip": source.clip,
                            "platform": source.platform_kind, "phase": source.phase,
                            "split_fractions": SPLIT_FRACTIONS, "frames": [int(frames[0]), int(frames[-1]) + 1],
-                           "session_frame_offset": source.offset},
+                           "session_frame_offset": source.offset, "session_frames": source.session_frames},
                 "time_step_s": 1.0 / config.lidar.rate_hz, "seed": seed, "sweeps": len(frames),
                 "first_stamp_ns": stamp(int(frames[0])), "topics": asdict(topics),
                 "config": asdict(config), "camera_k": config.camera.k.tolist(),
@@ -161,7 +172,8 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
     return meta
 
 
-def _check_paths(out: Path, inputs: list[Path], force: bool) -> None:
+def check_output(out: Path, inputs: list[Path], force: bool) -> None:
+    """Refuse an output inside (or containing) an input, or an existing one without ``force``."""
     target = out.resolve()
     for source in inputs:
         root = source.resolve()
@@ -177,7 +189,7 @@ def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, i
                seconds: float | None = None, force: bool = False, single: bool = False,
                topics: Topics | None = None, progress: bool = True) -> list[dict]:
     """Write one log at ``out`` (``single``) or one per source under ``out/<clip>/``, atomically."""
-    _check_paths(out, inputs, force)
+    check_output(out, inputs, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
