@@ -287,17 +287,17 @@ def cmd_simulate_log(args: argparse.Namespace) -> None:
     from dataclasses import replace
 
     from .sensorsim.lidar import LidarConfig
-    from .sensorsim.simulate import SimConfig, find_sources, write_logs
+    from .sensorsim.simulate import SimConfig, check_output, find_sources, write_logs
 
-    source = Path(args.citr or args.eth_ucy)
+    source, out = Path(args.citr or args.eth_ucy), Path(args.out)
+    if args.seconds is not None and args.seconds <= 0:
+        raise ValueError(f"--seconds must be positive, got {args.seconds}")
+    check_output(out, [source], args.force)  # before reading the data
     config = SimConfig(lidar=LidarConfig(nan_fraction=args.nan_fraction), storage=args.storage)
     if args.min_points is not None:
         config = replace(config, min_points=args.min_points)
     sources = find_sources(Path(args.citr) if args.citr else None, Path(args.eth_ucy) if args.eth_ucy else None,
                            phase=args.phase, clip=args.clip)
-    if args.seconds is not None and args.seconds <= 0:
-        raise ValueError(f"--seconds must be positive, got {args.seconds}")
-    out = Path(args.out)
     summaries = write_logs(out, sources, config, args.seed, [source], seconds=args.seconds, force=args.force,
                            single=args.clip is not None)
     sweeps = sum(s["sweeps"] for s in summaries)
