@@ -210,9 +210,9 @@ def test_reader_reads_agcnn_predicts_own_csv(tmp_path):
 def test_directories_named_txt_are_skipped_and_refused_by_the_reader(tmp_path):
     folder = tmp_path / "zara1" / "test"
     (folder / "a.txt").mkdir(parents=True)
-    with pytest.raises(DataError, match="holds no .txt files"):
+    with pytest.raises(DataError, match=r"holds no \.txt files"):
         load_split(tmp_path, "zara1", "test")
-    with pytest.raises(DataError, match="a.txt: is a directory"):
+    with pytest.raises(DataError, match=r"a\.txt: is a directory"):
         read_trajectory_file(folder / "a.txt")
     write_rows(folder / "b.txt", [(10 * f, p, 0.4 * f, float(p)) for f in range(20) for p in (1, 2)])
     assert len(load_split(tmp_path, "zara1", "test")) == 1

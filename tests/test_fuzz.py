@@ -16,6 +16,7 @@ from agcnn.model import AttentionalGCNN, ModelConfig
 from agcnn.predictor import InputError, NonFiniteForecastError, Predictor
 
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+STREAM_FUZZ = settings(FUZZ, max_examples=25)  # each example is up to 80 frames
 
 torch.manual_seed(0)
 PREDICTOR = Predictor(AttentionalGCNN(ModelConfig(step_correlation=0.5)).eval(), num_samples=4, time_step=0.4)
@@ -101,7 +102,7 @@ STEP = st.one_of(SMALL, SMALL, SMALL, SMALL, SMALL, SMALL, st.floats(0.5, 3.0),
 FRAME = st.tuples(STEP, st.dictionaries(TRACK, POSITION, max_size=3))
 
 
-@FUZZ
+@STREAM_FUZZ
 @given(frames=st.lists(FRAME, min_size=30, max_size=80), walking=st.sampled_from([True, True, False]))
 def test_update_gives_finite_forecasts_or_a_documented_error(frames, walking):
     PREDICTOR.reset()
