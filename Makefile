@@ -3,7 +3,10 @@ PYTHON  ?= python3
 VENV    ?= .venv
 BIN      = $(VENV)/bin
 DATA    ?= $(if $(AGCNN_DATA),$(AGCNN_DATA),../shared/datasets/eth_ucy)
-ANCHORS ?= $(abspath $(DATA)/../../anchors/social-stgcnn)
+ANCHORS ?= $(if $(AGCNN_ANCHORS),$(AGCNN_ANCHORS),$(abspath $(DATA)/../../anchors/social-stgcnn))
+# a real machine: TORCH_INDEX=https://download.pytorch.org/whl/cpu installs the CPU build of the pinned torch
+# first (from the public index a plain pin pulls the multi-GB CUDA build); empty: pip's configured index
+TORCH_INDEX ?=
 CITR    ?= $(abspath $(DATA)/../citr)
 ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 
@@ -12,13 +15,14 @@ ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	$(if $(TORCH_INDEX),$(BIN)/pip install -q -c constraints.txt torch --index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -c constraints.txt -e ".[test]"
 	touch $@
 
 setup: $(BIN)/agcnn
 
 demo: setup        ## the main job: forecast the built-in demo scene with a shipped model
-	$(BIN)/agcnn predict --out results/demo
+	$(BIN)/agcnn predict --out results/demo --force
 
 test: setup        ## the test suite (needs the ETH/UCY data at $(DATA))
 	AGCNN_DATA=$(DATA) $(BIN)/python -m pytest -q

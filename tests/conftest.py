@@ -20,7 +20,8 @@ def data_root() -> Path:
 def anchor_root(data_root: Path) -> Path:
     root = Path(os.environ.get("AGCNN_ANCHORS", data_root.parents[1] / "anchors" / "social-stgcnn"))
     if not (root / "eth" / "val_best.pth").is_file():
-        pytest.fail(f"Social-STGCNN anchors not found at {root}: set AGCNN_ANCHORS")
+        pytest.skip(f"official Social-STGCNN weights not found at {root}: get them with 'agcnn download --anchors DIR' "
+                    "and set AGCNN_ANCHORS=DIR (README, 'Data')")
     return root
 
 

@@ -107,9 +107,11 @@ def test_velocity_window_experiment_writes_the_study(tmp_path, data_root, capsys
 
 
 def _one_error_line(capsys, command: str) -> str:
+    """The one error line on stderr; anything else there must be a one-line warning of the same command."""
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
-    return err[0]
+    errors = [line for line in err if not line.startswith(f"agcnn {command}: warning: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"agcnn {command}: error: "), err
+    return errors[0]
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:

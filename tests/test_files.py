@@ -20,9 +20,11 @@ def _snapshot(root):
 
 
 def _error(capsys, command):
+    """The one error line on stderr; anything else there must be a one-line warning of the same command."""
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
-    return err[0]
+    errors = [line for line in err if not line.startswith(f"agcnn {command}: warning: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"agcnn {command}: error: "), err
+    return errors[0]
 
 
 @pytest.fixture
@@ -206,3 +208,17 @@ def test_no_command_deletes_or_changes_a_file_it_did_not_create(tmp_path, scene,
         assert main(argv) == 2, argv
         capsys.readouterr()
     assert _snapshot(home) == before and _snapshot(citr) == inputs
+
+
+def test_download_extracts_the_official_weights_but_no_pickles(tmp_path):
+    archive = tmp_path / "repo.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("Social-STGCNN-master/datasets/zara1/test/a.txt", "0\t1\t1.0\t2.0\n")
+        for split in ("eth", "zara1"):
+            zf.writestr(f"Social-STGCNN-master/checkpoint/social-stgcnn-{split}/val_best.pth", f"weights {split}")
+            zf.writestr(f"Social-STGCNN-master/checkpoint/social-stgcnn-{split}/args.pkl", "a pickle")
+        zf.writestr("Social-STGCNN-master/checkpoint/social-stgcnn-../val_best.pth", "outside")
+    anchors = tmp_path / "anchors"
+    assert main(["download", "--archive", str(archive), "--out", str(tmp_path / "data"), "--anchors", str(anchors)]) == 0
+    assert _snapshot(anchors).keys() == {"eth/val_best.pth", "zara1/val_best.pth"}
+    assert (anchors / "zara1" / "val_best.pth").read_text() == "weights zara1"

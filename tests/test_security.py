@@ -6,7 +6,7 @@ import os
 
 import pytest
 import torch
-from conftest import REPO
+from conftest import REPO, write_rows
 
 from agcnn.checkpoint import (
     DEFAULT_MODEL,
@@ -45,10 +45,11 @@ def evil(tmp_path):
 
 
 def _one_error_line(capsys, command: str) -> str:
+    """The one error line on stderr; anything else there must be a one-line warning of the same command."""
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"agcnn {command}: error: "), err
-    assert "Traceback" not in err[0]
-    return err[0]
+    errors = [line for line in err if not line.startswith(f"agcnn {command}: warning: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"agcnn {command}: error: "), err
+    return errors[0]
 
 
 def test_the_payload_really_runs_under_plain_pickle(evil):
@@ -196,3 +197,19 @@ def test_truncated_and_non_checkpoint_files_are_one_clear_error(tmp_path, capsys
         (tmp_path / name).write_bytes(payload)
         assert main(["predict", "--model", str(tmp_path / name), "--out", str(tmp_path / "p")]) == 2
         assert f"{name}: not a readable checkpoint" in _one_error_line(capsys, "predict")
+
+
+def test_resume_refuses_other_data(tmp_path):
+    from agcnn.train import TrainConfig, train
+
+    def write_split(shift: float) -> None:
+        for phase in ("train", "val"):
+            write_rows(tmp_path / "data" / "zara1" / phase / "a.txt",
+                       [(10 * f, p, 0.4 * f + shift, p) for f in range(30) for p in (1, 2, 3)])
+
+    config = TrainConfig(split="zara1", epochs=1, batch_size=4)
+    write_split(0.0)
+    train(config, tmp_path / "data", tmp_path / "run", progress=False)
+    write_split(0.5)  # the same file names, other positions
+    with pytest.raises(ValueError, match=r"last\.pt was trained on other data"):
+        train(config, tmp_path / "data", tmp_path / "run", progress=False)

@@ -7,6 +7,7 @@ import importlib.util
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import NoReturn
 
@@ -163,9 +164,11 @@ def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
 def cmd_download(args: argparse.Namespace) -> None:
     from .download import download_eth_ucy, extract_archive
 
-    out = Path(args.out)
-    path = extract_archive(Path(args.archive), out) if args.archive else download_eth_ucy(out)
+    out, anchors = Path(args.out), Path(args.anchors) if args.anchors else None
+    path = extract_archive(Path(args.archive), out, anchors) if args.archive else download_eth_ucy(out, anchors=anchors)
     print(f"ETH/UCY splits in {path}; use --data {path} or export {DATA_ENV}={path}")
+    if anchors is not None:
+        print(f"official Social-STGCNN weights in {anchors}; use --anchors {anchors} or export AGCNN_ANCHORS={anchors}")
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -319,6 +322,16 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         print(format_velocity_window(study))
         _write_json(study, Path(args.json or "results/velocity_window.json"))
         return
+    if args.name == "on-vehicle-cross":
+        from .checkpoint import PRETRAINED_DIR
+        from .onvehicle import run_cross_experiment
+        from .report import format_cross
+
+        cross = run_cross_experiment(Path(args.data or "data/onvehicle"), args.datasets, Path(args.out),
+                                     epochs=args.epochs, seed=args.seed, ship=PRETRAINED_DIR if args.ship else None)
+        _write_json(cross, Path(args.json or "results/on_vehicle_cross.json"))
+        print(format_cross(cross))
+        return
     from .onvehicle import run_experiment
     from .report import format_experiment, plot_reliability
 
@@ -358,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")
     p.add_argument("--out", default="data/eth_ucy", help="folder for <split>/{train,val,test}/*.txt")
     p.add_argument("--archive", help="extract this already downloaded Social-STGCNN zip instead of downloading")
+    p.add_argument("--anchors", help="also extract the official Social-STGCNN weights here (<dir>/<split>/val_best.pth)")
     p.set_defaults(func=cmd_download)
 
     p = sub.add_parser("train", help="train one model per split; keeps the best-on-validation checkpoint")
@@ -483,12 +497,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study; "
                                           "'velocity-window' bounds what a constant-velocity-like path reaches on ETH/UCY")
-    p.add_argument("name", choices=["on-vehicle", "velocity-window", "labelling"],
+    p.add_argument("name", choices=["on-vehicle", "on-vehicle-cross", "velocity-window", "labelling"],
                    help="which experiment ('labelling': the labelling pipeline against simulated logs' truth; "
                         "--data holds train/, val/, test/ from agcnn simulate-log)")
     p.add_argument("--data", help="on-vehicle: output folder of 'agcnn vehicle-view' (None: data/onvehicle); "
                                   f"velocity-window: the ETH/UCY root (None: ${DATA_ENV})")
     p.add_argument("--dataset", default="citr", help="on-vehicle: dataset folder under --data")
+    p.add_argument("--datasets", nargs="+", default=["citr", "eth_ucy"],
+                   help="on-vehicle-cross: datasets to train on alone and together, each tested on all: folders "
+                        "under --data or paths holding train/ val/ test/ (e.g. what 'agcnn label' wrote)")
+    p.add_argument("--ship", action="store_true", help="on-vehicle-cross: write the chosen models trained on all "
+                                                        "datasets into the package's pretrained/ (onvehicle-<head>)")
     p.add_argument("--epochs", type=POSITIVE_INT, default=150, help="training epochs of every model")
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
@@ -512,7 +531,7 @@ def _describe(error: BaseException) -> str:
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
     message = " | ".join(lines) or type(error).__name__
     if isinstance(error, ImportError):
-        return f"{message} (the ONNX path needs onnx and onnxruntime: pip install 'agcnn[onnx]')"
+        return f"{message} (the ONNX path needs onnx and onnxruntime, agcnn's dependencies: pip install onnx onnxruntime)"
     if isinstance(error, (ValueError, OSError)):
         return message
     return f"{type(error).__name__}: {message}"
@@ -520,8 +539,14 @@ def _describe(error: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+
+    def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
+
     try:
-        args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = one_line  # a warning is one line too, not file:line plus source
+            args.func(args)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
     except BrokenPipeError:  # the reader stopped (`agcnn info | head -1`): stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -18,45 +18,59 @@ class DownloadError(OSError):
     """The archive could not be fetched or read."""
 
 
-def extract_splits(archive: zipfile.ZipFile, out: Path) -> Path:
-    """Copy ``*/datasets/<split>/<phase>/*.txt`` members of the archive into ``out/<split>/<phase>/``.
+def _members(archive: zipfile.ZipFile, out: Path, anchors: Path | None) -> dict[Path, str]:
+    """Target path → archive member: ``*/datasets/<split>/<phase>/*.txt`` into ``out/<split>/<phase>/``
+    and, with ``anchors``, the official weights ``*/checkpoint/social-stgcnn-<split>/val_best.pth`` into
+    ``anchors/<split>/val_best.pth`` (their ``args.pkl`` is a pickle and is not extracted)."""
+    members = {}
+    for member in archive.namelist():
+        parts = Path(member).parts
+        if ".." in parts:
+            continue
+        if "datasets" in parts and member.endswith(".txt"):
+            rel = parts[parts.index("datasets") + 1 :]
+            if len(rel) == 3 and rel[0] in SPLITS:
+                members[out.joinpath(*rel)] = member
+        elif anchors is not None and len(parts) >= 3 and parts[-3] == "checkpoint" and parts[-1] == "val_best.pth":
+            split = parts[-2].removeprefix("social-stgcnn-")
+            if split in SPLITS:
+                members[anchors / split / "val_best.pth"] = member
+    if not any(target.suffix == ".txt" for target in members):
+        raise ValueError("the archive holds no datasets/<split>/<phase>/*.txt files")
+    return members
+
+
+def extract_splits(archive: zipfile.ZipFile, out: Path, anchors: Path | None = None) -> Path:
+    """Copy the five splits (and, with ``anchors``, the official Social-STGCNN weights) out of the archive.
 
     A file already there is left alone if it holds the same bytes; one with other contents, or a
     symlink, stops the extraction before anything is written.
     """
-    members = {}
-    for member in archive.namelist():
-        parts = Path(member).parts
-        if "datasets" not in parts or not member.endswith(".txt"):
-            continue
-        rel = parts[parts.index("datasets") + 1 :]
-        if len(rel) == 3 and rel[0] in SPLITS and ".." not in rel:
-            members[out.joinpath(*rel)] = archive.read(member)
-    if not members:
-        raise ValueError("the archive holds no datasets/<split>/<phase>/*.txt files")
-    for target, payload in members.items():
+    members = _members(archive, out, anchors)
+    payloads = {target: archive.read(member) for target, member in members.items()}
+    for target, payload in payloads.items():
         if target.is_symlink() or target.is_dir():
             raise OutputError(f"{target} is a symbolic link or a folder; refusing to write it")
         if target.exists() and target.read_bytes() != payload:
             raise OutputError(f"{target} exists with other contents; move it away or choose another --out")
-    for target, payload in members.items():
+    for target, payload in payloads.items():
         if not target.exists():
             with atomic_output(target) as tmp:
                 tmp.write_bytes(payload)
     return out
 
 
-def extract_archive(archive: Path, out: Path) -> Path:
-    """Extract the splits from a Social-STGCNN zip downloaded by hand (offline machines)."""
+def extract_archive(archive: Path, out: Path, anchors: Path | None = None) -> Path:
+    """Extract the splits (and anchors) from a Social-STGCNN zip downloaded by hand (offline machines)."""
     try:
         with zipfile.ZipFile(archive) as handle:
-            return extract_splits(handle, out)
+            return extract_splits(handle, out, anchors)
     except (zipfile.BadZipFile, FileNotFoundError, IsADirectoryError) as error:
         raise DownloadError(f"{archive}: not a readable zip archive ({error})") from None
 
 
-def download_eth_ucy(out: Path, url: str = ARCHIVE_URL) -> Path:
-    """Download the archive at ``url`` and extract the five splits into ``out``."""
+def download_eth_ucy(out: Path, url: str = ARCHIVE_URL, anchors: Path | None = None) -> Path:
+    """Download the archive at ``url`` and extract the five splits into ``out`` (and the anchors)."""
     print(f"downloading {url} …", flush=True)
     try:
         with urllib.request.urlopen(url, timeout=120) as response:
@@ -68,4 +82,4 @@ def download_eth_ucy(out: Path, url: str = ARCHIVE_URL) -> Path:
                             "'agcnn download --archive FILE'") from None
     except zipfile.BadZipFile:
         raise DownloadError(f"{url} did not return a zip archive") from None
-    return extract_splits(archive, out)
+    return extract_splits(archive, out, anchors)
