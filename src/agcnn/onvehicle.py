@@ -136,7 +136,8 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
 
 
 def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -> dict:
-    hidden_rows, per_clip = [], []
+    hidden_rows: list[tuple] = []
+    per_clip: list[dict] = []
     counts = np.zeros(len(HIDDEN_REASONS))
     offsets, totals = session_offsets([c[0] for c in clips], [c[3].shape[0] for c in clips])
     for index, (session, clip, ped_ids, positions, platform, kind) in enumerate(clips):
