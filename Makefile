@@ -10,7 +10,7 @@ TORCH_INDEX ?=
 CITR    ?= $(abspath $(DATA)/../citr)
 ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 
-.PHONY: setup demo test lint table benchmark pretrained on-vehicle report
+.PHONY: setup demo test lint table benchmark pretrained on-vehicle on-vehicle-cross report
 
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,11 @@ on-vehicle: setup  ## the paper's on-vehicle setting from CITR (and ETH/UCY) →
 		--out runs/on-vehicle-seed$$seed --json results/on_vehicle_seed$$seed.json || exit 1; done
 	$(BIN)/agcnn experiment on-vehicle --data data/onvehicle --dataset eth_ucy --out runs/on-vehicle-eth-ucy \
 		--json results/on_vehicle_eth_ucy.json
+
+on-vehicle-cross: setup  ## on-vehicle models trained on CITR, ETH/UCY and both, each tested on both; ships the all-data models
+	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle
+	$(BIN)/agcnn experiment on-vehicle-cross --data data/onvehicle --datasets citr eth_ucy $(EXTRA_ONVEHICLE) \
+		--epochs 30 --out runs/on-vehicle-cross --json results/on_vehicle_cross.json --ship
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

@@ -234,3 +234,171 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seed": seed,
             "rows": rows}
+
+
+# --- generalisation: every on-vehicle dataset, and the cross-dataset table ----------------------------
+
+# Candidate settings of both heads, compared on validation only (the mean over the datasets of each one's
+# validation score, so the largest does not decide alone). "no-prior" is the CITR-only models' setting.
+CROSS_SETTINGS: dict[str, dict] = {
+    "no-prior": {"velocity_prior": False},
+    "lsq": {"velocity_estimate": "lsq"},
+    "lsq-heading": {"velocity_estimate": "lsq", "frame": "heading"},
+    "last-heading": {"velocity_estimate": "last", "frame": "heading"},
+}
+CROSS_HEADS: dict[str, tuple[dict, dict]] = {  # head: (model fields, training recipe); all permutation-equivariant
+    "deterministic": ({"equivariant": True}, {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine"}),
+    "probabilistic": ({"equivariant": True, "uncertainty": "positions"},  # trained on the NLL of the positions
+                      {"optimizer": "adam", "lr": 0.003, "schedule": "cosine", "nll_on": "positions"}),
+}
+ALL = "all"  # the training source that holds every dataset
+SHIPPED = {head: f"onvehicle-{head}" for head in CROSS_HEADS}  # names of the shipped models in pretrained/
+CROSS_BASELINES = ("linear", "cv", "cv-sampled", "cv-spread")
+
+
+def dataset_folders(root: Path, datasets: list[str]) -> dict[str, Path]:
+    """Each dataset (a folder under ``root``, such as ``citr``, or any path: e.g. what ``agcnn label`` wrote)
+    → its folder, which must hold train/, val/ and test/ with 4-column .txt files."""
+    from .data import split_files
+
+    folders: dict[str, Path] = {}
+    for dataset in datasets:
+        folder = root / dataset if (root / dataset).is_dir() else Path(dataset)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"dataset {dataset!r}: neither {root / dataset} nor {dataset} is a folder")
+        if folder.name in folders or folder.name == ALL:
+            raise ValueError(f"dataset {folder}: the name {folder.name!r} is taken; give each dataset its own name")
+        for phase in PHASES:
+            split_files(folder.parent, folder.name, phase)  # names the missing or empty phase folder
+        folders[folder.name] = folder
+    return folders
+
+
+def combined_dataset(folders: dict[str, Path], out: Path) -> Path:
+    """``out``/{train,val,test}/ linking every phase file of every dataset as ``<dataset>--<file>``: one dataset
+    folder ``train`` reads as all of them. Only links are ever replaced there."""
+    from .data import split_files
+
+    for phase in PHASES:
+        folder = out / phase
+        folder.mkdir(parents=True, exist_ok=True)
+        foreign = [p for p in folder.iterdir() if not p.is_symlink()]
+        if foreign:
+            raise OutputError(f"{folder} holds {foreign[0].name}, which is not a link this experiment made")
+        for link in folder.iterdir():
+            link.unlink()
+        for name, source in folders.items():
+            for path in split_files(source.parent, source.name, phase):
+                (folder / f"{name}--{path.name}").symlink_to(path.resolve())
+    return out
+
+
+def _cross_model(root: Path, split: str, head: str, setting: str, out_dir: Path, epochs: int, seed: int,
+                 limit_scenes: int | None):
+    """Train one candidate on ``root/split``; probabilistic: per-step covariance scales fit on its validation."""
+    from .checkpoint import load_checkpoint, upgrade_checkpoint
+    from .data import load_split
+    from .evaluate import coverage_scales, with_calibration
+    from .model import ModelConfig
+    from .pipeline import _logged_seconds
+    from .train import TrainConfig, train
+
+    fields, recipe = CROSS_HEADS[head]
+    config = TrainConfig(split=split, model=ModelConfig(head=head, obs_len=OBS_LEN, pred_len=PRED_LEN, **fields,
+                                                        **CROSS_SETTINGS[setting]),
+                         epochs=epochs, seed=seed, min_peds=1, limit_scenes=limit_scenes, **recipe)
+    run_dir = out_dir / f"{split}-{head}-{setting}"
+    best = train(config, root, run_dir)
+    upgrade_checkpoint(best, time_step=1.0 / SensorConfig().rate_hz)
+    model, blob = load_checkpoint(best)
+    blob = {**blob, "train_seconds": _logged_seconds(run_dir) + blob["prepare_seconds"]}
+    if head == "probabilistic":
+        val = load_split(root, split, "val", OBS_LEN, PRED_LEN, min_peds=1)
+        model = with_calibration(model, position_scale=tuple(coverage_scales(model, val).tolist()))
+    return model, blob
+
+
+def _val_score(model, val_sets: dict) -> dict:
+    """Validation ADE, FDE (and position NLL) per dataset, and the selection ``score``: the mean over the datasets
+    of ADE + FDE (deterministic) or of the position NLL (probabilistic, before the covariance rescaling)."""
+    from .evaluate import evaluate, network_forecaster, with_calibration
+
+    model = with_calibration(model, position_scale=None)
+    per = {name: evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,))
+           for name, scenes in val_sets.items()}
+    per = {name: {k: m[k] for k in ("ade", "fde", "position_nll") if k in m} for name, m in per.items()}
+    key = (lambda m: m["ade"] + m["fde"]) if model.config.head == "deterministic" else (lambda m: m["position_nll"])
+    return {"per_dataset": per, "score": sum(key(m) for m in per.values()) / len(per)}
+
+
+def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs: int = 60, seed: int = 0,
+                         seeds: tuple[int, ...] = (0, 1, 2), settings: tuple[str, ...] = tuple(CROSS_SETTINGS),
+                         limit_scenes: int | None = None, ship: Path | None = None) -> dict:
+    """Train on each dataset alone and on all of them, test every model on every dataset's test split.
+
+    The setting of each head is chosen among ``settings`` on validation, trained on all the data; the single-
+    dataset models use the chosen one. Sampled baselines get their spread on the training source's validation.
+    ``ship``: a folder to write the chosen all-data models into (``SHIPPED`` names, time_step 0.1 s).
+    """
+    from .data import load_split
+    from .evaluate import baseline_forecaster, evaluate, fit_baseline_scale, network_forecaster
+
+    folders = dataset_folders(root, datasets)
+    sources = dict(folders)
+    if len(folders) > 1:
+        sources[ALL] = combined_dataset(folders, out_dir / "data" / ALL)
+    load = {name: (lambda phase, f=folder: load_split(f.parent, f.name, phase, OBS_LEN, PRED_LEN, min_peds=1))
+            for name, folder in sources.items()}
+    tests = {name: load[name]("test") for name in folders}
+    vals = {name: load[name]("val") for name in folders}
+    rows: list[dict] = [{"method": b, "trained_on": None, "tests": {t: evaluate(baseline_forecaster(b, PRED_LEN), s, seeds=(0,))
+                                                        for t, s in tests.items()}} for b in ("linear", "cv")]
+    for name in ("cv-sampled", "cv-spread"):
+        for source in sources:
+            scale, fit = fit_baseline_scale(name, load[source]("val"))
+            forecaster = baseline_forecaster(name, PRED_LEN, scale=scale)
+            rows.append({"method": name, "trained_on": source, "scale": scale, "val_bon_ped_ade_plus_fde": fit,
+                         "tests": {t: evaluate(forecaster, s, seeds=seeds) for t, s in tests.items()}})
+    largest = ALL if ALL in sources else next(iter(sources))
+    selection, shipped = {}, {}
+    for head in CROSS_HEADS:
+        trained = {s: _cross_model(sources[largest].parent, sources[largest].name, head, s, out_dir, epochs, seed,
+                                   limit_scenes) for s in settings}
+        scores = {s: {"fields": CROSS_SETTINGS[s], **_val_score(model, vals)} for s, (model, _) in trained.items()}
+        chosen = min(settings, key=lambda s: scores[s]["score"])
+        selection[head] = {"trained_on": largest, "candidates": scores, "chosen": chosen}
+        summary = ", ".join(f"{s} {v['score']:.3f}" for s, v in scores.items())
+        print(f"{head}: validation {summary} → {chosen}", flush=True)
+        models = {largest: trained[chosen]}
+        for source, folder in sources.items():
+            if source not in models:
+                models[source] = _cross_model(folder.parent, folder.name, head, chosen, out_dir, epochs, seed,
+                                              limit_scenes)
+        for source in sources:
+            model, blob = models[source]
+            rows.append({"method": head, "trained_on": source, "setting": chosen, "best_epoch": blob["epoch"],
+                         "tests": {t: evaluate(network_forecaster(model), s, seeds=seeds) for t, s in tests.items()}})
+        shipped[head] = models[largest]
+    results = {"datasets": list(folders), "sources": {s: list(folders) if s == ALL else [s] for s in sources},
+               "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": int(SensorConfig().rate_hz), "epochs": epochs,
+               "seed": seed, "test": {t: {"scenes": len(s), "pedestrians": s.num_peds} for t, s in tests.items()},
+               "selection": selection, "rows": rows}
+    if ship is not None:
+        for head, (model, blob) in shipped.items():
+            ship_model(model, blob, ship / f"{SHIPPED[head]}.pt", results, load[largest]("test"))
+    return results
+
+
+def ship_model(model, blob: dict, path: Path, results: dict, test) -> None:
+    """Write a chosen all-data model as a shipped checkpoint: its (calibrated) config, weights and digest,
+    time_step 0.1 s, its test metrics on every dataset's test split together and the validation choice."""
+    from .checkpoint import save_atomic
+    from .evaluate import evaluate, network_forecaster
+
+    head = model.config.head
+    save_atomic({**{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val",
+                                         "data_fingerprint", "model")},
+                 "model_config": model.config.to_dict(), "name": path.stem, "time_step": 1.0 / SensorConfig().rate_hz,
+                 "datasets": results["datasets"], "selection": results["selection"][head],
+                 "test": evaluate(network_forecaster(model), test, seeds=(0, 1, 2)),
+                 "train_seconds": blob["train_seconds"]}, path)

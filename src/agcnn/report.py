@@ -466,3 +466,70 @@ def format_labelling(results: dict) -> str:
                      f"{100 * r['coverage_2sigma@4']:.0f} % / {100 * r['coverage_2sigma@12']:.0f} % |")
     lines += ["", f"ADE on auto-labels / ADE on the truth: {ov['ade_ratio']:.3f}."]
     return "\n".join(lines)
+
+
+# --- the cross-dataset on-vehicle table (onvehicle.run_cross_experiment) ---------------------------------
+
+CROSS_LABELS = {  # methods of the cross-dataset table, in table order
+    "linear": "Linear", "cv": "Constant velocity",
+    "cv-sampled": "Constant velocity, velocity axes scaled (σ on validation)",
+    "cv-spread": "Constant velocity, observed speed spread (scale on validation)",
+    "deterministic": "Ours, deterministic", "probabilistic": "Ours, probabilistic (μ path)",
+}
+POINT_METHODS = ("linear", "cv", "deterministic", "probabilistic")  # the single-path table's rows
+
+
+def _cross_rows(results: dict, methods) -> list[dict]:
+    return sorted((r for r in results["rows"] if r["method"] in methods),
+                  key=lambda r: (list(CROSS_LABELS).index(r["method"]), list(results["sources"]).index(r["trained_on"])
+                                 if r["trained_on"] is not None else -1))
+
+
+def _trained_on(results: dict, source: str | None) -> str:
+    return "–" if source is None else " + ".join(results["sources"][source])
+
+
+def _coverage_range(metrics: dict, pred_len: int) -> str:
+    coverage = [100 * metrics[f"coverage_2sigma@{t}"] for t in range(1, pred_len + 1)]
+    return f"{min(coverage):.0f}–{max(coverage):.0f}"
+
+
+def format_cross(results: dict) -> str:
+    """Markdown: single-path ADE/FDE on every test set (FDE against Linear's), the probabilistic metrics,
+    and the validation choice of the models' setting."""
+    tests, pred_len = results["datasets"], results["pred_len"]
+    linear = next(r for r in results["rows"] if r["method"] == "linear")["tests"]
+    lines = ["| single path: ADE/FDE, m (FDE vs Linear) | trained on | " + " | ".join(f"test: {t}" for t in tests)
+             + " |", "|---|---|" + "---|" * len(tests)]
+    for r in _cross_rows(results, POINT_METHODS):
+        cells = [f"{m['ade']:.3f}/{m['fde']:.3f} ({100 * (m['fde'] / linear[t]['fde'] - 1):+.0f} %)"
+                 for t, m in r["tests"].items()]
+        lines.append(f"| {CROSS_LABELS[r['method']]} | {_trained_on(results, r['trained_on'])} | "
+                     + " | ".join(cells) + " |")
+    k = "20"
+    lines += ["", f"| sampled: best of {k} per pedestrian / per scene, position NLL, 2σ coverage over the steps % "
+              "(nominal 86.5) | trained on | " + " | ".join(f"test: {t}" for t in tests) + " |",
+              "|---|---|" + "---|" * len(tests)]
+    for r in _cross_rows(results, ("cv-sampled", "cv-spread", "probabilistic")):
+        cells = []
+        for m in r["tests"].values():
+            cell = f"{m['bon_ped_ade']:.3f}/{m['bon_ped_fde']:.3f} / {m['bon_scene_ade']:.3f}/{m['bon_scene_fde']:.3f}"
+            if "position_nll" in m:
+                cell += f", NLL {m['position_nll']:.2f}, 2σ {_coverage_range(m, pred_len)}"
+            cells.append(cell)
+        lines.append(f"| {CROSS_LABELS[r['method']]} | {_trained_on(results, r['trained_on'])} | "
+                     + " | ".join(cells) + " |")
+    heads = list(results["selection"])
+    lines += ["", "| validation (trained on " + _trained_on(results, results["selection"][heads[0]]["trained_on"])
+              + ", mean over the datasets' validation splits) | setting | "
+              + " | ".join(f"{h}: {'ADE + FDE' if h == 'deterministic' else 'position NLL'}" for h in heads) + " |",
+              "|---|---|" + "---|" * len(heads)]
+    for name in results["selection"][heads[0]]["candidates"]:
+        fields = results["selection"][heads[0]]["candidates"][name]["fields"]
+        cells = []
+        for h in heads:
+            score = f"{results['selection'][h]['candidates'][name]['score']:.3f}"
+            cells.append(f"**{score}** (chosen)" if results["selection"][h]["chosen"] == name else score)
+        setting = ", ".join(f"{k}={v}" for k, v in fields.items())
+        lines.append(f"| {name} | {setting} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
