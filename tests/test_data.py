@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -244,7 +246,7 @@ def test_even_files_load_without_warnings(tmp_path, recwarn):
     assert not [w for w in recwarn if "uneven" in str(w.message)]
 
 
-def test_strict_frames_flag_reaches_training_data(tmp_path, monkeypatch):
+def test_strict_frames_flag_reaches_training_data(tmp_path, monkeypatch, capsys):
     import agcnn.data
     from agcnn.cli import main
 
@@ -252,9 +254,10 @@ def test_strict_frames_flag_reaches_training_data(tmp_path, monkeypatch):
     rows = [(f, p, 0.04 * f + p, float(p)) for f in list(range(0, 300, 10)) + list(range(900, 1200, 10)) for p in (1, 2)]
     for phase in PHASES:
         write_rows(tmp_path / "data" / "zara1" / phase / "walk.txt", rows)
-    with pytest.warns(UserWarning, match="1 hole"):
-        assert main(["train", "--data", str(tmp_path / "data"), "--splits", "zara1", "--head", "deterministic",
-                     "--epochs", "1", "--alpha", "0.5", "--out", str(tmp_path / "runs"), "--strict-frames"]) == 0
+    assert main(["train", "--data", str(tmp_path / "data"), "--splits", "zara1", "--head", "deterministic",
+                 "--epochs", "1", "--alpha", "0.5", "--out", str(tmp_path / "runs"), "--strict-frames"]) == 0
+    assert re.search(r"^agcnn train: warning: .*walk\.txt: uneven frame ids: 1 hole\(s\) \(frames 290-900\); "
+                     r"windows are cut there \(strict\)$", capsys.readouterr().err, re.M)
     meta = torch.load(tmp_path / "runs" / "zara1-deterministic" / "final.pt", weights_only=True)
     strict = load_split(tmp_path / "data", "zara1", "train", strict=True)
     assert len(strict) == 22 and len(load_split(tmp_path / "data", "zara1", "train", strict=False)) == 41
