@@ -176,7 +176,7 @@ OBS_LEN, PRED_LEN = 4, 12  # 0.4 s observed, 1.2 s predicted at 10 Hz, as the pa
 
 # No velocity prior in this setting: at 10 Hz with sensor noise the last displacement is mostly
 # noise (constant velocity trails the linear fit by a factor of two), so it is a poor starting point.
-EXPERIMENT_MODELS = {
+EXPERIMENT_MODELS: dict[str, tuple[str, str, str, dict]] = {
     # name: (training data, head, NLL on steps or positions, model overrides)
     "stgcnn-probabilistic": ("visible", "probabilistic", "steps",
                              {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False}),
@@ -206,7 +206,7 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     from .train import TrainConfig, train
 
     test = load_split(root, name, "test", OBS_LEN, PRED_LEN, min_peds=1)
-    rows = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
+    rows: dict[str, dict] = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
     val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
     time_step = 1.0 / SensorConfig().rate_hz  # seconds per frame of the vehicle-view data, kept in every checkpoint
     for model_name, (source, head, nll_on, overrides) in EXPERIMENT_MODELS.items():
@@ -229,7 +229,7 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
             forecaster = network_forecaster(recalibrated)
             rows[f"{model_name}-recalibrated"] = {**evaluate(forecaster, test, seeds=seeds),
                                                    **coverage_intervals(forecaster, test),
-                                                   "position_scale": list(recalibrated.config.position_scale)}
+                                                   "position_scale": list(recalibrated.config.position_scale or ())}
         print(f"{model_name}: {rows[model_name].get('bon_ped_ade', rows[model_name]['ade']):.3f}", flush=True)
     return {"dataset": name, "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": 10,
             "test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seed": seed,

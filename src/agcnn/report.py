@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,7 @@ LABELS = {
     "heading-probabilistic": "Ours, heading frame, position Gaussians, quantized joint samples",
     "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians, random samples",
     "heading-deterministic": "Ours, deterministic, heading frame",
+    "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians, quantized samples",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
@@ -311,6 +313,8 @@ def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
     for path in sorted(models_dir.glob("*.pt")):
         blob = read_checkpoint(path)
         split = blob["train_config"]["split"]
+        if split not in SPLIT_LABELS:  # the on-vehicle models (onvehicle-<head>) have their own section
+            continue
         times.setdefault(path.stem[len(split) + 1 :], {})[split] = blob["train_seconds"]
     splits = [s for s in SPLIT_LABELS if any(s in row for row in times.values())]
     lines = ["| model | " + " | ".join(SPLIT_LABELS[s] for s in splits) + " |", "|" + "---|" * (len(splits) + 1)]
@@ -324,7 +328,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
 
-    sections = [  # (marker, result files, formatter of their parsed contents)
+    sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
@@ -334,6 +338,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
         ("onvehicle_seeds", ["on_vehicle.json", "on_vehicle_seed1.json", "on_vehicle_seed2.json"], format_seed_check),
+        ("onvehicle_cross", ["on_vehicle_cross.json"], format_cross),
         ("labelling", ["labelling.json"], format_labelling),
     ]
     text, updated = readme.read_text(), []
