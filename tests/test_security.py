@@ -20,6 +20,7 @@ from agcnn.checkpoint import (
     weights_digest,
 )
 from agcnn.cli import main
+from agcnn.data import SPLITS
 from agcnn.model import AttentionalGCNN, ModelConfig
 from agcnn.predictor import Predictor
 
@@ -115,10 +116,12 @@ def test_torch_load_is_called_once_in_the_package_weights_only():
 
 def test_shipped_models_load_weights_only_with_digest_and_time_step():
     names = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
-    assert len(names) == 30
+    eth_ucy = [n for n in names if n.split("-")[0] in SPLITS]
+    assert len(eth_ucy) == 30  # six models of each leave-one-out split
     for name in names:
         blob = torch.load(PRETRAINED_DIR / f"{name}.pt", map_location="cpu", weights_only=True)
-        assert blob["weights_sha256"] == weights_digest(blob["model"]) and blob["time_step"] == 0.4
+        assert blob["weights_sha256"] == weights_digest(blob["model"])
+        assert blob["time_step"] == (0.4 if name in eth_ucy else 0.1)  # ETH/UCY at 2.5 Hz, on-vehicle at 10 Hz
         load_checkpoint(name)
 
 
