@@ -180,10 +180,11 @@ def test_export_without_onnx_is_one_line(tmp_path, monkeypatch, capsys):
     assert "pip install onnx" in _one_error_line(capsys, "export")
 
 
-def test_a_closed_pipe_ends_quietly():
-    process = subprocess.Popen([sys.executable, "-m", "agcnn.cli", "models"], stdout=subprocess.PIPE,
+@pytest.mark.parametrize("argv", [["models"], ["info", "--model", "zara1-probabilistic"]])
+def test_a_closed_pipe_ends_quietly(argv):
+    process = subprocess.Popen([sys.executable, "-m", "agcnn.cli", *argv], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE)
-    process.stdout.close()  # the reader is gone before anything is printed, as `agcnn models | head -0`
+    process.stdout.close()  # the reader is gone before anything is printed, as `agcnn info | head -0`
     _, err = process.communicate(timeout=120)
     assert process.returncode == 141 and err.decode() == ""
 

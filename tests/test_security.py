@@ -216,3 +216,16 @@ def test_resume_refuses_other_data(tmp_path):
     write_split(0.5)  # the same file names, other positions
     with pytest.raises(ValueError, match=r"last\.pt was trained on other data"):
         train(config, tmp_path / "data", tmp_path / "run", progress=False)
+
+
+def test_calibrated_and_upgraded_checkpoints_record_the_time_step(tmp_path):
+    from agcnn.checkpoint import save_calibrated
+    from agcnn.evaluate import with_calibration
+
+    source = _saved(tmp_path, "best.pt")
+    model, _ = load_checkpoint(source)
+    save_calibrated(with_calibration(model, step_correlation=0.5), source, tmp_path / "recalibrated.pt", time_step=0.1)
+    calibrated, meta = load_checkpoint(tmp_path / "recalibrated.pt")
+    assert meta["time_step"] == 0.1 and calibrated.config.step_correlation == 0.5
+    assert meta["weights_sha256"] == weights_digest(model.state_dict())  # the same weights
+    assert upgrade_checkpoint(source, time_step=0.1)["time_step"] == 0.1
