@@ -21,6 +21,7 @@ from sklearn.cluster import DBSCAN
 class ClusterConfig:
     eps: float = 0.3  # DBSCAN neighbourhood on the ground plane (m)
     min_samples: int = 3
+    cell: float = 0.05  # m, ground-plane resolution of the clustering
     min_points: int = 4  # smaller clusters cannot be classified
     lateral_tolerance: float = 0.5  # m, sideways offset of a cluster from the foot point at one σ
     range_tolerance: float = 0.15  # fraction of the range, at one σ
@@ -28,10 +29,19 @@ class ClusterConfig:
 
 
 def cluster_labels(xy: np.ndarray, config: ClusterConfig) -> np.ndarray:
-    """DBSCAN labels (M,) of ground-plane points (M, 2); -1 is noise."""
+    """DBSCAN labels (M,) of ground-plane points (M, 2); -1 is noise.
+
+    A lidar's beams stack on a vertical surface, so many points share a ground-plane spot: DBSCAN runs
+    on the occupied ``cell``-sized squares, each weighted by its number of points.
+    """
     if len(xy) < config.min_samples:
         return np.full(len(xy), -1)
-    return DBSCAN(eps=config.eps, min_samples=config.min_samples).fit_predict(xy)
+    cells = np.floor(xy / config.cell).astype(np.int64)
+    keys, inverse, counts = np.unique(cells[:, 0] * (1 << 32) + cells[:, 1] + (1 << 31), return_inverse=True,
+                                      return_counts=True)
+    centres = (np.column_stack([keys >> 32, (keys & 0xFFFFFFFF) - (1 << 31)]) + 0.5) * config.cell
+    labels = DBSCAN(eps=config.eps, min_samples=config.min_samples).fit_predict(centres, sample_weight=counts)
+    return labels[inverse.reshape(-1)]
 
 
 def foot_cost(centres: np.ndarray, foot: np.ndarray, sensor: np.ndarray, config: ClusterConfig) -> np.ndarray:

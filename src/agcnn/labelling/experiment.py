@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import motmetrics as mm
 import numpy as np
@@ -158,15 +159,18 @@ def cluster_set(logs: list[Path], config: LabelConfig, progress: bool = True) ->
     return ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in range(1, 5)))
 
 
-def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: int = 30, seed: int = 0,
-                    held_out: float = 0.2, progress: bool = True) -> dict:
+def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: int = 10, seed: int = 0,
+                    held_out: float = 0.2, max_clusters: int = 6000, progress: bool = True) -> dict:
     """Train the 3D CNN and fit the geometric rule and the surface offset on the clusters of simulated logs;
-    the last ``held_out`` share of the logs is kept out of training and scored. Saves the file ``out``."""
+    the last ``held_out`` share of the logs is kept out of training and scored. Consecutive sweeps give
+    nearly the same clusters, so at most ``max_clusters`` random ones train. Saves the file ``out``."""
     from .classifier import fit_geometric_rule, pedestrian_probability, save_classifier, train_classifier
 
     data = cluster_set(logs, config, progress)
     first_held = int(np.ceil(len(logs) * (1 - held_out))) if len(logs) > 1 else len(logs)
     train, test = data.logs < first_held, data.logs >= first_held
+    chosen = np.random.default_rng(seed).permutation(np.nonzero(train)[0])[:max_clusters]
+    train = np.isin(np.arange(len(train)), chosen)
     model = train_classifier(data.voxels[train], torch.from_numpy(data.label[train]), epochs=epochs, seed=seed,
                              progress=progress)
     rule = fit_geometric_rule(data.shape[train], data.label[train])
@@ -185,3 +189,126 @@ def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: in
         report["held_out_geometric"] = scores(rule(data.shape[test]), data.label[test])
     save_classifier(model, rule, out, {"surface_offset": offset, "training": report})
     return report
+
+
+# --- the experiment -------------------------------------------------------------------------------
+
+def log_folders(root: Path) -> list[Path]:
+    """The simulated logs (folders with bag/ and truth/) under ``root``, sorted."""
+    logs = sorted(p for p in root.iterdir() if (p / "bag").is_dir() and (p / "truth").is_dir()) if root.is_dir() else []
+    if not logs:
+        raise FileNotFoundError(f"{root}: no simulated logs (<log>/bag, <log>/truth); run agcnn simulate-log")
+    return logs
+
+
+def camera_visible(truth: Truth, logs_truth: Path, first_ns: int, min_visibility: float) -> Truth:
+    """The truth restricted to pedestrians a camera could detect (the labeller starts a track only from a box)."""
+    with open(logs_truth / "truth" / "pedestrians.csv", newline="") as handle:
+        share = np.array([float(r["camera_visibility"]) for r in csv.DictReader(handle)])
+    p = truth.pedestrians.copy()
+    p[:, 4] = p[:, 4] * (share >= min_visibility)
+    return Truth(p, truth.detections)
+
+
+def classifier_rows(result: LabelResult, truth: Truth, rule: object) -> dict:
+    """Poster rejection and pedestrian retention of the CNN, the geometric rule and no classifier on the
+    detections that reached the classifier, traced to their cause."""
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    source = detection_sources(result, truth)
+    shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
+    decisions = {"cnn": result.detections[:, col["pedestrian"]] > 0, "geometric": rule(shape),  # type: ignore[operator]
+                 "none": np.ones(len(source), dtype=bool)}
+    return {name: {"poster_rejected": float((~keep[source == 1]).mean()),
+                   "clutter_rejected": float((~keep[source == 2]).mean()),
+                   "pedestrians_kept": float(keep[source == 0].mean()),
+                   "posters": int((source == 1).sum()), "pedestrians": int((source == 0).sum())}
+            for name, keep in decisions.items()}
+
+
+def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: int = 20, seed: int = 0,
+                   progress: bool = True) -> dict:
+    """Tracking and classifier scores on the test logs, speed, and the on-vehicle model trained on auto-labels
+    versus on the truth (both tested on the truth of the test logs)."""
+    from dataclasses import replace
+
+    from ..onvehicle import OBS_LEN, PRED_LEN
+    from .classifier import load_classifier
+    from .output import write_dataset
+    from .pipeline import label_bag
+    from .world import fill_gaps
+
+    _, rule, blob = load_classifier(weights)
+    config = LabelConfig()
+    results: dict[str, object] = {"classifier_training": blob.get("training"), "label_config": {
+        "max_gap": config.max_gap, "min_score": config.min_score, "n_init": config.tracker.n_init,
+        "max_misses": config.tracker.max_misses}}
+    tracking, classifier, speed = {}, {}, {}
+    labelled: dict[str, list[tuple[Path, LabelResult]]] = {}
+    for method in ("cnn", "geometric", "none"):
+        runs = [(log, label_bag(log / "bag", config=replace(config, classifier=method), classifier=weights,
+                                progress=False)) for log in tqdm(log_folders(data / "test"), desc=f"test ({method})",
+                                                                disable=not progress)]
+        labelled[method] = runs
+        truths = [read_truth(log, r.first_ns) for log, r in runs]
+        names = [log.name for log, _ in runs]
+        tracking[method] = {
+            "visible": tracking_metrics([accumulate(r.rows, t, config.rate_hz) for (_, r), t in zip(runs, truths)],
+                                        names),
+            "camera_visible": tracking_metrics(
+                [accumulate(r.rows, camera_visible(t, log, r.first_ns, 0.25), config.rate_hz)
+                 for (log, r), t in zip(runs, truths)], names)}
+        sweeps, cpu = sum(r.counts["sweeps"] for _, r in runs), sum(r.cpu_seconds for _, r in runs)
+        speed[method] = {"sweeps": sweeps, "cpu_seconds": cpu, "sweeps_per_second": sweeps / cpu,
+                         "wall_seconds": sum(r.seconds for _, r in runs)}
+        if method == "cnn":
+            rows = [classifier_rows(r, t, rule) for (_, r), t in zip(runs, truths)]
+            for name in rows[0]:  # pooled over logs, weighted by counts
+                posters = sum(x[name]["posters"] for x in rows)
+                peds = sum(x[name]["pedestrians"] for x in rows)
+                classifier[name] = {
+                    "poster_rejected": sum(x[name]["poster_rejected"] * x[name]["posters"] for x in rows) / posters,
+                    "pedestrians_kept": sum(x[name]["pedestrians_kept"] * x[name]["pedestrians"] for x in rows) / peds,
+                    "posters": posters, "pedestrians": peds}
+    results.update({"tracking": tracking, "classifier": classifier, "speed": speed})
+
+    # the on-vehicle model on auto-labels versus on the truth (visible pedestrians, gaps filled the same way)
+    root = out / "datasets"
+    for phase in ("train", "val", "test"):
+        logs = log_folders(data / phase)
+        runs = labelled["cnn"] if phase == "test" else [
+            (log, label_bag(log / "bag", config=config, classifier=weights, progress=False))
+            for log in tqdm(logs, desc=f"{phase} (labelling)", disable=not progress)]
+        for log, r in runs:
+            write_dataset(root, "auto", log.name, r.rows, phase)
+            truth_filled, _, _ = fill_gaps(truth_rows(read_truth(log, r.first_ns), config.rate_hz), config.max_gap)
+            write_dataset(root, "truth", log.name, truth_filled, phase)
+    results["on_vehicle"] = train_compare(root, out, epochs, seed, OBS_LEN, PRED_LEN)
+    return results
+
+
+def train_compare(root: Path, out: Path, epochs: int, seed: int, obs_len: int, pred_len: int) -> dict:
+    """Train the on-vehicle probabilistic model (as ``agcnn experiment on-vehicle``) on ``auto`` and on
+    ``truth``; test both on the truth."""
+    from ..checkpoint import load_checkpoint
+    from ..data import load_split
+    from ..evaluate import coverage_intervals, evaluate, fit_step_correlation, network_forecaster, with_calibration
+    from ..model import ModelConfig
+    from ..onvehicle import EXPERIMENT_MODELS
+    from ..train import TrainConfig, train
+
+    spec = EXPERIMENT_MODELS["probabilistic"]
+    head, nll_on, overrides = str(spec[1]), str(spec[2]), cast(dict[str, Any], spec[3])
+    test = load_split(root, "truth", "test", obs_len, pred_len, min_peds=1)
+    rows: dict[str, dict[str, Any]] = {}
+    for name in ("auto", "truth"):
+        config = TrainConfig(split=name, model=ModelConfig(head=head, obs_len=obs_len, pred_len=pred_len, **overrides),
+                             epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
+        model, _ = load_checkpoint(train(config, root, out / f"model-{name}", resume=False))
+        val = load_split(root, name, "val", obs_len, pred_len, min_peds=1)
+        correlation, _ = fit_step_correlation(model, val)
+        model = with_calibration(model, step_correlation=correlation)
+        forecaster = network_forecaster(model)
+        rows[name] = {**evaluate(forecaster, test, seeds=(0, 1, 2)), **coverage_intervals(forecaster, test),
+                      "train_scenes": len(load_split(root, name, "train", obs_len, pred_len, min_peds=1))}
+    return {"test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows,
+            "ade_ratio": rows["auto"]["ade"] / rows["truth"]["ade"]}

@@ -112,7 +112,8 @@ def write_result(folder: Path, log: str, result: LabelResult, rate_hz: float, na
     table = [[int(r[0]) + result.first_ns, int(r[1]), int(r[2]) + result.first_ns, *r[3:].tolist()] for r in detections]
     write_csv(folder / "detections.csv", ["time_ns", "frame", "image_ns", *columns[3:]], table)
     summary = {"log": log, "first_stamp_ns": result.first_ns, "frames": frames, "rate_hz": rate_hz,
-               "seconds": round(result.seconds, 3), "sweeps_per_second": round(result.counts["sweeps"] / result.seconds, 2),
+               "seconds": round(result.seconds, 3), "cpu_seconds": round(result.cpu_seconds, 3),
+               "sweeps_per_cpu_second": round(result.counts["sweeps"] / result.cpu_seconds, 2),
                "counts": result.counts, **(extra or {})}
     (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary

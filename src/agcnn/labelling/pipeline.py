@@ -44,6 +44,7 @@ class LabelConfig:
     threshold: float = 0.5  # pedestrian probability of the CNN
     surface_offset: float | None = None  # m from the visible surface to the body centre; None: the classifier file's
     max_gap: int = 3  # longest gap of sweeps filled by linear interpolation (G)
+    lidar_search: float = 1.0  # m around a confirmed track with no box this sweep searched for its cluster (0: off)
     rate_hz: float = 10.0  # lidar rate: frame numbers are time × rate
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -61,7 +62,8 @@ class LabelResult:
     first_ns: int  # time of frame 0
     last_ns: int  # time of the last sweep
     counts: dict[str, int]
-    seconds: float
+    seconds: float  # wall-clock time
+    cpu_seconds: float  # CPU time of this process (one thread): the one-core cost on a shared machine
     voxels: torch.Tensor | None = None  # (D, 1, G, G, G) with keep_voxels (classifier training)
 
 
@@ -90,7 +92,7 @@ class Labeller:
         self.detections: list[np.ndarray] = []
         self.voxels: list[torch.Tensor] = []
         self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "points": 0, "nan_points": 0,
-                       "camera_frames_missing": 0}
+                       "camera_frames_missing": 0, "lidar_only_clusters": 0}
         self.first_ns: int | None = None
         self.last_ns: int | None = None
 
@@ -173,6 +175,57 @@ class Labeller:
             sweep.members.append(np.nonzero(labels == label)[0])
         return sweep
 
+    def describe(self, points: np.ndarray, members: list[np.ndarray]) -> tuple[np.ndarray, torch.Tensor, np.ndarray]:
+        """Per cluster: the median of its points on the ground plane (K, 2), occupancy grid and shape features."""
+        cluster = np.concatenate([np.full(len(m), i) for i, m in enumerate(members)])
+        cloud_points = points[np.concatenate(members)]
+        surface = np.stack([np.median(points[m, :2], axis=0) for m in members])
+        return (surface, voxelise(cloud_points, cluster, surface, self.sensor),
+                shape_features(cloud_points, cluster, len(members)))
+
+    def decide(self, voxels: torch.Tensor, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Pedestrian probability (NaN without the CNN), CNN embeddings and the decision of K clusters."""
+        count = len(shape)
+        if self.model is not None:
+            probability, embeddings = pedestrian_probability(self.model, voxels)
+            return probability, embeddings, probability >= self.config.threshold
+        keep = self.rule(shape) if self.rule is not None else np.ones(count, dtype=bool)
+        return np.full(count, np.nan), None, keep
+
+    def centres(self, surface: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """World positions (K, 2) of body centres behind the visible surfaces (K, 2), and the lidar's (2,)."""
+        ray = surface - self.sensor  # the lidar sees the near side: the centre lies further along the ray
+        centres = surface + self.surface_offset * ray / np.linalg.norm(ray, axis=1, keepdims=True)
+        count = len(surface)
+        world = to_world(np.vstack([np.column_stack([centres, np.zeros(count)]), self.inputs.base_from_lidar[:3, 3]]),
+                         np.full(count + 1, t), self.inputs.poses)[:, :2]
+        return world[:-1], world[-1]
+
+    def lidar_only(self, t: int, points: np.ndarray, used: np.ndarray,
+                   seen: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Clusters near confirmed tracks that no camera box explains this sweep (world (L, 2), embeddings):
+        a pedestrian that walks out of the cameras' view or is hidden in the images stays tracked by the lidar."""
+        c = self.config
+        predicted = self.tracker.predicted(t * 1e-9)
+        if len(seen) and len(predicted):
+            predicted = predicted[np.linalg.norm(predicted[:, None] - seen[None], axis=-1).min(1) > c.lidar_search]
+        if len(predicted) == 0 or c.lidar_search <= 0:
+            return np.zeros((0, 2)), None
+        position, rotation = self.inputs.poses.at(np.array([t]))
+        local = rotation.inv().apply(np.column_stack([predicted, np.zeros(len(predicted))]) - position)[:, :2]
+        near = ~used & (np.linalg.norm(points[:, None, :2] - local[None], axis=-1).min(1) < c.lidar_search)
+        index = np.nonzero(near)[0]
+        labels = cluster_labels(points[index, :2], c.cluster)
+        ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+        members = [index[labels == i] for i in ids[counts >= c.cluster.min_points]]
+        if not members:
+            return np.zeros((0, 2)), None
+        surface, voxels, shape = self.describe(points, members)
+        _, embeddings, pedestrian = self.decide(voxels, shape)
+        self.counts["lidar_only_clusters"] += int(pedestrian.sum())
+        world, _ = self.centres(surface[pedestrian], t)
+        return world, None if embeddings is None else embeddings[pedestrian]
+
     def step(self, t: int, cloud: np.ndarray, topic: str) -> None:
         if self.last_ns is not None and t <= self.last_ns:
             raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={self.last_ns} ns")
@@ -183,34 +236,29 @@ class Labeller:
         points = self.points(cloud)
         sweep = self.candidates(t, points)
         count = len(sweep.camera)
+        used = np.zeros(len(points), dtype=bool)
         if count == 0:
-            self.tracker.step(frame, t * 1e-9, np.zeros((0, 2)))
-            return
-        cluster = np.concatenate([np.full(len(m), i) for i, m in enumerate(sweep.members)])
-        cloud_points = points[np.concatenate(sweep.members)]
-        surface = np.stack([np.median(points[m, :2], axis=0) for m in sweep.members])
-        voxels = voxelise(cloud_points, cluster, surface, self.sensor)
-        ray = surface - self.sensor  # the lidar sees the near side: the centre lies further along the ray
-        centres = surface + self.surface_offset * ray / np.linalg.norm(ray, axis=1, keepdims=True)
-        shape = shape_features(cloud_points, cluster, count)
-        embeddings = None
-        if self.model is not None:
-            probability, embeddings = pedestrian_probability(self.model, voxels)
-            pedestrian = probability >= self.config.threshold
+            world, embeddings, pedestrian = np.zeros((0, 2)), None, np.zeros(0, dtype=bool)
         else:
-            probability = np.full(count, np.nan)
-            pedestrian = self.rule(shape) if self.rule is not None else np.ones(count, dtype=bool)
-        world = to_world(np.vstack([np.column_stack([centres, np.zeros(count)]), self.inputs.base_from_lidar[:3, 3]]),
-                         np.full(count + 1, t), self.inputs.poses)[:, :2]
-        world, sensor = world[:-1], world[-1]
-        ids = self.tracker.step(frame, t * 1e-9, world[pedestrian],
-                                None if embeddings is None else embeddings[pedestrian])
+            used[np.concatenate(sweep.members)] = True
+            surface, voxels, shape = self.describe(points, sweep.members)
+            probability, embeddings, pedestrian = self.decide(voxels, shape)
+            world, sensor = self.centres(surface, t)
+        lidar, lidar_embeddings = self.lidar_only(t, points, used, world[pedestrian])
+        z = np.concatenate([world[pedestrian], lidar])
+        if embeddings is not None and lidar_embeddings is not None:
+            embeddings = np.concatenate([embeddings[pedestrian], lidar_embeddings])
+        elif embeddings is not None:
+            embeddings = embeddings[pedestrian]
+        birth = np.arange(len(z)) < pedestrian.sum()
+        ids = self.tracker.step(frame, t * 1e-9, z, embeddings if len(z) else None, birth)
+        if count == 0:
+            return
         track = np.zeros(count)
-        track[pedestrian] = ids
+        track[pedestrian] = ids[: pedestrian.sum()]
         boxes = np.stack(sweep.box)
         self.detections.append(np.column_stack([np.full(count, t - self.first_ns), np.full(count, frame),
-                                                np.asarray(sweep.image_ns) - self.first_ns, sweep.camera,
-                                                boxes,
+                                                np.asarray(sweep.image_ns) - self.first_ns, sweep.camera, boxes,
                                                 sweep.score, world, np.tile(sensor, (count, 1)), probability, shape,
                                                 [len(m) for m in sweep.members], pedestrian, track]))
         if self.keep_voxels:
@@ -219,7 +267,7 @@ class Labeller:
             self.reject(sweep.image_ns[i], sweep.camera[i], boxes[i][None], np.array([sweep.score[i]]),
                         "classifier" if self.model is not None else "geometric_rule")
 
-    def result(self, seconds: float) -> LabelResult:
+    def result(self, seconds: float, cpu_seconds: float) -> LabelResult:
         tracked = self.tracker.rows()
         rows, interpolated, tracks = fill_gaps(tracked[:, :4], self.config.max_gap)
         detections = np.concatenate(self.detections) if self.detections else np.zeros((0, len(DETECTION_COLUMNS)))
@@ -230,13 +278,14 @@ class Labeller:
             reasons[row[-1]] = reasons.get(row[-1], 0) + 1
         counts.update({f"rejected_{k}": v for k, v in sorted(reasons.items())})
         return LabelResult(rows, detections, self.rejected, self.first_ns or 0, self.last_ns or 0, counts, seconds,
+                           cpu_seconds,
                            torch.cat(self.voxels) if self.voxels else None)
 
 
 def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,
               classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True) -> LabelResult:
     """Run every stage over the bag directory ``bag``; nothing is written."""
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     topics, config = topics or Topics(), config or LabelConfig()
     model, rule, offset = None, None, 0.0
     if config.classifier != "none" or config.surface_offset is None:
@@ -258,4 +307,4 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                 labeller.counts["sweeps_without_pose"] += 1
                 continue
             labeller.step(t, read_pointcloud2(message, where), topic)
-    return labeller.result(time.perf_counter() - start)
+    return labeller.result(time.perf_counter() - start, time.process_time() - start_cpu)

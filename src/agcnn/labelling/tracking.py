@@ -76,8 +76,17 @@ class Tracker:
             cost = (1 - w) * cost + w * cosine
         return cost, allowed
 
-    def step(self, frame: int, time: float, z: np.ndarray, embeddings: np.ndarray | None = None) -> np.ndarray:
-        """Associate detections (D, 2) at ``time`` (s); returns the track id given to each detection (0: none yet)."""
+    def predicted(self, time: float) -> np.ndarray:
+        """Positions (C, 2) of the confirmed tracks predicted to ``time`` (s), without changing the state."""
+        dt = 0.0 if self.time is None else time - self.time
+        return self.x[self.confirmed, :2] + dt * self.x[self.confirmed, 2:]
+
+    def step(self, frame: int, time: float, z: np.ndarray, embeddings: np.ndarray | None = None,
+             birth: np.ndarray | None = None) -> np.ndarray:
+        """Associate detections (D, 2) at ``time`` (s); returns the track id given to each detection (0: none).
+
+        Unmatched detections start tentative tracks, except where ``birth`` (D,) is False: those may only
+        continue a track (lidar clusters without a camera box)."""
         if self.time is not None:
             self.predict(time - self.time)
         self.time = time
@@ -96,8 +105,12 @@ class Tracker:
         assigned[cols] = self.ids[rows]
         self._keep(alive)
         new = np.setdiff1d(np.arange(len(z)), cols)
+        if birth is not None:
+            new = new[birth[new]]
         assigned[new] = self._birth(z[new], None if embeddings is None else embeddings[new])
-        self.history.append(np.column_stack([np.full(len(z), frame), assigned, filtered, np.arange(len(z))]))
+        used = assigned > 0
+        self.history.append(np.column_stack([np.full(used.sum(), frame), assigned[used], filtered[used],
+                                             np.nonzero(used)[0]]))
         self.ever_confirmed.update(self.ids[self.confirmed].tolist())
         return assigned
 

@@ -1,0 +1,86 @@
+"""The ``agcnn label`` and ``agcnn experiment labelling`` commands (heavy imports stay inside the functions)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_label_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("label", help="automatic labelling: a vehicle's ROS 2 bag → world-frame pedestrian tracks; "
+                                     "'label train-classifier LOG...' trains the pedestrian classifier")
+    p.add_argument("log", nargs="+", help="a bag directory or a log folder holding bag/; or 'train-classifier' "
+                                          "followed by simulated log folders (or folders of them)")
+    p.add_argument("--out", required=True, help="output folder (labels); with train-classifier the weights file")
+    p.add_argument("--topics", help="TOML file of topic names (defaults: the simulated logs' topics)")
+    p.add_argument("--classifier", choices=["cnn", "geometric", "none"], default="cnn",
+                   help="pedestrian classifier: the 3D CNN, the PCA geometric rule, or keep every cluster")
+    p.add_argument("--weights", help="classifier file (default: the shipped one)")
+    p.add_argument("--name", default="labels", help="dataset name: <out>/<name>{,-2.5hz}/{train,val,test}/<log>.txt")
+    p.add_argument("--max-gap", type=int, default=3, help="longest gap (sweeps) filled by linear interpolation")
+    p.add_argument("--min-score", type=float, default=0.3, help="detector confidence below which boxes are dropped")
+    p.add_argument("--bag", action="store_true", help="also write <out>/bag: a copy of the input with /agcnn/tracks")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--epochs", type=int, default=10, help="train-classifier: epochs")
+    p.add_argument("--seed", type=int, default=0, help="train-classifier: seed")
+    p.add_argument("--ship", action="store_true", help="train-classifier: also install the weights as the shipped ones")
+    p.set_defaults(func=cmd_label)
+
+
+def _bag_dir(path: Path) -> Path:
+    return path / "bag" if (path / "bag" / "metadata.yaml").exists() else path
+
+
+def cmd_label(args: argparse.Namespace) -> None:
+    import shutil
+
+    import torch
+
+    from .config import load_topics
+    from .pipeline import LabelConfig, label_bag
+
+    torch.set_num_threads(1)
+    config = LabelConfig(classifier=args.classifier, max_gap=args.max_gap, min_score=args.min_score)
+    if args.log[0] == "train-classifier":
+        from .classifier import SHIPPED
+        from .experiment import log_folders, train_from_logs
+
+        logs = []
+        for folder in map(Path, args.log[1:]):
+            logs += [folder] if (folder / "bag").is_dir() else log_folders(folder)
+        if not logs:
+            raise ValueError("train-classifier needs simulated log folders (agcnn simulate-log)")
+        report = train_from_logs(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
+        print(json.dumps(report, indent=1))
+        print(f"wrote {args.out}")
+        if args.ship:
+            shutil.copyfile(args.out, SHIPPED)
+            print(f"installed as {SHIPPED}")
+        return
+    from .output import atomic_folder, copy_bag_with_markers, track_markers, write_result
+
+    if len(args.log) != 1:
+        raise ValueError("give one bag (or log folder) to label")
+    source = Path(args.log[0])
+    bag = _bag_dir(source)
+    topics = load_topics(args.topics)
+    out = Path(args.out)
+    with atomic_folder(out, [source], args.force) as folder:
+        result = label_bag(bag, topics, config, args.weights)
+        summary = write_result(folder, source.name, result, config.rate_hz, args.name)
+        if args.bag:
+            copy_bag_with_markers(bag, folder / "bag", topics.tracks,
+                                  track_markers(result.rows, result.first_ns, config.rate_hz))
+    print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
+          f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
+
+
+def experiment_labelling(args: argparse.Namespace) -> None:
+    from .experiment import run_experiment
+
+    results = run_experiment(Path(args.data or "data/labelling"), Path(args.out), epochs=args.epochs, seed=args.seed)
+    path = Path(args.json or "results/labelling.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {path}")
