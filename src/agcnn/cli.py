@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import os
 import sys
 import warnings
@@ -51,17 +52,18 @@ def _one_split(value: str) -> list[str]:
     return names
 
 
-def _number(kind: type, low: float, low_open: bool = False, high: float | None = None, high_open: bool = True):
-    """An argparse type: ``kind`` in [low, high) (``low_open``: (low, ...)), finite."""
+def _number(kind: type, low: float, high: float = math.inf, low_open: bool = False, high_open: bool = True):
+    """An argparse type: a finite ``kind`` between ``low`` and ``high``, each end open or closed."""
+    bounds = f"{'(' if low_open else '['}{low:g}, {'∞' if high == math.inf else f'{high:g}'}{')' if high_open else ']'}"
+
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not a{'n integer' if kind is int else ' number'}: {text!r}") from None
-        below = value <= low if low_open else value < low
-        above = high is not None and (value >= high if high_open else value > high)
-        if below or above or value != value or value in (float("inf"), float("-inf")):
-            bounds = f"{'(' if low_open else '['}{low:g}, {'∞' if high is None else f'{high:g}'}{')' if high_open else ']'}"
+        above_low = low < value if low_open else low <= value
+        below_high = value < high if high_open else value <= high
+        if not (math.isfinite(value) and above_low and below_high):
             raise argparse.ArgumentTypeError(f"must lie in {bounds}, got {text}")
         return value
     return parse
@@ -71,8 +73,8 @@ POSITIVE_INT = _number(int, 1)
 NONNEGATIVE_INT = _number(int, 0)
 POSITIVE = _number(float, 0.0, low_open=True)
 NONNEGATIVE = _number(float, 0.0)
-PROBABILITY = _number(float, 0.0, high=1.0)
-PROBABILITY_CLOSED = _number(float, 0.0, high=1.0, high_open=False)
+PROBABILITY = _number(float, 0.0, 1.0)
+PROBABILITY_CLOSED = _number(float, 0.0, 1.0, high_open=False)
 
 
 def _write_json(results: dict, path: Path) -> None:
@@ -470,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--citr", help="CITR root (<dir>/<scenario>/*_traj_ped_filtered.csv)")
     p.add_argument("--eth-ucy", help="folder of raw ETH/UCY files (e.g. <data>/raw/all_data), synthetic ego path")
     p.add_argument("--out", default="data/onvehicle", help="output folder (must not overlap an input)")
-    p.add_argument("--camera-hfov", type=_number(float, 0.0, low_open=True, high=180.0, high_open=False),
+    p.add_argument("--camera-hfov", type=_number(float, 0.0, 180.0, low_open=True, high_open=False),
                    default=70.0, help="each of the three front cameras (deg)")
     p.add_argument("--max-range", type=POSITIVE, default=30.0, help="lidar range, m")
     p.add_argument("--dropout", type=PROBABILITY, default=0.05, help="per-frame miss probability")
