@@ -81,7 +81,7 @@ HISTORY = st.one_of(
 @FUZZ
 @given(history=HISTORY, walk=st.booleans())
 def test_predict_gives_a_finite_forecast_or_a_documented_error(history, walk):
-    if walk and history.ndim == 3 and history.dtype.kind == "f":
+    if walk and history.shape[1:] == (8, 2) and history.dtype.kind == "f":
         history = history + 0.4 * np.arange(8)[None, :, None]  # also plausible walkers, not only noise
     try:
         prediction = PREDICTOR.predict(history)
