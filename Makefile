@@ -9,8 +9,10 @@ ANCHORS ?= $(if $(AGCNN_ANCHORS),$(AGCNN_ANCHORS),$(abspath $(DATA)/../../anchor
 TORCH_INDEX ?=
 CITR    ?= $(abspath $(DATA)/../citr)
 ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
+HEADING_ALPHAS = --alpha 0.25 0.5 1.0 --alpha-epochs 10
+SEED_MODELS = results/seed-models
 
-.PHONY: setup demo test lint table benchmark pretrained on-vehicle on-vehicle-cross report
+.PHONY: setup demo test lint table benchmark pretrained heading seeds on-vehicle on-vehicle-cross report labelling
 
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -39,9 +41,26 @@ pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run 
 	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --nll-on positions --ship
 
+heading: setup     ## the heading-frame variants (README, "A forecaster worth learning"), training seed 0, shipped
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant heading $(HEADING_ALPHAS) --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --ship
+
+seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
+	for seed in 1 2; do \
+		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading --seed $$seed \
+			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+		$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant heading $(HEADING_ALPHAS) \
+			--seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --seed $$seed \
+			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+	done
+
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --sampler qmc --json results/eth_ucy_qmc.json
+	for seed in 1 2; do $(BIN)/agcnn evaluate --data $(DATA) --models $(SEED_MODELS)/seed$$seed --no-baselines \
+		--json results/eth_ucy_seed$$seed.json || exit 1; done
 	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
 
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
@@ -59,6 +78,12 @@ on-vehicle-cross: setup  ## on-vehicle models trained on CITR, ETH/UCY and both,
 	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle
 	$(BIN)/agcnn experiment on-vehicle-cross --data data/onvehicle --datasets citr eth_ucy $(EXTRA_ONVEHICLE) \
 		--epochs 30 --out runs/on-vehicle-cross --json results/on_vehicle_cross.json --ship
+
+labelling: setup   ## simulated CITR logs → shipped pedestrian classifier → results/labelling.json (README "Automatic labelling")
+	for phase in train val test; do $(BIN)/agcnn simulate-log --citr $(CITR) --phase $$phase \
+		--out data/labelling/$$phase --force || exit 1; done
+	$(BIN)/agcnn label train-classifier data/labelling/train --out runs/labelling/classifier.pt --ship
+	$(BIN)/agcnn experiment labelling --data data/labelling --out runs/labelling --epochs 20 --json results/labelling.json
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

@@ -9,11 +9,12 @@ each in PyTorch eager (inference mode) and ONNX Runtime.
 
 from __future__ import annotations
 
+import functools
 import resource
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from pathlib import Path
 
 import numpy as np
@@ -70,9 +71,9 @@ def latency_table(model: AttentionalGCNN, onnx_path: Path, sizes: tuple[int, ...
         feeds = {"nodes": nodes.numpy(), "adjacency": adjacency.numpy()}
         timings = {
             ("model-only", "torch"): _time(torch_model_only, repeats),
-            ("model-only", "onnxruntime"): _time(lambda feeds=feeds: network_session.session.run(None, feeds), repeats),
-            ("end-to-end", "torch"): _time(lambda history=history: torch_predictor.predict(history), repeats),
-            ("end-to-end", "onnxruntime"): _time(lambda history=history: onnx_predictor.predict(history), repeats),
+            ("model-only", "onnxruntime"): _time(functools.partial(network_session.session.run, None, feeds), repeats),
+            ("end-to-end", "torch"): _time(functools.partial(torch_predictor.predict, history), repeats),
+            ("end-to-end", "onnxruntime"): _time(functools.partial(onnx_predictor.predict, history), repeats),
         }
         for (path, backend), timing in timings.items():
             rows.append({"head": config.head, "pedestrians": count, "path": path, "backend": backend,
@@ -106,7 +107,8 @@ def streaming_latency(model: AttentionalGCNN, onnx_path: Path, tracks: int, num_
     scene = synthetic_scene(tracks, frames + model.config.obs_len)
     times = []
     for frame in range(scene.shape[1]):
-        detections = {f"track-{i}": tuple(scene[i, frame]) for i in range(tracks)}
+        detections: dict[Hashable, tuple[float, float]] = {
+            f"track-{i}": (float(scene[i, frame, 0]), float(scene[i, frame, 1])) for i in range(tracks)}
         start = time.perf_counter()
         predictor.update(frame * 0.4, detections)
         if frame >= model.config.obs_len:

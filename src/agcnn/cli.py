@@ -190,7 +190,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             alphas=args.alpha,
             alpha_epochs=args.alpha_epochs,
             out_dir=Path(args.out),
-            ship=args.ship,
+            ship=Path(args.ship_to) if args.ship_to else args.ship,
             resume=not args.no_resume,
             limit_scenes=args.limit_scenes,
             augment=args.augment,
@@ -217,6 +217,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         seeds=tuple(args.seeds),
         sampler=args.sampler,
         num_samples=args.samples,
+        baselines=args.baselines,
     )
     print(format_table(results))
     if args.json:
@@ -380,10 +381,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(p)
     p.add_argument("--splits", type=_splits, default="zara1", help="comma list or 'all'")
     p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic", help="output head")
-    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading"], default="agcnn",
+    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading", "heading-stgcnn"],
+                   default="agcnn",
                    help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
                         "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation); "
-                        "heading: own-frame pedestrians, position Gaussians, quantized joint samples (README)")
+                        "heading: own-frame pedestrians, position Gaussians, quantized joint samples (README); "
+                        "heading-stgcnn: the same with the Social-STGCNN kernel")
     p.add_argument("--width", type=_number(int, 5), default=None,
                    help="ST-GCNN channels (None: the variant's; the paper's 5)")
     p.add_argument("--velocity-estimate", choices=["last", "lsq"], default=None,
@@ -404,13 +407,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "(--no-fit-step-correlation samples independent steps, as Social-STGCNN)")
     p.add_argument("--nll-on", choices=["steps", "positions"], default="steps",
                    help="probabilistic head: NLL of the step displacements (the paper) or of the positions")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=150, help="training epochs")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=None,
+                   help="training epochs (None: the variant's recipe, 150 as the paper; heading: 60 with cosine decay)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation")
     p.add_argument("--alpha", type=PROBABILITY_CLOSED, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
                    help="L_cde α; several values are searched on validation (deterministic head)")
     p.add_argument("--alpha-epochs", type=POSITIVE_INT, default=30, help="epochs of each α-search run")
     p.add_argument("--out", default="runs", help="folder for run directories")
     p.add_argument("--ship", action="store_true", help="copy the final checkpoint into the package's pretrained/")
+    p.add_argument("--ship-to", metavar="DIR", help="copy the final checkpoint into DIR as <split>-<name>.pt instead "
+                                                     "(e.g. the models of other training seeds, results/seed-models/)")
     p.add_argument("--no-resume", action="store_true", help="start over even if a run directory exists")
     p.add_argument("--limit-scenes", type=POSITIVE_INT, help="use only the first scenes (smoke tests)")
     p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
@@ -432,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="PyTorch CPU threads")
     p.add_argument("--strict-frames", action="store_true",
                    help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
+    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                   help="also evaluate the physics baselines (--no-baselines: the models only, e.g. other seeds)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")

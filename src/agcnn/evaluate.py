@@ -134,7 +134,7 @@ def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: i
             sums.add_total("nll", (out.nll * mask[:, None, :]).sum())
         if out.position_nll is not None:
             sums.add_total("position_nll", (out.position_nll * mask[:, None, :]).sum())
-        if out.position_cov is not None:
+        if out.position_cov is not None and out.point is not None:
             maha2 = mahalanobis_squared(truth - out.point, out.position_cov)  # (B, T, N)
             for k in (1, 2):
                 covered = ((maha2 <= k * k) & mask[:, None, :]).sum(dim=(0, 2))  # (T,) real pedestrians inside
@@ -190,10 +190,13 @@ def _position_mahalanobis(forecaster: Forecaster, scenes: SceneSet, batch_size: 
                           seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Squared Mahalanobis distance of every true position under the forecast's position Gaussian,
     (pedestrian windows, T_pred), and the index of each row's pedestrian in ``scenes``."""
-    values, rows = [], []
+    values: list[torch.Tensor] = []
+    rows: list[torch.Tensor] = []
     for indices in batch_order(scenes, batch_size, shuffle=False):
         batch = make_batch(scenes, indices)
         out = forecaster(batch, torch.Generator().manual_seed(seed))
+        if out.point is None or out.position_cov is None:
+            raise ValueError("coverage needs a forecaster with a point forecast and position covariances")
         maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)  # (B, T, N)
         values.append(maha2.transpose(1, 2)[batch.mask])  # real pedestrians, scene by scene
         rows.extend(torch.arange(int(scenes.starts[i]), int(scenes.starts[i + 1])) for i in indices.tolist())

@@ -108,6 +108,9 @@ class MaskedBatchNorm(nn.Module):
         self.register_buffer("running_mean", torch.zeros(channels))
         self.register_buffer("running_var", torch.ones(channels))
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
+        self.running_mean: torch.Tensor
+        self.running_var: torch.Tensor
+        self.num_batches_tracked: torch.Tensor
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         shape = (1, -1, 1, 1)
@@ -262,7 +265,7 @@ class AttentionalGCNN(nn.Module):
             if config.head == "deterministic":  # only the path is trained: rotate it, leave the rest
                 return torch.cat([rotate(mean, cos[:, None], sin[:, None]), spread], dim=-1)
             raw = gaussian_to_world(raw, cos, sin)
-        if mask4 is not None and config.uncertainty == "positions":
+        if mask is not None and config.uncertainty == "positions":
             raw = raw * mask[:, None, :, None].to(raw.dtype)
         return raw
 

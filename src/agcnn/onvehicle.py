@@ -43,7 +43,8 @@ def session_offsets(sessions: list[str], frames: list[int]) -> tuple[list[int], 
     3/5 : 1/5 : 1/5 on its own has a test part barely longer than one window, and the same
     walk would sit in train and test.
     """
-    offsets, ends = [], {}
+    offsets: list[int] = []
+    ends: dict[str, int] = {}
     for session, length in zip(sessions, frames):
         offsets.append(ends.get(session, 0))
         ends[session] = offsets[-1] + length

@@ -6,6 +6,7 @@ import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
 from .data import load_split
@@ -13,7 +14,7 @@ from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_c
 from .model import ModelConfig
 from .train import TrainConfig, train
 
-VARIANTS = {
+VARIANTS: dict[str, dict[str, Any]] = {
     "agcnn": {},
     "equivariant": {"equivariant": True},
     # the Social-STGCNN baseline as published: its kernel, no velocity prior
@@ -21,13 +22,16 @@ VARIANTS = {
     "npa-literal": {"graph_kernel": "npa-literal"},
     # beyond the paper (README, "A forecaster worth learning"): each pedestrian in its own heading frame,
     # Gaussians of the positions moved by one latent per pedestrian, quantized joint samples, wider ST-GCNN
-    "heading": {"equivariant": True, "frame": "heading", "uncertainty": "positions", "sampler": "quantized"},
+    "heading": {"equivariant": True, "frame": "heading", "uncertainty": "positions", "sampler": "quantized",
+                "width": 16},
 }
-# training recipe of a variant where it is not the paper's (SGD 0.01 / Adam 0.0015, constant), per head
-TRAINING = {
-    "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine"},
-                "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine"}},
+VARIANTS["heading-stgcnn"] = {**VARIANTS["heading"], "graph_kernel": "stgcnn"}  # NPA vs the kernel, same recipe
+# training recipe of a variant where it is not the paper's (150 epochs, SGD 0.01 / Adam 0.0015, constant), per head
+TRAINING: dict[str, dict[str, dict[str, Any]]] = {
+    "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine", "epochs": 60},
+                "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine", "epochs": 60}},
 }
+TRAINING["heading-stgcnn"] = TRAINING["heading"]
 
 
 def model_name(head: str, variant: str = "agcnn", nll_on: str = "steps") -> str:
@@ -68,12 +72,12 @@ def train_and_ship(
     split: str,
     head: str = "probabilistic",
     variant: str = "agcnn",
-    epochs: int = 150,
+    epochs: int | None = None,
     seed: int = 0,
     alphas: list[float] | None = None,
     alpha_epochs: int = 30,
     out_dir: Path = Path("runs"),
-    ship: bool = False,
+    ship: bool | Path = False,
     resume: bool = True,
     limit_scenes: int | None = None,
     augment: bool = True,
@@ -82,12 +86,17 @@ def train_and_ship(
     fit_correlation: bool = True,
     overrides: dict | None = None,
 ) -> Path:
-    """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics."""
+    """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics.
+
+    ``epochs`` None: the variant's recipe (``TRAINING``), else the paper's 150."""
     name = model_name(head, variant, nll_on)
     run_dir = out_dir / f"{split}-{name}"
-    config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), epochs=epochs, seed=seed,
+    recipe: dict[str, Any] = {"epochs": 150, **TRAINING.get(variant, {}).get(head, {})}
+    if epochs is not None:
+        recipe["epochs"] = epochs
+    config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), seed=seed,
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on,
-                         **TRAINING.get(variant, {}).get(head, {}))
+                         **recipe)
     search = None
     alphas = alphas or [config.alpha]
     if head == "deterministic":
@@ -127,8 +136,9 @@ def train_and_ship(
     save_atomic(final, final_path)
     summary = {k: round(v, 3) for k, v in test.items() if k in ("ade", "fde", "bon_ped_ade", "bon_ped_fde")}
     print(f"{split}/{name}: best epoch {blob['epoch']}, test {summary}, {train_seconds:.0f}s → {final_path}")
-    if ship:
-        PRETRAINED_DIR.mkdir(exist_ok=True)
-        shutil.copyfile(final_path, PRETRAINED_DIR / f"{split}-{name}.pt")
-        print(f"  shipped as {split}-{name}")
+    if ship:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
+        ship_dir = PRETRAINED_DIR if ship is True else Path(ship)
+        ship_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(final_path, ship_dir / f"{split}-{name}.pt")
+        print(f"  installed as {ship_dir / f'{split}-{name}.pt'}")
     return final_path

@@ -73,6 +73,7 @@ def evaluate_table(
     seeds: tuple[int, ...] = (0, 1, 2),
     sampler: str | None = None,
     num_samples: int = 20,
+    baselines: bool = True,
 ) -> dict:
     """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split.
 
@@ -83,7 +84,7 @@ def evaluate_table(
     for split in splits:
         scenes = load_split(root, split, "test")
         rows: dict[str, dict] = {}
-        for name in BASELINES:
+        for name in BASELINES if baselines else ():
             scale, fit = None, None
             if name in SAMPLED_BASELINES:  # the spread is chosen on validation, as a model's hyper-parameters
                 scale, fit = fit_baseline_scale(name, load_split(root, split, "val"), num_samples)
@@ -143,8 +144,8 @@ def velocity_window_table(root: Path, splits: list[str], windows: tuple[int, ...
                           for k in windows}
         score = {phase: {k: row[phase][str(k)]["ade"] + row[phase][str(k)]["fde"] for k in windows}
                  for phase in ("val", "test")}
-        row["window"] = {"chosen on validation": min(windows, key=score["val"].get),
-                         "best on test": min(windows, key=score["test"].get)}
+        row["window"] = {"chosen on validation": min(windows, key=lambda k: score["val"][k]),
+                         "best on test": min(windows, key=lambda k: score["test"][k])}
         per_split[split] = row
         print(f"{split}: window chosen on validation {row['window']['chosen on validation']}, "
               f"best on test {row['window']['best on test']}", flush=True)
@@ -205,6 +206,53 @@ def format_table(results: dict) -> str:
     lines += [""] + _table(results, f"(1b) ADE/FDE, best of {k}, per scene", "bon_scene_ade", "bon_scene_fde", sampled)
     lines += [""] + _nll_table(results, with_nll)
     lines += [""] + _table(results, "(2) ADE/FDE, single path (most-likely for probabilistic)", "ade", "fde", point)
+    return "\n".join(lines)
+
+
+def _spread(values: list[float]) -> str:
+    """Mean ± standard deviation over training seeds."""
+    mean = statistics.fmean(values)
+    return f"{mean:.2f} ± {statistics.stdev(values):.2f}" if len(values) > 1 else f"{mean:.2f}"
+
+
+def _worst_coverage_gap(metrics: dict, pred_len: int) -> float:
+    """Largest distance (percentage points) of the 2σ position coverage from its nominal share, over the steps."""
+    nominal = 100 * region_probability(2)
+    return max(abs(100 * metrics[f"coverage_2sigma@{t}"] - nominal) for t in range(1, pred_len + 1))
+
+
+SEED_COLUMNS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
+                ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"),
+                ("single path", "ade", "fde"))
+
+
+def format_seed_table(*runs: dict) -> str:
+    """Models trained with several seeds (one ``evaluate_table`` result per seed, the first with the baselines):
+    five-split averages as mean ± std over the seeds, and each split's single-path FDE against constant velocity."""
+    first = runs[0]
+    pred_len = first["protocol"]["pred_len"]
+    seeded = [m for m in LABELS if all(m in run["average"] for run in runs)]
+    single = [m for m in LABELS if m in first["average"] and m not in seeded and m in BASELINES]
+    lines = ["| five-split average, test | " + " | ".join(c[0] for c in SEED_COLUMNS)
+             + " | NLL of the positions | worst step's 2σ coverage gap, points |", "|---|" + "---|" * 5]
+    for method in single + seeded:
+        values = [run["average"][method] for run in (runs if method in seeded else runs[:1])]
+        cells = [f"{_spread([v[a] for v in values])} / {_spread([v[f] for v in values])}" if a in values[0] else "–"
+                 for _, a, f in SEED_COLUMNS]
+        nll = _spread([v["position_nll"] for v in values]) if "position_nll" in values[0] else "–"
+        gap = (_spread([_worst_coverage_gap(v, pred_len) for v in values]) if "coverage_2sigma@1" in values[0]
+               else "–")
+        lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + f" | {nll} | {gap} |")
+    splits = list(first["splits"])
+    lines += ["", "| single-path FDE, test | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " |",
+              "|---|" + "---|" * len(splits)]
+    for method in ["cv", "linear"] + [m for m in seeded if "fde" in first["average"][m]]:
+        if method not in first["splits"][splits[0]]:
+            continue
+        pool = runs if method in seeded else runs[:1]
+        lines.append(f"| {LABELS[method]} | "
+                     + " | ".join(_spread([run["splits"][s][method]["fde"] for run in pool]) for s in splits) + " |")
+    lines.append(f"\n_{len(runs)} training seeds (0, 1, 2) for the heading-frame rows; the baselines have none._")
     return "\n".join(lines)
 
 
@@ -330,6 +378,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
 
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),
+        ("seeds", ["eth_ucy.json", "eth_ucy_seed1.json", "eth_ucy_seed2.json"], format_seed_table),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
