@@ -32,7 +32,7 @@ from .model import AttentionalGCNN
 
 @dataclass
 class Forecast:
-    point: torch.Tensor | None = None  # (B, T, N, 2)
+    point: torch.Tensor | None = None  # (B, T, N, 2), like samples in the batch's re-centred frame (+ Batch.origin: world)
     samples: torch.Tensor | None = None  # (K, B, T, N, 2)
     nll: torch.Tensor | None = None  # (B, T, N), displacement NLL of the truth
     position_nll: torch.Tensor | None = None  # (B, T, N), NLL of the true position

@@ -227,7 +227,8 @@ class Predictor:
         self.generator = torch.Generator().manual_seed(seed)
         self._time_step = time_step if time_step is not None else self.metadata.get("time_step")
         for name, value in (("time_step", self._time_step), ("max_gap", max_gap)):
-            if value is not None and not (isinstance(value, (int, float)) and 0 <= value < math.inf):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not 0 <= value < math.inf):
                 raise ValueError(f"{name} must be a finite number of seconds, got {value!r}")
         if self._time_step == 0:
             raise ValueError("time_step must be positive")
