@@ -161,3 +161,15 @@ def test_default_predictor_is_the_shipped_equivariant_model(scenes):
     order = np.random.default_rng(0).permutation(len(histories))
     a, b = predictor.predict(histories), predictor.predict(histories[order])
     assert np.allclose(a.point[order], b.point, atol=1e-5)  # the tracker's order does not matter
+
+
+def test_predict_cli_writes_nothing_for_a_non_finite_forecast(tmp_path, capsys):
+    from conftest import write_rows
+
+    from agcnn.cli import main
+
+    rows = [(10 * f, p, 0.4 * f + (1e5 if (p == 1 and f == 7) else 0.0), float(p)) for f in range(8) for p in (1, 2)]
+    scene = write_rows(tmp_path / "jump.txt", rows)  # a 100 km jump in the last observed frame
+    assert main(["predict", "--input", str(scene), "--out", str(tmp_path / "out")]) == 2
+    assert "agcnn predict: error: the forecast of pedestrian(s)" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["jump.txt"]  # no CSV, JSON or PNG with NaN in it
