@@ -217,7 +217,8 @@ def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -
     world_b = c * s * (a - d) + (c * c - s * s) * b
     log_sx, log_sy = 0.5 * world_a.clamp(min=1e-30).log(), 0.5 * world_d.clamp(min=1e-30).log()
     rho = (world_b * torch.exp(-log_sx - log_sy)).clamp(-1 + 1e-6, 1 - 1e-6)
-    return torch.cat([mean, torch.stack([log_sx, log_sy, torch.atanh(rho)], dim=-1)], dim=-1)
+    atanh_rho = 0.5 * torch.log((1 + rho) / (1 - rho))  # atanh, written out: the ONNX exporter has no atanh
+    return torch.cat([mean, torch.stack([log_sx, log_sy, atanh_rho], dim=-1)], dim=-1)
 
 
 class AttentionalGCNN(nn.Module):
