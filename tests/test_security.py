@@ -117,7 +117,9 @@ def test_torch_load_is_called_once_in_the_package_weights_only():
 def test_shipped_models_load_weights_only_with_digest_and_time_step():
     names = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
     eth_ucy = [n for n in names if n.split("-")[0] in SPLITS]
-    assert len(eth_ucy) == 30  # six models of each leave-one-out split
+    kinds = ("probabilistic", "deterministic", "equivariant-probabilistic", "equivariant-deterministic",
+             "stgcnn-probabilistic", "equivariant-probabilistic-position-nll")
+    assert {f"{split}-{kind}" for split in SPLITS for kind in kinds} <= set(eth_ucy)  # the 30 migrated ones
     for name in names:
         blob = torch.load(PRETRAINED_DIR / f"{name}.pt", map_location="cpu", weights_only=True)
         assert blob["weights_sha256"] == weights_digest(blob["model"])
