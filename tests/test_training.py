@@ -113,7 +113,8 @@ def test_validation_metrics_match_the_evaluator(data_root, head):
     model = AttentionalGCNN(ModelConfig(head=head))
     model.train()
     prepared = PreparedScenes(scenes, "npa", "laplacian")
-    for batch in prepared.epoch(128, torch.Generator().manual_seed(0))[:3]:  # running statistics away from init
+    for scenes_of_batch in prepared.epoch_order(128, torch.Generator().manual_seed(0))[:3]:  # statistics off init
+        batch = prepared.batch(scenes_of_batch)
         model(batch.nodes, batch.adjacency, batch.mask)
     fast = validation_metrics(model, prepared.fixed(batch_size=256))
     slow = evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,))
@@ -126,10 +127,13 @@ def test_epochs_cover_every_scene_once_in_near_equal_batches(data_root):
     scenes = _subset_scenes(data_root, 300)
     prepared = PreparedScenes(scenes, "npa", "laplacian")
     generator = torch.Generator().manual_seed(0)
-    first = prepared.epoch(128, generator)
-    assert sorted(len(b.mask) for b in first) == [100, 100, 100]  # ⌈300 / 128⌉ = 3 batches, none a remainder
-    assert sum(int(b.mask.sum()) for b in first) == scenes.num_peds
-    assert [b.positions.shape for b in prepared.epoch(128, generator)] != [b.positions.shape for b in first]
+    first = prepared.epoch_order(128, generator)
+    assert sorted(len(b) for b in first) == [100, 100, 100]  # ⌈300 / 128⌉ = 3 batches, none a remainder
+    assert torch.equal(torch.cat(first).sort().values, torch.arange(300))
+    assert all(bool((scenes.sizes[b].diff() >= 0).all()) for b in first)  # sorted by size: ``batch`` keeps the order
+    batch = prepared.batch(first[0])
+    assert torch.equal(batch.mask.sum(1), scenes.sizes[first[0]])
+    assert [b.tolist() for b in prepared.epoch_order(128, generator)] != [b.tolist() for b in first]
 
 
 def _subset_scenes(data_root, count):

@@ -35,6 +35,10 @@ class GraphBatch:
     mask: torch.Tensor
     obs_len: int
 
+    def to(self, device: torch.device) -> GraphBatch:
+        adjacency = None if self.adjacency is None else self.adjacency.to(device)
+        return GraphBatch(self.positions.to(device), adjacency, self.mask.to(device), self.obs_len)
+
     @property
     def steps(self) -> torch.Tensor:
         """Step displacements (B, 2, T_obs + T_pred, N), first step zero."""
@@ -91,13 +95,14 @@ class PreparedScenes:
         mask = torch.arange(width)[None, :] < torch.cat(sizes)[:, None]
         return GraphBatch(torch.cat(positions), torch.cat(adjacency) if adjacency else None, mask, self.obs_len)
 
-    def epoch(self, batch_size: int, generator: torch.Generator) -> list[GraphBatch]:
-        """One epoch's batches: a random order, sorted by size, cut into ⌈S / batch_size⌉ near-equal
-        batches (no scene sits in a small remainder batch every epoch), in random order."""
+    def epoch_order(self, batch_size: int, generator: torch.Generator) -> list[torch.Tensor]:
+        """One epoch's batches of scene indices: a random order, sorted by size, cut into ⌈S / batch_size⌉
+        near-equal batches (no scene sits in a small remainder batch every epoch), in random order.
+        Each batch is sorted by size, so ``batch`` keeps its order."""
         shuffled = torch.randperm(len(self), generator=generator)
         order = shuffled[torch.argsort(self.sizes[shuffled], stable=True)]
         chunks = order.tensor_split(math.ceil(len(self) / batch_size))
-        return [self.batch(chunks[i]) for i in torch.randperm(len(chunks), generator=generator)]
+        return [chunks[i] for i in torch.randperm(len(chunks), generator=generator)]
 
     def fixed(self, batch_size: int) -> list[GraphBatch]:
         """Every scene once, sorted by size (validation)."""

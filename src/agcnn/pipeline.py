@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from . import distributed
 from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
 from .data import load_split
 from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_calibration
@@ -107,6 +108,8 @@ def train_and_ship(
             alpha = alphas[0]
         config = replace(config, alpha=alpha)
     best_path = train(config, root, run_dir / "main", resume=resume)
+    if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
+        return best_path
     model, blob = load_checkpoint(best_path)
     train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
     correlation_fit = None

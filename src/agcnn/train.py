@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from . import __version__
+from . import __version__, distributed
 from .batching import GraphBatch, PreparedScenes, random_similarities, transformed, validation_metrics
 from .checkpoint import read_checkpoint, save_atomic
 from .data import SceneSet, load_split
@@ -90,13 +90,14 @@ def epoch_learning_rate(config: TrainConfig, epoch: int) -> float:
     return config.learning_rate
 
 
-def batch_loss(model: AttentionalGCNN, batch: GraphBatch, config: TrainConfig) -> torch.Tensor:
+def batch_loss(model: torch.nn.Module, batch: GraphBatch, config: TrainConfig) -> torch.Tensor:
     """Training loss of one batch: Gaussian NLL of displacements (or positions), or L_cde on positions
-    (as offsets from the last observation: the loss is translation-invariant)."""
+    (as offsets from the last observation: the loss is translation-invariant). ``model`` may be a
+    ``DistributedDataParallel`` wrapper: the head comes from ``config.model``."""
     raw = model(batch.nodes, batch.adjacency, batch.mask)
     truth_steps = batch.future_steps  # (B, T, N, 2)
-    if model.config.head == "probabilistic":
-        if model.config.uncertainty == "positions":
+    if config.model.head == "probabilistic":
+        if config.model.uncertainty == "positions":
             return position_gaussian_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
         if config.nll_on == "positions":
             return gaussian_position_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
@@ -147,11 +148,12 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     kernel, normalisation = mc.graph_kernel, mc.normalisation
     rescaled = config.augment and config.augment_scale is not None  # NPA is not scale-invariant: graph per batch
     train_data = PreparedScenes(train_set, kernel, normalisation, graph=not rescaled)
-    val_batches = PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)
+    context = distributed.setup()  # one process, or this rank of a torchrun launch
+    val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)]
     prepare_seconds = time.perf_counter() - prepare_start
 
     torch.manual_seed(config.seed)
-    model = AttentionalGCNN(mc)
+    model = AttentionalGCNN(mc).to(context.device)
     optimizer = _optimizer(config, model)
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
@@ -168,7 +170,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         start_epoch, best = state["epoch"] + 1, state["best"]
-    elif log_path.exists():
+    elif log_path.exists() and context.is_main:
         log_path.unlink()
 
     base = {
@@ -179,33 +181,41 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         "data_fingerprint": {"train": train_set.fingerprint(), "val": val_set.fingerprint()},
         "prepare_seconds": prepare_seconds,
     }
-    bar = tqdm(range(start_epoch, config.epochs), desc=f"{config.split}/{mc.head}", disable=not progress,
-               initial=start_epoch, total=config.epochs)
+    network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
+    bar = tqdm(range(start_epoch, config.epochs), desc=f"{config.split}/{mc.head}",
+               disable=not (progress and context.is_main), initial=start_epoch, total=config.epochs)
     for epoch in bar:
         epoch_start = time.perf_counter()
         model.train()
         for group in optimizer.param_groups:
             group["lr"] = epoch_learning_rate(config, epoch)
         losses = []
-        for index, batch in enumerate(train_data.epoch(config.batch_size, generator)):
-            if config.augment:
-                similarities = random_similarities(len(batch.mask), generator, config.augment_scale)
-                batch = transformed(batch, similarities, kernel, normalisation)
-            loss = batch_loss(model, batch, config)
+        for index, scenes in enumerate(train_data.epoch_order(config.batch_size, generator)):
+            # every rank draws the whole batch's augmentation (one random stream) and takes its shard
+            similarities = random_similarities(len(scenes), generator, config.augment_scale) if config.augment else None
+            part = distributed.shard(scenes, context)
+            batch = train_data.batch(scenes[part]).to(context.device)
+            if similarities is not None:
+                batch = transformed(batch, similarities[part].to(context.device), kernel, normalisation)
+            loss = batch_loss(network, batch, config)
+            share = len(batch.mask) / len(scenes)  # this rank's part of the global batch's mean
             if not torch.isfinite(loss):
                 raise NonFiniteLossError(f"epoch {epoch}, batch {index}: the training loss is {loss.item()}; "
                                          "training stopped (lower --lr, or check the data)")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            (loss * (share * context.world_size)).backward()  # DDP averages: the global batch's gradient
             if config.clip_grad is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad, foreach=True)
             optimizer.step()
-            losses.append(loss.detach())
+            losses.append(loss.detach() * share)
+        train_loss = float(distributed.sum_over_ranks(torch.stack(losses), context).mean())
+        if not context.is_main:  # rank 0 alone validates and writes
+            continue
         val = validation_score(model, val_batches, config.nll_on)
         if val["score"] < best["score"]:
             best = {"epoch": epoch, **val}
             save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
-        record = {"epoch": epoch, "train_loss": float(torch.stack(losses).mean()),
+        record = {"epoch": epoch, "train_loss": train_loss,
                   **{f"val_{k}": v for k, v in val.items()}, "best_epoch": best["epoch"],
                   "seconds": time.perf_counter() - epoch_start}
         with open(log_path, "a", encoding="utf-8") as log:
@@ -213,4 +223,5 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                      "generator": generator.get_state(), "epoch": epoch, "best": best}, last_path)
         bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
+    distributed.barrier(context)  # every rank sees the finished checkpoints
     return best_path

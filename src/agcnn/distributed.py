@@ -1,0 +1,117 @@
+"""Data-parallel training under ``torchrun``: process group, sharding and batch norm over all ranks.
+
+``agcnn train`` runs unchanged under ``torchrun --nproc_per_node=K`` (and ``--nnodes``): every
+rank draws the same epoch order and augmentation (one seed), takes its contiguous shard of
+every global batch, and ``DistributedDataParallel`` averages the gradients (gloo on CPU, NCCL
+on GPU). Two things make K processes compute what one process computes on the global batch:
+
+* each rank's loss, a mean over its scenes, is weighted by its share of the batch (×K to undo
+  DDP's averaging), so the gradient is that of the mean over the global batch;
+* ``SyncMaskedBatchNorm`` sums the masked batch-norm statistics (count, sum, squared deviation)
+  over all ranks, with gradients, so every rank normalises with the global batch's statistics.
+
+Rank 0 alone validates and writes checkpoints and logs; with several nodes the run folder must
+be on storage every node sees (a resumed run reads ``last.pt`` on every rank).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch.distributed.nn.functional import all_reduce
+
+from .model import MaskedBatchNorm
+
+_CPU = torch.device("cpu")
+
+
+@dataclass(frozen=True)
+class Context:
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = _CPU
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def setup() -> Context:
+    """The process group of a ``torchrun`` launch (``WORLD_SIZE`` > 1), joined once; else one process.
+
+    The device is the local GPU (NCCL) when CUDA is available, the CPU (gloo) otherwise.
+    """
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = torch.cuda.is_available()
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = torch.device("cuda", local_rank) if cuda else torch.device("cpu")
+    if world_size == 1:
+        return Context(device=device)
+    if not dist.is_initialized():
+        if cuda:
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return Context(dist.get_rank(), dist.get_world_size(), device)
+
+
+def shard(indices: torch.Tensor, context: Context) -> slice:
+    """This rank's contiguous part of a global batch of ``len(indices)`` scenes."""
+    bounds = torch.linspace(0, len(indices), context.world_size + 1).round().long().tolist()
+    return slice(bounds[context.rank], bounds[context.rank + 1])
+
+
+class SyncMaskedBatchNorm(MaskedBatchNorm):
+    """``MaskedBatchNorm`` whose training statistics cover the real pedestrians of every rank."""
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
+            return super().forward(x, mask)
+        shape = (1, -1, 1, 1)
+        weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
+        sums = all_reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
+        count = sums[0].clamp(min=2.0)
+        mean = sums[1:] / count
+        var = all_reduce((((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3))) / count
+        with torch.no_grad():
+            self.num_batches_tracked += 1
+            self.running_mean.lerp_(mean, self.momentum)
+            self.running_var.lerp_(var * count / (count - 1), self.momentum)
+        scale = self.weight * (var + self.eps).rsqrt()
+        return (x - mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
+
+
+def sync_batch_norm(model: torch.nn.Module) -> torch.nn.Module:
+    """Make every ``MaskedBatchNorm`` of ``model`` a ``SyncMaskedBatchNorm`` in place (same state dict)."""
+    for module in model.modules():
+        if type(module) is MaskedBatchNorm:
+            module.__class__ = SyncMaskedBatchNorm
+    return model
+
+
+def wrap(model: torch.nn.Module, context: Context) -> torch.nn.Module:
+    """``model`` itself for one process, else its ``DistributedDataParallel`` with synchronised batch norm."""
+    if not context.distributed:
+        return model
+    device_ids = [context.device.index] if context.device.type == "cuda" else None
+    return torch.nn.parallel.DistributedDataParallel(sync_batch_norm(model), device_ids=device_ids)
+
+
+def sum_over_ranks(values: torch.Tensor, context: Context) -> torch.Tensor:
+    """``values`` summed over every rank (a copy; itself for one process)."""
+    if not context.distributed:
+        return values
+    total = values.clone()
+    dist.all_reduce(total)
+    return total
+
+
+def barrier(context: Context) -> None:
+    if context.distributed:
+        dist.barrier()

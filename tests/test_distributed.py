@@ -1,0 +1,50 @@
+import json
+import os
+import socket
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from agcnn.distributed import Context, shard
+from agcnn.train import TrainConfig, train
+
+CONFIG = TrainConfig(split="zara1", epochs=2, batch_size=32, limit_scenes=64)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _worker(rank: int, world_size: int, port: int, data_root: str, out_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), LOCAL_RANK=str(rank),
+                      WORLD_SIZE=str(world_size))
+    torch.set_num_threads(1)
+    try:
+        train(CONFIG, data_root, out_dir, progress=False)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_processes_train_the_same_model_as_one(tmp_path, data_root):
+    train(CONFIG, data_root, tmp_path / "one", progress=False)
+    mp.spawn(_worker, args=(2, _free_port(), str(data_root), str(tmp_path / "two")), nprocs=2)
+    one = torch.load(tmp_path / "one" / "last.pt", weights_only=False)
+    two = torch.load(tmp_path / "two" / "last.pt", weights_only=False)
+    assert one["model"].keys() == two["model"].keys()
+    for name, value in one["model"].items():  # weights and the batch-norm running statistics
+        assert torch.allclose(value.double(), two["model"][name].double(), rtol=0, atol=1e-5), name
+    log_one, log_two = ([json.loads(line) for line in (tmp_path / run / "log.jsonl").read_text().splitlines()]
+                        for run in ("one", "two"))
+    assert [r["epoch"] for r in log_two] == [0, 1]  # rank 0 alone logs: each epoch once
+    for a, b in zip(log_one, log_two, strict=True):
+        assert abs(a["train_loss"] - b["train_loss"]) < 1e-5 and abs(a["val_score"] - b["val_score"]) < 1e-5
+
+
+def test_shards_cover_a_batch_once():
+    indices = torch.arange(7)
+    parts = [indices[shard(indices, Context(rank, 3))] for rank in range(3)]
+    assert [len(p) for p in parts] == [2, 3, 2]
+    assert torch.equal(torch.cat(parts), indices)
