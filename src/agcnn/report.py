@@ -372,6 +372,34 @@ def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
     return "\n".join(lines)
 
 
+def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) -> str:
+    """What selection saw: every shipped ETH/UCY model's validation metrics at its best epoch (from its checkpoint),
+    averaged over the five leave-one-out splits, under constant velocity's (from the velocity-window study); the
+    test split plays no part in them."""
+    rows: dict[str, list[dict]] = {}
+    for path in sorted(models_dir.glob("*.pt")):
+        blob = read_checkpoint(path)
+        split = blob["train_config"]["split"]
+        if split in SPLIT_LABELS:
+            val, fit = dict(blob["val"]), blob.get("step_correlation_fit")
+            if "position_nll" not in val and fit:  # older checkpoints: the NLL with the fitted step correlation
+                val["position_nll"] = fit["val_position_nll"][f"{fit['chosen']:g}"]
+            rows.setdefault(path.stem[len(split) + 1 :], []).append(val)
+    lines = ["| validation, five-split average (best epoch) | ADE/FDE of the single path | NLL of the positions |",
+             "|---|---|---|"]
+    cv = [velocity_window["splits"][s]["val"]["1"] for s in SPLIT_LABELS]
+    lines.append(f"| {LABELS['cv']} | {statistics.fmean(v['ade'] for v in cv):.3f}/"
+                 f"{statistics.fmean(v['fde'] for v in cv):.3f} | – |")
+    for name, label in LABELS.items():
+        vals = rows.get(name, [])
+        if len(vals) != len(SPLIT_LABELS):
+            continue
+        mean = {k: statistics.fmean(v[k] for v in vals) for k in ("ade", "fde", "position_nll") if k in vals[0]}
+        nll = f"{mean['position_nll']:.3f}" if "position_nll" in mean else "–"
+        lines.append(f"| {label} | {mean['ade']:.3f}/{mean['fde']:.3f} | {nll} |")
+    return "\n".join(lines)
+
+
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
@@ -379,6 +407,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),
         ("seeds", ["eth_ucy.json", "eth_ucy_seed1.json", "eth_ucy_seed2.json"], format_seed_table),
+        ("validation", ["velocity_window.json"], format_validation),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
