@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
-from torch.distributed.nn.functional import all_reduce
 
 from .model import MaskedBatchNorm
 
@@ -65,6 +64,26 @@ def shard(indices: torch.Tensor, context: Context) -> slice:
     """This rank's contiguous part of a global batch of ``len(indices)`` scenes."""
     bounds = torch.linspace(0, len(indices), context.world_size + 1).round().long().tolist()
     return slice(bounds[context.rank], bounds[context.rank + 1])
+
+
+class _SumOverRanks(torch.autograd.Function):
+    """Sum over ranks whose gradient is the sum over ranks of the incoming gradients."""
+
+    @staticmethod
+    def forward(ctx, values: torch.Tensor) -> torch.Tensor:
+        total = values.clone()
+        dist.all_reduce(total)
+        return total
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        total = grad.clone()
+        dist.all_reduce(total)
+        return total
+
+
+def all_reduce(values: torch.Tensor) -> torch.Tensor:
+    return _SumOverRanks.apply(values)
 
 
 class SyncMaskedBatchNorm(MaskedBatchNorm):
