@@ -80,7 +80,9 @@ def evaluate_table(
     ``sampler`` None: each model draws its own way (``ModelConfig.sampler``), and a model that does not draw
     Monte-Carlo samples gets a second row ``<name>-mc`` that does."""
     per_split: dict[str, dict[str, dict]] = {}
-    model_files = {split: _model_files(models, split) for split in splits}  # a bad --models fails before any work
+    # every model is loaded (and so checked) before any evaluation: a bad --models or file fails at once
+    loaded = {split: {name: load_checkpoint(path)[0] for name, path in _model_files(models, split).items()}
+              for split in splits}
     for split in splits:
         scenes = load_split(root, split, "test")
         rows: dict[str, dict] = {}
@@ -95,8 +97,7 @@ def evaluate_table(
             model = load_social_stgcnn(Path(anchors) / split / "val_best.pth")
             rows[ANCHOR] = evaluate(network_forecaster(model, num_samples, sampler or "mc"), scenes, seeds)
             rows[ANCHOR]["permutation"] = permutation_sensitivity(model, scenes)
-        for name, path in model_files[split].items():
-            model, _ = load_checkpoint(path)
+        for name, model in loaded[split].items():
             rows[name] = evaluate(network_forecaster(model, num_samples, sampler), scenes, seeds)
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
             if sampler is None and model.config.head == "probabilistic" and model.config.sampler != "mc":
