@@ -226,9 +226,7 @@ class Labeller:
         world, _ = self.centres(surface[pedestrian], t)
         return world, None if embeddings is None else embeddings[pedestrian]
 
-    def step(self, t: int, cloud: np.ndarray, topic: str) -> None:
-        if self.last_ns is not None and t <= self.last_ns:
-            raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={self.last_ns} ns")
+    def step(self, t: int, cloud: np.ndarray) -> None:
         self.first_ns = t if self.first_ns is None else self.first_ns
         self.last_ns = t
         self.counts["sweeps"] += 1
@@ -300,11 +298,14 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
         labeller = Labeller(inputs, config, model, rule, offset, keep_voxels)
         bar = tqdm(reader.messages([topics.lidar]), total=inputs.sweeps, desc="sweeps", unit="sweep",
                    disable=not progress)
+        previous = None
         for topic, _, message in bar:
             t = stamp_ns(message.header)
-            where = f"{topic} at t={t} ns"
+            if previous is not None and t <= previous:
+                raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={previous} ns")
+            previous = t
             if not inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
                 labeller.counts["sweeps_without_pose"] += 1
                 continue
-            labeller.step(t, read_pointcloud2(message, where), topic)
+            labeller.step(t, read_pointcloud2(message, f"{topic} at t={t} ns"))
     return labeller.result(time.perf_counter() - start, time.process_time() - start_cpu)

@@ -1,0 +1,132 @@
+"""End to end on a simulated clip: simulate-log → label → train, the outputs, and bad input."""
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agcnn.cli import main
+from agcnn.data import DataError
+from agcnn.labelling import rosio
+from agcnn.labelling.pipeline import LabelConfig, label_bag
+
+CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
+pytestmark = pytest.mark.skipif(not CITR.is_dir(), reason="needs the CITR data (AGCNN_CITR)")
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory) -> Path:
+    from agcnn.sensorsim.lidar import LidarConfig
+    from agcnn.sensorsim.simulate import SimConfig, find_sources, simulate_log
+
+    path = tmp_path_factory.mktemp("sim") / "clip"
+    source = find_sources(CITR, None, clip="front_interaction_01")[0]
+    simulate_log(source, path, SimConfig(lidar=LidarConfig(nan_fraction=0.01)), seed=7, seconds=3.0, progress=False)
+    return path
+
+
+def digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(folder.rglob("*")):
+        if f.is_file():
+            h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log, tmp_path):
+    before = digest(log)
+    out = tmp_path / "labels"
+    assert main(["label", str(log), "--out", str(out), "--bag"]) == 0
+    assert digest(log) == before  # the input is never touched
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"]["nan_points"] > 0  # NaN returns are counted, not fatal
+    assert summary["counts"]["tracks"] >= 1
+    train = np.loadtxt(out / "labels" / "train" / "clip.txt", ndmin=2)
+    assert train.shape[1] == 4 and np.isfinite(train).all()
+    slow = np.loadtxt(out / "labels-2.5hz" / "train" / "clip.txt", ndmin=2)
+    assert (slow[:, 0] % 4 == 0).all() and len(slow) < len(train)
+    reasons = {line.rsplit(",", 1)[1].strip() for line in (out / "rejected.csv").read_text().splitlines()[1:]}
+    assert reasons <= {"low_score", "duplicate", "classifier", "no_cluster", "no_cluster_at_box", "no_lidar_points",
+                       "outside_image", "bad_box_size", "not_person"}
+    with rosio.BagReader(out / "bag") as reader:
+        assert reader.topics["/agcnn/tracks"] == "visualization_msgs/msg/MarkerArray"
+        arrays = [m for _, _, m in reader.messages(["/agcnn/tracks"])]
+        assert reader.count("/velodyne_points") == 30
+    assert sum(len(a.markers) for a in arrays) > 0
+    # the labels train the on-vehicle model (agcnn's training loop, 1 epoch)
+    from agcnn.model import ModelConfig
+    from agcnn.train import TrainConfig, train
+
+    config = TrainConfig(split="labels", model=ModelConfig(obs_len=2, pred_len=3, velocity_prior=False), epochs=1,
+                         min_peds=1)  # the 3 s clip's validation part is 0.6 s long
+    assert train(config, out, tmp_path / "run", progress=False).exists()
+    assert main(["label", str(log), "--out", str(out)]) == 2  # exists: refused without --force
+
+
+def rewrite(log: Path, target: Path, edit) -> Path:
+    """A copy of the log's bag with each (topic, time, message) passed through ``edit`` (None drops it)."""
+    with rosio.BagReader(log / "bag") as reader, rosio.BagWriter(target) as writer:
+        for topic, time_ns, message in reader.messages(reader.topics):
+            edited = edit(topic, time_ns, message)
+            if edited is not None:
+                writer.write(topic, time_ns, edited)
+    return target
+
+
+def fails(bag: Path, tmp_path: Path, *patterns: str) -> None:
+    out = tmp_path / "out"
+    with pytest.raises(DataError) as error:
+        label_bag(bag, progress=False)
+    for pattern in patterns:
+        assert pattern in str(error.value)
+    assert main(["label", str(bag), "--out", str(out)]) == 2
+    assert not out.exists() and not list(tmp_path.glob(".out*"))  # nothing half-written
+
+
+def test_missing_topic_names_it(log, tmp_path):
+    bag = rewrite(log, tmp_path / "bag", lambda topic, t, m: None if topic == "/odom" else m)
+    fails(bag, tmp_path, "/odom")
+
+
+def test_camera_without_calibration_names_topic_and_time(log, tmp_path):
+    def edit(topic, t, m):
+        if topic == "/camera_1/camera_info":
+            m.k = np.zeros(9)
+        return m
+
+    fails(rewrite(log, tmp_path / "bag", edit), tmp_path, "/camera_1/camera_info", "not calibrated")
+
+
+def test_lidar_time_going_backwards_names_topic_and_time(log, tmp_path):
+    state = {"count": 0}
+
+    def edit(topic, t, m):
+        if topic == "/velodyne_points":
+            state["count"] += 1
+            if state["count"] == 10:
+                m.header.stamp.sec -= 5
+        return m
+
+    fails(rewrite(log, tmp_path / "bag", edit), tmp_path, "/velodyne_points", "backwards")
+
+
+def test_wrong_message_type_on_a_needed_topic(log, tmp_path):
+    with rosio.BagReader(log / "bag") as reader, rosio.BagWriter(tmp_path / "bag") as writer:
+        for topic, time_ns, message in reader.messages(reader.topics):
+            writer.write("/odom" if topic == "/tf_static" else ("/other" if topic == "/odom" else topic), time_ns,
+                         message)
+    fails(tmp_path / "bag", tmp_path, "/odom", "tf2_msgs/msg/TFMessage")
+
+
+def test_detection_outside_the_image_is_a_counted_skip(log, tmp_path):
+    def edit(topic, t, m):
+        if topic == "/camera_1/detections":
+            m.detections = [*m.detections,
+                            rosio.detections(t, "camera_1", np.array([[-40.0, 600.0, 20.0, 60.0]]), [0.9]).detections[0]]
+        return m
+
+    result = label_bag(rewrite(log, tmp_path / "bag", edit), config=LabelConfig(), progress=False)
+    assert result.counts["rejected_outside_image"] == 30  # one per sweep (the nearest camera frame)
