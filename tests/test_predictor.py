@@ -49,7 +49,7 @@ def test_position_covariance_is_running_sum_and_matches_samples(scenes):
 @pytest.mark.parametrize("calibration", CALIBRATIONS)
 def test_onnx_backend_matches_torch(scenes, tmp_path, calibration):
     model = _model(**calibration)
-    torch_predictor = Predictor(model, seed=3)
+    torch_predictor = Predictor(model, seed=3, noise="numpy")  # the ONNX backend's draws (numpy by default)
     onnx_predictor = Predictor(model, seed=3, backend="onnx", onnx_path=None)
     for index in (0, 50, 300):  # different numbers of pedestrians through one dynamic-N file
         history = scenes.scene(index)[:, :8].numpy()

@@ -21,7 +21,9 @@ def scene_origin(positions: torch.Tensor) -> torch.Tensor:
 
 
 class EndToEnd(nn.Module):
-    """One scene, no padding: world positions (N, T_obs, 2) float64 [and standard normals (K, T_pred, N, 2)] →
+    """One scene, no padding: world positions (N, T_obs, 2) float64 [and standard normals (K, T_pred, N, 2), or
+    any shape that broadcasts to it: (K, 1, N, 2) for a head with ``uncertainty="positions"``, which uses one
+    draw per pedestrian, or (K, 1, 1, 2) for the ``quantized`` design shared by a scene] →
 
     deterministic head: ``path`` (N, T_pred, 2) float64;
     probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) float64 and ``raw`` (T_pred, N, 5) float32
@@ -50,6 +52,7 @@ class EndToEnd(nn.Module):
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
             return path.double() + origin
+        normal = normal.expand(normal.shape[0], raw.shape[0], raw.shape[1], 2)  # (K, T, N, 2)
         if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
             offsets = position_gaussians(raw).transform(normal[:, :1].expand_as(normal))  # (K, T, N, 2)
         else:
@@ -92,7 +95,7 @@ def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: in
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
         args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
-        axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"},
+        axes = {"positions": {0: "N"}, "normal": {0: "K", 1: "T_normal", 2: "N_normal"}, "path": {0: "N"},
                 "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
         return _export(EndToEnd(model), args, path, ["positions", "normal"], ["path", "samples", "raw"], axes)
     axes = {"positions": {0: "N"}, "path": {0: "N"}}
@@ -123,6 +126,7 @@ class OnnxForecaster:
         feeds = {"positions": np.ascontiguousarray(positions, dtype=np.float64)}
         if self.probabilistic:
             if normal is None:
-                raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2)")
+                raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2) "
+                                 "or a shape that broadcasts to it")
             feeds["normal"] = np.ascontiguousarray(normal, dtype=np.float32)
         return self.session.run(None, feeds)

@@ -4,6 +4,11 @@ Both backends run the same end-to-end graph (``export.EndToEnd``: float64 world 
 re-centring, graph construction, network, sampling transform, float64 positions out): PyTorch
 eager, or ONNX Runtime on the exported file (faster on a vehicle CPU).
 
+The ONNX Runtime path calls no PyTorch per call: its standard normals come from numpy
+(``NumpyGenerator``, ``numpy_normal``), inputs are converted once (a float64 array is used as
+given), validation is one sum when the input is finite, and per-track results are built only
+when read (``Forecasts``). The ``qmc`` sampler draws with PyTorch on either backend.
+
 Guarantees: inputs must be real, finite numbers of the documented shape (``InputError``
 otherwise); a forecast that is not finite is never returned (``NonFiniteForecastError`` from
 ``predict``; ``update`` leaves such a track out and lists it in ``Forecasts.non_finite``).
@@ -15,7 +20,7 @@ import math
 import os
 import tempfile
 import warnings
-from collections.abc import Hashable, Mapping
+from collections.abc import Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -25,10 +30,11 @@ import torch
 
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import EndToEnd, OnnxForecaster, export_onnx
-from .gaussian import SAMPLERS, StepGaussians, position_covariance, standard_normal
+from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
 from .model import AttentionalGCNN
 
 BACKENDS = ("torch", "onnx")
+NOISE = ("torch", "numpy")  # where the standard normals come from (``Predictor(noise=...)``)
 COVARIANCE_LIMIT = 1e37  # m², safely inside float32 (3.4e38): larger covariance bounds count as not finite
 DEFAULT_TIME_STEP = 0.4  # seconds per model step of the ETH/UCY models, for checkpoints without "time_step"
 
@@ -42,16 +48,65 @@ class NonFiniteForecastError(ValueError):
 
 
 def real_array(value, what: str) -> np.ndarray:
-    """``value`` as a float64 array; refuses bool, complex, text and ragged input."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    try:
-        array = np.asarray(value)
-    except (ValueError, TypeError) as error:
-        raise InputError(f"{what} is not an array of numbers: {error}") from None
-    if array.dtype.kind not in "iuf":
-        raise InputError(f"{what} must hold real numbers, got dtype {array.dtype}")
-    return array.astype(np.float64)
+    """``value`` as a float64 array (a float64 ndarray as it is, never written to); refuses bool, complex,
+    text and ragged input."""
+    if type(value) is not np.ndarray:
+        if isinstance(value, torch.Tensor):
+            value = value.detach().cpu().numpy()
+        try:
+            value = np.asarray(value)
+        except (ValueError, TypeError) as error:
+            raise InputError(f"{what} is not an array of numbers: {error}") from None
+    if value.dtype.kind not in "iuf":
+        raise InputError(f"{what} must hold real numbers, got dtype {value.dtype}")
+    return value.astype(np.float64, copy=False)
+
+
+def all_finite(array: np.ndarray) -> bool:
+    """Whether every number of ``array`` is finite: one sum (NaN and inf reach it), the elementwise test
+    only when the sum is not finite (it may overflow from large finite numbers)."""
+    return math.isfinite(array.sum()) or bool(np.isfinite(array).all())
+
+
+class NumpyGenerator:
+    """The random source of the numpy draws: ``np.random.Generator(np.random.PCG64(seed))`` behind
+    ``torch.Generator``'s seeding methods, so code that reseeds ``Predictor.generator`` works on both."""
+
+    def __init__(self, seed: int = 0):
+        self.manual_seed(seed)
+
+    def manual_seed(self, seed: int) -> NumpyGenerator:
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        return self
+
+    def get_state(self) -> Mapping:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: Mapping) -> NumpyGenerator:
+        self.rng.bit_generator.state = state
+        return self
+
+
+def numpy_normal(rng: np.random.Generator, num_samples: int, shape: tuple[int, ...], sampler: str,
+                 design: np.ndarray | None = None) -> np.ndarray:
+    """float32 standard normals for ``shape`` (T, N, 2), drawn by numpy with the distributions of
+    ``gaussian.standard_normal`` (other numbers than PyTorch's for the same seed), in the smallest shape
+    that broadcasts to (K, T, N, 2) (``export.EndToEnd`` expands it):
+
+    ``mc``: (K, T, N, 2) independent draws, ``rng.standard_normal(..., dtype=float32)``;
+    ``quantized``: (K, 1, 1, 2), the (K, 2) ``design`` (``gaussian.quantizer(K)``, float64) turned by one
+    angle 2π·``rng.random()`` in float64: (cos·x − sin·y, sin·x + cos·y), one design for the whole scene.
+    """
+    if sampler == "mc":
+        return rng.standard_normal((num_samples, *shape), dtype=np.float32)
+    if sampler == "quantized":
+        if design is None or design.shape != (num_samples, 2):
+            raise ValueError(f"the quantized sampler needs its ({num_samples}, 2) design")
+        angle = 2 * math.pi * rng.random()
+        cos, sin = math.cos(angle), math.sin(angle)
+        turned = design @ np.array([[cos, sin], [-sin, cos]])
+        return turned.astype(np.float32).reshape(num_samples, *([1] * (len(shape) - 1)), 2)
+    raise ValueError(f"numpy draws exist for the mc and quantized samplers, not {sampler!r}")
 
 
 @dataclass
@@ -68,7 +123,8 @@ class Prediction:
     ``position_scale`` multiplies it per step.
     Streaming only: ``timestamps`` (T_pred,) of the forecast steps, and ``coasted``: the
     track was not detected in this frame, its history since its last detection (at most
-    ``max_gap`` seconds) continues at its last velocity.
+    ``max_gap`` seconds) continues at its last velocity. The covariances are computed when
+    first read; a track's (``track``) are its rows of its scene's, computed once for the scene.
     """
 
     point: np.ndarray
@@ -79,6 +135,12 @@ class Prediction:
     uncertainty: str = "steps"  # ``raw`` describes each step's displacement, or each position (``ModelConfig.uncertainty``)
     timestamps: np.ndarray | None = None
     coasted: bool = False
+    scene_row: tuple[Prediction, int] | None = field(default=None, repr=False, compare=False)  # set by ``track``
+
+    def _scene_rows(self, name: str) -> np.ndarray | None:
+        scene, row = self.scene_row  # type: ignore[misc]
+        value = getattr(scene, name)
+        return None if value is None else value[row : row + 1]
 
     @cached_property
     def step_mean(self) -> np.ndarray | None:
@@ -90,12 +152,16 @@ class Prediction:
 
     @cached_property
     def step_cov(self) -> np.ndarray | None:
+        if self.scene_row is not None:
+            return self._scene_rows("step_cov")
         if self._gaussians is None or self.uncertainty == "positions":
             return None
         return self._gaussians.covariance().numpy().swapaxes(0, 1)
 
     @cached_property
     def position_cov(self) -> np.ndarray | None:
+        if self.scene_row is not None:
+            return self._scene_rows("position_cov")
         if self._gaussians is None:
             return None
         if self.uncertainty == "positions":
@@ -110,7 +176,10 @@ class Prediction:
         The covariances are not computed for this: every entry of a step or position covariance is at
         most (Σ_t max σ_t)² times the largest ``position_scale`` (|ρ| ≤ 1, AR(1) weights ≤ 1), so a bound
         below ``COVARIANCE_LIMIT`` proves them finite in float32; a forecast above it counts as not finite.
+        A few sums decide the usual case, every pedestrian finite; the per-pedestrian tests run otherwise.
         """
+        if self._surely_finite():
+            return np.ones(len(self.point), dtype=bool)
         ok = np.isfinite(self.point).all(axis=(1, 2))
         if self.samples is not None:
             ok &= np.isfinite(self.samples).all(axis=(0, 2, 3))
@@ -121,9 +190,23 @@ class Prediction:
                 ok &= spread * max(self.position_scale or (1.0,)) < COVARIANCE_LIMIT
         return ok
 
+    def _surely_finite(self) -> bool:
+        """True when every pedestrian passes ``finite``, shown by whole-array sums (NaN and inf reach a sum)
+        and the covariance bound of the largest step spreads of the scene; False: not shown this way."""
+        total = self.point.sum()
+        if self.samples is not None:
+            total += self.samples.sum()
+        if self.raw is not None:
+            total += self.raw.sum(dtype=np.float64)
+            spread = np.exp(self.raw[..., 2:4].max(axis=(1, 2)), dtype=np.float64).sum() ** 2  # ≥ every pedestrian's
+            if not spread * max(self.position_scale or (1.0,)) < COVARIANCE_LIMIT:
+                return False
+        return math.isfinite(total)
+
     def track(self, index: int, timestamps: np.ndarray | None = None, coasted: bool = False) -> Prediction:
-        """The part of a scene prediction that belongs to pedestrian ``index`` (derived covariances included)."""
-        part = Prediction(
+        """The part of a scene prediction that belongs to pedestrian ``index`` (its covariances are its rows
+        of the scene's)."""
+        return Prediction(
             point=self.point[index : index + 1],
             samples=None if self.samples is None else self.samples[:, index : index + 1],
             raw=None if self.raw is None else self.raw[:, index : index + 1],
@@ -132,22 +215,43 @@ class Prediction:
             uncertainty=self.uncertainty,
             timestamps=timestamps,
             coasted=coasted,
+            scene_row=(self, index),
         )
-        for name in ("step_cov", "position_cov"):
-            if name in self.__dict__ and self.__dict__[name] is not None:
-                part.__dict__[name] = self.__dict__[name][index : index + 1]
-        return part
 
 
-class Forecasts(dict):
-    """``Predictor.update``'s result: {track_id: Prediction} for every track forecast in this frame, plus
-    ``timestamps`` (T_pred,) of the forecast steps and ``non_finite``: the ids of the tracks whose forecast
-    was not finite, left out (never returned as NaN or inf)."""
+class Forecasts(Mapping):
+    """``Predictor.update``'s result: a read-only mapping {track_id: Prediction (N = 1, with ``timestamps``)}
+    of every track forecast in this frame, each built when first read, plus ``timestamps`` (T_pred,) of the
+    forecast steps and ``non_finite``: the ids of the tracks whose forecast was not finite, left out (never
+    returned as NaN or inf). ``scene`` holds every forecast track's arrays at once (rows ``rows`` of it
+    belong to ``ids``, in that order), for callers that want them vectorised."""
 
-    def __init__(self, items: dict, timestamps: np.ndarray, non_finite: tuple = ()):
-        super().__init__(items)
-        self.timestamps = timestamps
-        self.non_finite = non_finite
+    def __init__(self, timestamps: np.ndarray, scene: Prediction | None = None, ids: tuple = (),
+                 rows: np.ndarray | None = None, coasted: np.ndarray | None = None, non_finite: tuple = ()):
+        self.timestamps, self.scene, self.ids, self.non_finite = timestamps, scene, ids, non_finite
+        self.rows = np.arange(len(ids)) if rows is None else rows
+        self.coasted = np.zeros(len(ids), dtype=bool) if coasted is None else coasted  # (len(scene),)
+        self._index = dict(zip(ids, self.rows.tolist(), strict=True))
+        self._built: dict[Hashable, Prediction] = {}
+
+    def __getitem__(self, track_id: Hashable) -> Prediction:
+        if track_id not in self._built:
+            row = self._index[track_id]
+            assert self.scene is not None
+            self._built[track_id] = self.scene.track(row, self.timestamps, bool(self.coasted[row]))
+        return self._built[track_id]
+
+    def __contains__(self, track_id: object) -> bool:
+        return track_id in self._index
+
+    def __iter__(self) -> Iterator[Hashable]:
+        return iter(self.ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __repr__(self) -> str:
+        return f"Forecasts({list(self.ids)!r}, non_finite={self.non_finite!r})"
 
 
 def interpolate(times: np.ndarray, xy: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -199,6 +303,13 @@ class Predictor:
 
     ``time_step``: seconds per model step (default: the checkpoint metadata's ``time_step``, else 0.4 s with
     a warning); ``max_gap``: the longest a track may go undetected (seconds) and still be bridged.
+
+    ``noise``: where the standard normals come from, ``"torch"`` (``gaussian.standard_normal`` on a
+    ``torch.Generator``: the evaluator's draws for the same seed) or ``"numpy"`` (``numpy_normal`` on a
+    ``NumpyGenerator``: no PyTorch per call, same distributions, other numbers); default numpy on the ONNX
+    backend, torch otherwise and for ``qmc``. ``generator`` is the one in use, seeded with ``seed``; both
+    kinds take ``manual_seed``, ``get_state`` and ``set_state``. Same seed and noise: same forecast on
+    either backend.
     """
 
     def __init__(
@@ -212,19 +323,31 @@ class Predictor:
         onnx_path: str | os.PathLike | None = None,
         time_step: float | None = None,
         max_gap: float = 1.0,
+        noise: str | None = None,
     ):
         sampler = sampler or model.config.sampler  # None: the model's own (ModelConfig.sampler)
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
+        noise = noise or ("numpy" if backend == "onnx" and sampler != "qmc" else "torch")
+        if noise not in NOISE:
+            raise ValueError(f"unknown noise {noise!r}; choose from {NOISE}")
+        if noise == "numpy" and sampler == "qmc":
+            raise ValueError("the qmc sampler draws with PyTorch's Sobol engine: use noise='torch'")
         self.model = model.eval()
         self.metadata = metadata or {}
         self.config = model.config
         self.num_samples = num_samples
         self.sampler = sampler
         self.backend = backend
-        self.generator = torch.Generator().manual_seed(seed)
+        self.noise = noise
+        self.generator: torch.Generator | NumpyGenerator = (
+            NumpyGenerator(seed) if noise == "numpy" else torch.Generator().manual_seed(seed))
+        # numpy draws: one per pedestrian for a head of position Gaussians (EndToEnd uses the first step's)
+        self._normal_steps = 1 if self.config.uncertainty == "positions" else self.config.pred_len
+        self._design = (quantizer(num_samples).double().numpy()
+                        if noise == "numpy" and sampler == "quantized" and self.probabilistic else None)
         self._time_step = time_step if time_step is not None else self.metadata.get("time_step")
         for name, value in (("time_step", self._time_step), ("max_gap", max_gap)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
@@ -261,17 +384,22 @@ class Predictor:
             self._time_step = DEFAULT_TIME_STEP
         return float(self._time_step)
 
+    def _normal(self, count: int) -> np.ndarray | torch.Tensor:
+        """The standard normals of one scene of ``count`` pedestrians, broadcastable to (K, T_pred, N, 2)."""
+        if isinstance(self.generator, NumpyGenerator):
+            return numpy_normal(self.generator.rng, self.num_samples, (self._normal_steps, count, 2), self.sampler,
+                                self._design)
+        return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator)
+
     def _forecast(self, histories: np.ndarray) -> Prediction:
         """The forecast of validated float64 histories (N, T_obs, 2), not yet checked for finiteness."""
-        normal = None
-        if self.probabilistic:
-            shape = (self.config.pred_len, histories.shape[0], 2)
-            normal = standard_normal(self.num_samples, shape, self.sampler, self.generator)
+        normal = self._normal(len(histories)) if self.probabilistic else None
         if self._onnx is not None:
-            outputs = self._onnx.run(histories, None if normal is None else normal.numpy())
+            outputs = self._onnx.run(histories, None if normal is None else np.asarray(normal))
         else:
+            positions = torch.from_numpy(histories if histories.flags.writeable else histories.copy())
             with torch.inference_mode():
-                result = self._end_to_end(torch.from_numpy(histories), normal)
+                result = self._end_to_end(positions, None if normal is None else torch.as_tensor(normal))
             outputs = [t.numpy() for t in (result if normal is not None else (result,))]
         if not self.probabilistic:
             return Prediction(point=outputs[0])
@@ -290,7 +418,7 @@ class Predictor:
             raise InputError(f"histories must be (N, {self.config.obs_len}, 2), got {array.shape}")
         if array.shape[0] == 0:
             raise InputError("histories holds no pedestrian")
-        if not np.isfinite(array).all():
+        if not all_finite(array):
             raise InputError("histories contain non-finite positions")
         prediction = self._forecast(array)
         bad = np.nonzero(~prediction.finite())[0]
@@ -392,18 +520,21 @@ class Predictor:
         ready, histories, coasted = self._histories(state, timestamp)
         if not len(ready):
             self._state = state
-            return Forecasts({}, stamps)
+            return Forecasts(stamps)
         generator = self.generator.get_state()
         try:
             scene = self._forecast(histories)
         except BaseException:
-            self.generator.set_state(generator)  # the sampling draws too: a retry gives what this call would have
+            self.generator.set_state(generator)  # type: ignore[arg-type]  # the draws too: a retry gives the same
             raise
         finite = scene.finite()
         self._state = state
-        out = {state.ids[row]: scene.track(i, stamps, bool(coasted[i]))
-               for i, row in enumerate(ready) if finite[i]}
-        return Forecasts(out, stamps, tuple(state.ids[row] for i, row in enumerate(ready) if not finite[i]))
+        ids = [state.ids[row] for row in ready.tolist()]
+        if finite.all():
+            return Forecasts(stamps, scene, tuple(ids), coasted=coasted)
+        rows = np.flatnonzero(finite)
+        return Forecasts(stamps, scene, tuple(ids[i] for i in rows.tolist()), rows, coasted,
+                         tuple(ids[i] for i in np.flatnonzero(~finite).tolist()))
 
     @property
     def tracks(self) -> dict[Hashable, int]:
