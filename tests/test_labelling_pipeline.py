@@ -39,7 +39,7 @@ def digest(folder: Path) -> str:
 def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log, tmp_path):
     before = digest(log)
     out = tmp_path / "labels"
-    assert main(["label", str(log), "--out", str(out), "--bag"]) == 0
+    assert main(["label", str(log), "--out", str(out)]) == 0
     assert digest(log) == before  # the input is never touched
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counts"]["nan_points"] > 0  # NaN returns are counted, not fatal
@@ -51,18 +51,21 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
     reasons = {line.rsplit(",", 1)[1].strip() for line in (out / "rejected.csv").read_text().splitlines()[1:]}
     assert reasons <= {"low_score", "duplicate", "classifier", "no_cluster", "no_cluster_at_box", "no_lidar_points",
                        "outside_image", "bad_box_size", "not_person"}
-    with rosio.BagReader(out / "bag") as reader:
-        assert reader.topics["/agcnn/tracks"] == "visualization_msgs/msg/MarkerArray"
-        arrays = [m for _, _, m in reader.messages(["/agcnn/tracks"])]
-        assert reader.count("/velodyne_points") == 30
-    assert sum(len(a.markers) for a in arrays) > 0
     # the labels train the on-vehicle model (agcnn's training loop, 1 epoch)
     from agcnn.model import ModelConfig
     from agcnn.train import TrainConfig, train
 
     config = TrainConfig(split="labels", model=ModelConfig(obs_len=2, pred_len=3, velocity_prior=False), epochs=1,
                          min_peds=1)  # the 3 s clip's validation part is 0.6 s long
-    assert train(config, out, tmp_path / "run", progress=False).exists()
+    model = train(config, out, tmp_path / "run", progress=False)
+    # tracks and that model's forecasts as MarkerArray in a copy of the bag
+    assert main(["label", str(log), "--out", str(out), "--force", "--bag", "--forecast-model", str(model)]) == 0
+    assert digest(log) == before
+    with rosio.BagReader(out / "bag") as reader:
+        assert reader.topics["/agcnn/tracks"] == "visualization_msgs/msg/MarkerArray"
+        arrays = [m for _, _, m in reader.messages(["/agcnn/tracks"])]
+        assert reader.count("/velodyne_points") == 30
+    assert {m.ns for a in arrays for m in a.markers} == {"tracks", "history", "forecast"}
     assert main(["label", str(log), "--out", str(out)]) == 2  # exists: refused without --force
 
 

@@ -21,6 +21,8 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-gap", type=int, default=3, help="longest gap (sweeps) filled by linear interpolation")
     p.add_argument("--min-score", type=float, default=0.3, help="detector confidence below which boxes are dropped")
     p.add_argument("--bag", action="store_true", help="also write <out>/bag: a copy of the input with /agcnn/tracks")
+    p.add_argument("--forecast-model", metavar="MODEL",
+                   help="with --bag: also draw each track's forecast by this model (e.g. onvehicle-probabilistic)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--epochs", type=int, default=10, help="train-classifier: epochs")
     p.add_argument("--seed", type=int, default=0, help="train-classifier: seed")
@@ -58,7 +60,7 @@ def cmd_label(args: argparse.Namespace) -> None:
             shutil.copyfile(args.out, SHIPPED)
             print(f"installed as {SHIPPED}")
         return
-    from .output import atomic_folder, copy_bag_with_markers, track_markers, write_result
+    from .output import atomic_folder, copy_bag_with_markers, forecast_tracks, track_markers, write_result
 
     if len(args.log) != 1:
         raise ValueError("give one bag (or log folder) to label")
@@ -66,12 +68,15 @@ def cmd_label(args: argparse.Namespace) -> None:
     bag = _bag_dir(source)
     topics = load_topics(args.topics)
     out = Path(args.out)
+    if args.forecast_model and not args.bag:
+        raise ValueError("--forecast-model draws into the bag copy: give --bag too")
     with atomic_folder(out, [source], args.force) as folder:
         result = label_bag(bag, topics, config, args.weights)
         summary = write_result(folder, source.name, result, config.rate_hz, args.name)
         if args.bag:
+            forecasts = forecast_tracks(result.rows, config.rate_hz, args.forecast_model) if args.forecast_model else None
             copy_bag_with_markers(bag, folder / "bag", topics.tracks,
-                                  track_markers(result.rows, result.first_ns, config.rate_hz))
+                                  track_markers(result.rows, result.first_ns, config.rate_hz, forecasts=forecasts))
     print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
           f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
 

@@ -14,6 +14,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from rosbags.interfaces import ConnectionExtRosbag2
@@ -160,6 +161,20 @@ def track_markers(rows: np.ndarray, first_ns: int, rate_hz: float, frame_id: str
                 markers.append(_marker(stamp, frame_id, "forecast", int(track), 4, future, (1.0, 0.2, 0.2, 0.9),
                                        0.08, 2 * step))
         out.append((stamp, rosio.msg("visualization_msgs/msg/MarkerArray", markers=markers)))
+    return out
+
+
+def forecast_tracks(rows: np.ndarray, rate_hz: float, model: str) -> dict[int, dict[int, np.ndarray]]:
+    """Forecast (T, 2) of every track at every frame where it is ready, by the streaming ``Predictor``
+    of a trained model (e.g. the shipped ``onvehicle-probabilistic``): ``{frame: {track: path}}``."""
+    from ..predictor import Predictor
+
+    predictor = Predictor.from_checkpoint(model)
+    out = {}
+    for frame in np.unique(rows[:, 0].astype(np.int64)):  # the streaming API takes one frame at a time
+        here = rows[rows[:, 0] == frame]
+        forecasts = predictor.update(frame / rate_hz, {int(t): (x, y) for _, t, x, y in here.tolist()})
+        out[int(frame)] = {cast(int, track): forecasts[track].point[0] for track in forecasts}  # the ids given above
     return out
 
 
