@@ -5,6 +5,10 @@ Timed paths, for both heads:
 - end-to-end: absolute positions in → trajectories out, graph construction and
   (probabilistic) drawing and transforming K standard normals included;
 each in PyTorch eager (inference mode) and ONNX Runtime.
+
+The zara1 scenes and the streaming update are also timed interleaved with other work
+(``other_work`` between two calls, as on a vehicle computer, where the forecast's code and
+data have left the caches by its next call), beside the tight loop where they stay hot.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from .graph import build_graph
 from .model import AttentionalGCNN, count_parameters
 from .predictor import Predictor
 
+INTERLEAVE_BYTES = 64 << 20  # the buffer ``other_work`` sweeps: twice the 32 MiB last-level cache of the dev machine
+
 
 def _time(fn: Callable[[], object], repeats: int, warmup: int = 20) -> dict[str, float]:
     for _ in range(warmup):
@@ -38,6 +44,19 @@ def _time(fn: Callable[[], object], repeats: int, warmup: int = 20) -> dict[str,
         times.append(time.perf_counter() - start)
     ms = np.asarray(times) * 1e3
     return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "runs": repeats}
+
+
+def other_work(buffer: np.ndarray) -> None:
+    """What runs between two forecasts on a vehicle computer, in miniature: a read-write sweep over a buffer
+    larger than the last-level cache (the forecast's code and data leave every cache level) and a little
+    Python (the interpreter's and branch predictors' state)."""
+    buffer += 1.0
+    sorted(range(2000, 0, -1))
+
+
+def _summary(seconds: list[float]) -> dict[str, float]:
+    ms = np.asarray(seconds) * 1e3
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
 
 
 def synthetic_scene(count: int, obs_len: int, seed: int = 0) -> np.ndarray:
@@ -82,38 +101,52 @@ def latency_table(model: AttentionalGCNN, onnx_path: Path, sizes: tuple[int, ...
 
 
 def scene_latency(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num_samples: int) -> dict:
-    """End-to-end median over every scene of a split (positions in, trajectories out), both backends."""
+    """End-to-end median / p99 over every scene of a split (float64 positions in, trajectories out), both
+    backends: in a tight loop, and ``interleaved`` with ``other_work`` before every call."""
+    buffer = np.zeros(INTERLEAVE_BYTES // 8)
+    histories = [scenes.scene(i)[:, : scenes.obs_len].double().numpy() for i in range(len(scenes))]
     out = {}
     for backend in ("torch", "onnx"):
         predictor = Predictor(model, num_samples=num_samples, backend=backend,
                               onnx_path=onnx_path if backend == "onnx" else None)
-        histories = [scenes.scene(i)[:, : scenes.obs_len].numpy() for i in range(len(scenes))]
         for history in histories[:20]:
             predictor.predict(history)
-        times = []
+        tight, interleaved = [], []
         for history in histories:
             start = time.perf_counter()
             predictor.predict(history)
-            times.append(time.perf_counter() - start)
-        ms = np.asarray(times) * 1e3
-        out[backend] = {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-                        "scenes": len(scenes)}
+            tight.append(time.perf_counter() - start)
+        for history in histories:
+            other_work(buffer)
+            start = time.perf_counter()
+            predictor.predict(history)
+            interleaved.append(time.perf_counter() - start)
+        out[backend] = {**_summary(tight), "scenes": len(scenes), "interleaved": _summary(interleaved)}
     return out
 
 
 def streaming_latency(model: AttentionalGCNN, onnx_path: Path, tracks: int, num_samples: int, frames: int) -> dict:
-    """Median time of ``Predictor.update`` with ``tracks`` live tracks, every one predicted (ONNX backend)."""
-    predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)
+    """Median time of ``Predictor.update`` with ``tracks`` live tracks, every one predicted (ONNX backend), in a
+    tight loop and (a second stream of the same frames) ``interleaved`` with ``other_work`` before every frame."""
+    buffer = np.zeros(INTERLEAVE_BYTES // 8)
     scene = synthetic_scene(tracks, frames + model.config.obs_len)
-    times = []
-    for frame in range(scene.shape[1]):
-        detections: dict[Hashable, tuple[float, float]] = {
-            f"track-{i}": (float(scene[i, frame, 0]), float(scene[i, frame, 1])) for i in range(tracks)}
-        start = time.perf_counter()
-        predictor.update(frame * 0.4, detections)
-        if frame >= model.config.obs_len:
-            times.append(time.perf_counter() - start)
-    return {"tracks": tracks, "median_ms": float(statistics.median(times)) * 1e3, "frames": len(times)}
+    frame_detections: list[dict[Hashable, tuple[float, float]]] = [
+        {f"track-{i}": (float(scene[i, frame, 0]), float(scene[i, frame, 1])) for i in range(tracks)}
+        for frame in range(scene.shape[1])]
+    out: dict = {"tracks": tracks}
+    for mode in ("tight", "interleaved"):
+        predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)
+        times = []
+        for frame, detections in enumerate(frame_detections):
+            if mode == "interleaved":
+                other_work(buffer)
+            start = time.perf_counter()
+            predictor.update(frame * 0.4, detections)
+            if frame >= model.config.obs_len:
+                times.append(time.perf_counter() - start)
+        median = float(statistics.median(times)) * 1e3
+        out.update({"median_ms": median, "frames": len(times)} if mode == "tight" else {mode: {"median_ms": median}})
+    return out
 
 
 def throughput(model: AttentionalGCNN, scenes: SceneSet, num_samples: int, batch_size: int = 256) -> dict:
@@ -153,6 +186,18 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
     return results
 
 
+def _interleaved_table(scene_latency: dict, streaming: dict) -> str:
+    """Tight loop beside interleaved with other work (``other_work``: caches cold), median / p99 in ms."""
+    rows = ["| zara1 scenes, end-to-end | tight loop | interleaved |", "|---|---|---|"]
+    for backend, label in (("onnx", "ORT"), ("torch", "torch")):
+        tight, cold = scene_latency[backend], scene_latency[backend]["interleaved"]
+        rows.append(f"| {label} | {tight['median_ms']:.3f} / {tight['p99_ms']:.3f} | "
+                    f"{cold['median_ms']:.3f} / {cold['p99_ms']:.3f} |")
+    rows.append(f"| ORT streaming update, {streaming['tracks']} tracks (median) | {streaming['median_ms']:.3f} | "
+                f"{streaming['interleaved']['median_ms']:.3f} |")
+    return "\n".join(rows)
+
+
 def format_benchmark(results: dict) -> str:
     """Markdown tables of the latency results."""
     lines = []
@@ -177,6 +222,9 @@ def format_benchmark(results: dict) -> str:
                      f"streaming update, {res['streaming']['tracks']} tracks: {res['streaming']['median_ms']:.3f} ms; "
                      f"batched throughput: {res['throughput']['scenes_per_second']:.0f} scenes/s "
                      f"({res['throughput']['scenes']} scenes).")
+        if "interleaved" in sl["onnx"]:  # files written before the interleaved timing have none
+            lines.append("")
+            lines.append(_interleaved_table(sl, res["streaming"]))
         lines.append("")
     lines.append(f"Peak resident memory of the benchmark process: {results['peak_rss_mib']:.0f} MiB.")
     return "\n".join(lines)

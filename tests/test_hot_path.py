@@ -1,0 +1,185 @@
+"""The per-call path of ``Predictor`` on ONNX Runtime: numpy standard normals with the distributions of
+``gaussian.standard_normal``, no PyTorch per call, cheap but exact validation, results built when read."""
+
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from agcnn.gaussian import quantizer, standard_normal
+from agcnn.model import AttentionalGCNN, ModelConfig
+from agcnn.predictor import NumpyGenerator, Prediction, Predictor, all_finite, numpy_normal
+
+HEADING = ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized", width=8)
+WALKERS = np.stack([np.stack([0.4 * np.arange(8) + x, np.full(8, y)], -1) for x, y in ((0, 0), (1, 2), (-3, 1))])
+
+
+def _model(config: ModelConfig | None = None) -> AttentionalGCNN:
+    torch.manual_seed(4)
+    return AttentionalGCNN(config or ModelConfig()).eval()
+
+
+def test_numpy_mc_draws_are_pcg64_standard_normals():
+    draws = numpy_normal(NumpyGenerator(5).rng, 4000, (12, 3, 2), "mc")
+    assert draws.dtype == np.float32 and draws.shape == (4000, 12, 3, 2)
+    assert np.array_equal(draws, np.random.Generator(np.random.PCG64(5)).standard_normal(draws.shape, np.float32))
+    flat = draws.reshape(-1, 2).astype(np.float64)
+    assert np.abs(flat.mean(0)).max() < 5 / math.sqrt(len(flat))  # 5 σ of the mean
+    assert np.abs(np.cov(flat.T) - np.eye(2)).max() < 5 * math.sqrt(2 / len(flat))
+    assert abs(float(np.mean(flat**4)) - 3.0) < 0.05  # the normal's fourth moment, not just any unit variance
+
+
+def test_numpy_generator_seeds_and_restores_like_torch_generator():
+    generator = NumpyGenerator(1)
+    state = generator.get_state()
+    first = generator.rng.standard_normal(5)
+    assert not np.array_equal(first, generator.rng.standard_normal(5))
+    assert np.array_equal(generator.set_state(state).rng.standard_normal(5), first)
+    assert np.array_equal(generator.manual_seed(1).rng.standard_normal(5), first)
+
+
+def test_numpy_quantized_draws_are_the_torch_design_turned_by_one_angle():
+    design = quantizer(20).double().numpy()
+    rng = NumpyGenerator(0).rng
+    angles = []
+    for _ in range(200):
+        draws = numpy_normal(rng, 20, (12, 4, 2), "quantized", design)
+        assert draws.shape == (20, 1, 1, 2)  # one design for every step and pedestrian: EndToEnd broadcasts it
+        points = draws[:, 0, 0].astype(np.float64)
+        angle = math.atan2(points[0, 1], points[0, 0]) - math.atan2(design[0, 1], design[0, 0])
+        turn = np.array([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]])
+        assert np.abs(points - design @ turn).max() < 1e-6  # every point turned by that one angle
+        angles.append(angle)
+    assert abs(np.mean(np.cos(angles))) < 0.25 and abs(np.mean(np.sin(angles))) < 0.25  # uniform: 1/√200 ≈ 0.07
+    torch_points = standard_normal(20, (12, 4, 2), "quantized", torch.Generator().manual_seed(0))[:, 0, 0].double()
+    radii = np.sort(np.linalg.norm(points, axis=-1))
+    assert np.allclose(radii, np.sort(torch_points.norm(dim=-1).numpy()), atol=1e-6)  # the same design points
+    with pytest.raises(ValueError, match=r"needs its \(20, 2\) design"):
+        numpy_normal(rng, 20, (12, 4, 2), "quantized")
+
+
+def _torch_calls(fn) -> list[str]:
+    """The PyTorch functions (Python or C) that ``fn()`` calls."""
+    seen = []
+
+    def profile(frame, event, arg):
+        if event == "call" and f"{os.sep}torch{os.sep}" in frame.f_code.co_filename:
+            seen.append(frame.f_code.co_name)
+        elif event == "c_call":
+            owner = getattr(arg, "__self__", None)
+            names = (getattr(arg, "__module__", None) or "", type(owner).__module__, getattr(owner, "__name__", ""))
+            if any(str(name).startswith("torch") for name in names):
+                seen.append(repr(arg))
+
+    sys.setprofile(profile)
+    try:
+        fn()
+    finally:
+        sys.setprofile(None)
+    return seen
+
+
+@pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(step_correlation=0.5), HEADING,
+                                    ModelConfig(head="deterministic")], ids=["mc", "ar1", "quantized", "deterministic"])
+def test_onnx_predict_and_update_call_no_pytorch(config):
+    predictor = Predictor(_model(config), backend="onnx", time_step=0.4)
+    predictor.predict(WALKERS)  # warm: first calls may import or cache
+    assert _torch_calls(lambda: predictor.predict(WALKERS)) == []
+    assert _torch_calls(lambda: predictor.predict(WALKERS.astype(np.float32).tolist())) == []
+    for frame in range(8):
+        detections = {f"w{i}": tuple(WALKERS[i, frame]) for i in range(3)}
+        calls = _torch_calls(lambda d=detections, f=frame: [p.point for p in predictor.update(0.4 * f, d).values()])
+        assert calls == []
+    assert set(predictor.update(3.2, {"w0": (3.2, 0.0)})) == {"w0", "w1", "w2"}  # the others coasted
+
+
+@pytest.mark.parametrize("config", [ModelConfig(step_correlation=0.7), HEADING, ModelConfig(uncertainty="positions")],
+                         ids=["ar1", "quantized", "positions-mc"])
+def test_onnx_samples_from_broadcast_normals_match_torch(config):
+    """(K, 1, N, 2) and (K, 1, 1, 2) normals go through the ONNX file as through PyTorch."""
+    model = _model(config)
+    onnx, eager = Predictor(model, seed=2, backend="onnx"), Predictor(model, seed=2, noise="numpy")
+    for count in (1, 3):
+        a, b = onnx.predict(WALKERS[:count] + 100.0), eager.predict(WALKERS[:count] + 100.0)
+        assert np.abs(a.samples - b.samples).max() < 1e-4 and np.abs(a.point - b.point).max() < 1e-4  # float32
+
+
+def test_quantized_samples_are_the_design_in_each_position_gaussian():
+    """Whitened by a pedestrian's position Gaussian, its K samples are the design turned by the scene's angle."""
+    predictor = Predictor(_model(HEADING), backend="onnx", seed=3)
+    out = predictor.predict(WALKERS)
+    cov, mean = out.position_cov, out.point  # (N, T, 2, 2), (N, T, 2)
+    factor = np.linalg.cholesky(cov)
+    white = np.linalg.solve(factor[None], (out.samples - mean[None])[..., None])[..., 0]  # (K, N, T, 2)
+    assert np.abs(white - white[:, :1, :1]).max() < 1e-3  # one latent for every pedestrian and step
+    radii = np.sort(np.linalg.norm(white[:, 0, 0], axis=-1))
+    assert np.allclose(radii, np.sort(np.linalg.norm(quantizer(20).numpy(), axis=-1)), atol=1e-3)
+
+
+def test_qmc_keeps_torch_noise_and_numpy_noise_refuses_it():
+    predictor = Predictor(_model(), sampler="qmc", backend="onnx")
+    assert predictor.noise == "torch" and isinstance(predictor.generator, torch.Generator)
+    assert predictor.predict(WALKERS).samples.shape == (20, 3, 12, 2)
+    with pytest.raises(ValueError, match="qmc sampler draws with PyTorch"):
+        Predictor(_model(), sampler="qmc", noise="numpy")
+    with pytest.raises(ValueError, match="unknown noise"):
+        Predictor(_model(), noise="cupy")
+
+
+def test_same_seed_same_forecast_and_reseeding_repeats_it():
+    a, b = Predictor(_model(), backend="onnx", seed=9), Predictor(_model(), backend="onnx", seed=9)
+    first = a.predict(WALKERS)
+    assert np.array_equal(first.samples, b.predict(WALKERS).samples)
+    assert not np.array_equal(first.samples, a.predict(WALKERS).samples)
+    a.generator.manual_seed(9)
+    assert np.array_equal(first.samples, a.predict(WALKERS).samples)
+
+
+def test_input_is_read_not_copied_or_written():
+    predictor = Predictor(_model(), backend="onnx")
+    history = WALKERS.copy()
+    history.flags.writeable = False  # a caller's read-only buffer (both backends take it)
+    expected = predictor.predict(WALKERS).point
+    for backend in ("onnx", "torch"):
+        out = Predictor(_model(), backend=backend).predict(history)
+        assert np.abs(out.point - expected).max() < 1e-5
+    assert np.array_equal(history, WALKERS)
+    strided = np.ascontiguousarray(WALKERS.transpose(1, 0, 2)).transpose(1, 0, 2)  # not C-contiguous
+    assert np.abs(predictor.predict(strided).point - expected).max() < 1e-5
+
+
+def test_all_finite_is_exact_where_the_sum_overflows():
+    assert all_finite(np.full((3, 8, 2), 1e308))  # the sum is inf, every number finite
+    assert not all_finite(np.array([1.0, np.nan])) and not all_finite(np.array([1e308, 1e308, -np.inf]))
+
+
+def test_fast_finiteness_agrees_with_the_per_pedestrian_test():
+    raw = np.zeros((12, 3, 5), dtype=np.float32)
+    point = np.full((3, 12, 2), 1e308)  # finite world coordinates whose sum overflows
+    assert Prediction(point=point, raw=raw).finite().tolist() == [True, True, True]
+    raw[:, 1, 2] = 40.0  # σx = e^40 at every step: (12 e^40)² ≈ 8e36 < COVARIANCE_LIMIT (1e37)
+    assert Prediction(point=point, raw=raw).finite().tolist() == [True, True, True]
+    raw[:, 1, 2] = 41.0  # (12 e^41)² ≈ 5.4e37: counts as not finite, that pedestrian only
+    assert Prediction(point=point, raw=raw).finite().tolist() == [True, False, True]
+    samples = np.zeros((20, 3, 12, 2))
+    samples[4, 2, 7, 1] = np.nan
+    raw[:, 1, 2] = 0.0
+    assert Prediction(point=point, samples=samples, raw=raw).finite().tolist() == [True, True, False]
+
+
+def test_forecasts_are_the_scene_rows_built_on_reading():
+    predictor = Predictor(_model(), backend="onnx", time_step=0.4)
+    for frame in range(8):
+        out = predictor.update(0.4 * frame, {f"w{i}": tuple(WALKERS[i, frame]) for i in (2, 0, 1)})
+    assert list(out) == ["w2", "w0", "w1"] and len(out) == 3 and "w0" in out and "w9" not in out
+    assert out.scene is not None and out.scene.point.shape == (3, 12, 2)
+    track = out["w0"]
+    assert track is out["w0"] and np.array_equal(track.point, out.scene.point[1:2])
+    assert "position_cov" not in out.scene.__dict__  # nothing computed before it is read
+    assert np.array_equal(track.position_cov, out.scene.position_cov[1:2])  # the scene's, computed once
+    assert np.array_equal(out["w1"].samples, out.scene.samples[:, 2:3]) and out == dict(out.items())
+    with pytest.raises(KeyError):
+        out["w9"]
