@@ -123,9 +123,14 @@ def test_quantizer_is_a_centred_symmetric_design_inside_the_normal():
     # what it is for: a draw lies much closer to the nearest of its 20 points than to the nearest of 20 random draws
     draws = torch.randn(20_000, 2, generator=torch.Generator().manual_seed(5))
     random_sets = torch.randn(50, 20, 2, generator=torch.Generator().manual_seed(6))
-    design_error = torch.cdist(draws, points).min(dim=1).values.pow(2).mean()
-    random_error = torch.cdist(draws[None].expand(50, -1, -1), random_sets).min(dim=2).values.pow(2).mean()
-    assert float(design_error) < 0.6 * float(random_error)
+    design_error = torch.cdist(draws, points).min(dim=1).values.mean()
+    random_error = torch.cdist(draws[None].expand(50, -1, -1), random_sets).min(dim=2).values.mean()
+    assert float(design_error) < 0.8 * float(random_error)
+    # and closer, in distance (what best-of-N scores), than the k-means centres it starts from
+    from sklearn.cluster import KMeans
+
+    centres = torch.from_numpy(KMeans(20, n_init=4, random_state=0).fit(draws.numpy()).cluster_centers_).float()
+    assert float(design_error) < float(torch.cdist(draws, centres).min(dim=1).values.mean())
 
 
 def test_quantized_draws_share_one_turned_design_per_scene():

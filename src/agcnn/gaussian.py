@@ -184,7 +184,7 @@ def standard_normal(
     pedestrian's own (Cranley–Patterson rotation: unbiased, and pedestrians stay
     independent), mapped through the inverse normal CDF.
 
-    For ``quantized`` the K draws are the K centres of an optimal quantizer of the 2-D standard
+    For ``quantized`` the K draws are the K points of an optimal quantizer of the 2-D standard
     normal (``quantizer``), turned by one random angle per scene (the leading dimensions) and shared
     by every step and pedestrian of that scene: a joint design for models whose samples move along one
     latent per pedestrian (``ModelConfig.uncertainty="positions"``), where it covers the Gaussian with
@@ -212,14 +212,25 @@ def standard_normal(
 
 
 @functools.lru_cache(maxsize=8)
-def quantizer(count: int, draws: int = 100_000, seed: int = 0) -> torch.Tensor:
-    """(count, 2) centres of a ``count``-point quantizer of the 2-D standard normal: the k-means centres
-    (scikit-learn) of ``draws`` seeded draws, the points that minimise the expected squared distance from a
-    draw to the nearest of them."""
+def quantizer(count: int, draws: int = 20_000, seed: int = 0, iterations: int = 20) -> torch.Tensor:
+    """(count, 2) points that minimise the expected *distance* from a 2-D standard normal draw to the nearest of
+    them (a k-medians design: best-of-N scores distances, not squared distances).
+
+    Lloyd's iteration on ``draws`` seeded draws from scikit-learn's k-means centres: assign each draw to its
+    nearest point, move each point to the geometric median of its draws (Weiszfeld steps). The k-medians points
+    sit closer in than the k-means centres; on validation they gave lower best-of-20 errors on every split tried.
+    """
     from sklearn.cluster import KMeans
 
     points = np.random.default_rng(seed).standard_normal((draws, 2))
     centres = KMeans(count, n_init=4, random_state=seed).fit(points).cluster_centers_
+    for _ in range(iterations):
+        nearest = np.linalg.norm(points[:, None] - centres[None], axis=-1).argmin(axis=1)
+        for _ in range(3):  # Weiszfeld: the geometric median is the fixed point of 1/distance-weighted means
+            weight = 1.0 / np.maximum(np.linalg.norm(points - centres[nearest], axis=1), 1e-9)
+            total = np.bincount(nearest, weight, minlength=count)
+            centres = np.stack([np.bincount(nearest, weight * points[:, axis], minlength=count) for axis in (0, 1)],
+                               axis=1) / total[:, None]
     return torch.from_numpy(centres - centres.mean(axis=0)).float()
 
 
