@@ -255,6 +255,9 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     from .checkpoint import load_checkpoint
 
     root = resolve_data_root(args.data)
+    if args.scaling or args.sparse_accuracy:  # the large-crowd studies (scaling.py), each its own JSON
+        _benchmark_scaling(args, root)
+        return
     split = args.splits[0]
     models = {name: load_checkpoint(f"{split}-{name}")[0] for name in args.models}
     results = run_benchmark(models, load_split(root, split, "test"), load_split(root, args.throughput_split, "test"),
@@ -263,6 +266,24 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     print(format_benchmark(results))
     if args.json:
         _write_json(results, Path(args.json))
+
+
+def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
+    from .checkpoint import DEFAULT_MODEL, load_checkpoint
+    from .scaling import latency_vs_n, plot_latency, sparse_change
+
+    if args.sparse_accuracy:
+        change = sparse_change(root)
+        _write_json(change, Path(args.sparse_accuracy))
+        for split, by_k in change["splits"].items():
+            print(split, {k: f"{v['mean_m']:.1e} m mean, {v['max_m']:.1e} max" for k, v in by_k.items()})
+    if args.scaling:
+        scaling = latency_vs_n(load_checkpoint(DEFAULT_MODEL)[0])
+        _write_json(scaling, Path(args.scaling))
+        plot_latency(scaling, Path(args.scaling).with_name("latency_vs_n.png"))
+        for row in scaling["rows"]:
+            print(f"{row['graph']:>6} {row['backend']:>5} N={row['pedestrians']:>6}: {row['median_ms']:8.2f} ms, "
+                  f"peak {row['peak_rss_mib']:.0f} MiB")
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -474,6 +495,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--throughput-split", default="univ", choices=SPLITS, help="test split for batched throughput")
     p.add_argument("--repeats", type=POSITIVE_INT, default=500, help="timed calls per measurement")
     p.add_argument("--json", help="write the results here")
+    p.add_argument("--scaling", metavar="JSON", help="instead: latency and memory versus N, dense and sparse graph, "
+                   "into JSON (results/benchmark_scaling.json) and latency_vs_n.png beside it")
+    p.add_argument("--sparse-accuracy", metavar="JSON", help="instead: the sparse graph's forecast change against "
+                   "the dense one on every test split, into JSON (results/sparse_graph.json)")
     p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("vehicle-view", help="simulate on-vehicle sensing of top-down data (CITR, ETH/UCY)")

@@ -5,13 +5,16 @@ from __future__ import annotations
 import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
-from .graph import build_graph
+from .graph import build_graph, build_sparse_graph, graph_neighbours
 from .model import AttentionalGCNN, ModelConfig
 
 
 def run_network(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Raw head output (B, T_pred, N, 5) for observed positions (B, N, T_obs, 2); ``mask`` None: no padding."""
     config = model.config
+    neighbours = graph_neighbours(obs.shape[1], config.graph_kernel)  # large crowds: the sparse k-nearest graph
+    if neighbours is not None:
+        return model(*build_sparse_graph(obs, mask, neighbours, config.graph_kernel, config.normalisation), mask)
     nodes, adjacency = build_graph(obs, mask, config.graph_kernel, config.normalisation)
     return model(nodes, adjacency, mask)
 

@@ -18,6 +18,15 @@ Normalisations:
                  actually feeds its network (NetworkX's normalised Laplacian of the
                  graph with unit self-loops); needed to reproduce its weights.
 
+Sparse graph (``build_sparse_graph``, NPA only): each pedestrian keeps its k nearest neighbours at
+the last observed step, found in linear time by a k-d tree (SciPy's ``cKDTree``), and attends to
+them at every observed step with NPA over their distances at that step. NPA weights fall as
+exp(−d), so the dropped far neighbours weigh little (``results/sparse_graph.json``). The
+adjacency is then (neighbour, weight) per edge, (B, T, N, k), and the graph convolution gathers
+neighbour features: memory and time linear in N. ``run_network``
+uses it by default above ``SPARSE_ABOVE`` pedestrians (``graph_neighbours``); with k ≥ N − 1 it is
+the dense graph exactly. The ONNX export keeps the dense graph (the k-d tree has no ONNX form).
+
 Edge cases, all finite: a pedestrian alone has Â = [1] (``symmetric``) or [0]
 (``laplacian``); coincident pedestrians have distance 0 and share attention
 equally under ``npa``; padded slots have all-zero rows and columns.
@@ -25,11 +34,49 @@ equally under ``npa``; padded slots have all-zero rows and columns.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import NamedTuple
+
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 KERNELS = ("npa", "npa-literal", "stgcnn")
 _NO_EDGE = -1e9
 NORMALISATIONS = ("symmetric", "laplacian")
+SPARSE_NEIGHBOURS = 32  # k of the default sparse graph (results/sparse_graph.json: forecast change vs dense)
+SPARSE_ABOVE = 64  # the sparse graph is the default for scenes with more pedestrians than this
+_sparse_above: int | None = SPARSE_ABOVE  # what ``graph_neighbours`` applies (``sparse_threshold``)
+
+
+class SparseAdjacency(NamedTuple):
+    """Normalised adjacency as edges: Â_vv = ``self_weight`` (B, T, N) and Â_v,neighbour[v, j] = weight[v, j]
+    for the (B, T, N, K) neighbour slots ``neighbour`` (weight 0 where a slot holds no edge)."""
+
+    neighbour: torch.Tensor
+    weight: torch.Tensor
+    self_weight: torch.Tensor
+
+
+def graph_neighbours(count: int, kernel: str) -> int | None:
+    """k of the sparse graph ``run_network`` builds for ``count`` pedestrians, or None for the dense graph
+    (up to ``SPARSE_ABOVE`` pedestrians, for kernels other than NPA, and inside an ONNX export)."""
+    if torch.onnx.is_in_onnx_export() or _sparse_above is None or kernel != "npa" or count <= _sparse_above:
+        return None
+    return SPARSE_NEIGHBOURS
+
+
+@contextmanager
+def sparse_threshold(count: int | None) -> Iterator[None]:
+    """Within the block ``graph_neighbours`` switches to the sparse graph above ``count`` pedestrians
+    (0: always; None: never), e.g. to time both graphs at the same N."""
+    global _sparse_above
+    previous, _sparse_above = _sparse_above, count
+    try:
+        yield
+    finally:
+        _sparse_above = previous
 
 
 def displacements(positions: torch.Tensor) -> torch.Tensor:
@@ -88,6 +135,62 @@ def normalise(weights: torch.Tensor, mask: torch.Tensor | None, normalisation: s
     raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
 
 
+def nearest_candidates(positions: torch.Tensor, mask: torch.Tensor | None, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``count`` nearest other pedestrians of each one at the last observed step, by a k-d tree per
+    scene: indices (B, N, count) and a validity mask (fewer pedestrians than ``count`` + 1, padding)."""
+    last = positions[:, :, -1].detach().double().cpu().numpy()  # (B, N, 2)
+    real = np.ones(last.shape[:2], dtype=bool) if mask is None else mask.cpu().numpy()
+    index = np.zeros((*last.shape[:2], count), dtype=np.int64)
+    valid = np.zeros(index.shape, dtype=bool)
+    for scene, (points, present) in enumerate(zip(last, real, strict=True)):
+        slots = np.flatnonzero(present)
+        if len(slots) < 2:
+            continue
+        width = min(count + 1, len(slots))  # the pedestrian itself comes back too, at distance 0
+        found = cKDTree(points[slots]).query(points[slots], k=width)[1].reshape(len(slots), width)
+        others = found != np.arange(len(slots))[:, None]
+        # each row keeps its first ``width - 1`` others (itself dropped, wherever ties put it)
+        order = np.argsort(~others, axis=1, kind="stable")[:, : width - 1]
+        index[scene, slots, : width - 1] = slots[np.take_along_axis(found, order, axis=1)]
+        valid[scene, slots, : width - 1] = True
+    return torch.from_numpy(index).to(positions.device), torch.from_numpy(valid).to(positions.device)
+
+
+def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours: int,
+                 normalisation: str = "symmetric") -> SparseAdjacency:
+    """NPA over the ``neighbours`` nearest pedestrians of each one (at the last observed step), normalised
+    as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1. ``positions`` (B, N, T, 2)."""
+    batch, count, steps, _ = positions.shape
+    candidates, edge = nearest_candidates(positions, mask, min(neighbours, max(count - 1, 1)))
+    pos = positions.transpose(1, 2)  # (B, T, N, 2)
+    flat = candidates[:, None].expand(batch, steps, count, -1)  # (B, T, N, K)
+    near = torch.gather(pos, 2, flat.reshape(batch, steps, -1, 1).expand(-1, -1, -1, 2)).view(*flat.shape, 2)
+    dist = (near - pos[:, :, :, None]).norm(dim=-1)
+    edge = edge[:, None].expand_as(dist)
+    weight = torch.softmax((-dist).masked_fill(~edge, _NO_EDGE), dim=-1).masked_fill(~edge, 0.0)
+    real = torch.ones(batch, count, dtype=pos.dtype, device=pos.device) if mask is None else mask.to(pos.dtype)
+    degree = 1.0 + weight.sum(dim=-1)  # the self-loop and the NPA row
+    inv_sqrt = degree.rsqrt() * real[:, None]  # (B, T, N), zero on padding
+    inv_near = torch.gather(inv_sqrt, 2, flat.reshape(batch, steps, -1)).view(flat.shape)
+    edge_weight = inv_sqrt[..., None] * weight * inv_near
+    self_weight = inv_sqrt**2
+    if normalisation == "symmetric":
+        return SparseAdjacency(flat, edge_weight, self_weight)
+    if normalisation == "laplacian":
+        return SparseAdjacency(flat, -edge_weight, real[:, None] - self_weight)
+    raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
+
+
+def aggregate(features: torch.Tensor, adjacency: torch.Tensor | SparseAdjacency) -> torch.Tensor:
+    """h_v = Σ_w Â_vw h_w for features (B, C, T, N): a dense (B, T, N, N) Â or gathered neighbours."""
+    if isinstance(adjacency, torch.Tensor):
+        return torch.einsum("bctw,btvw->bctv", features, adjacency)
+    batch, channels, steps, count = features.shape
+    slots = adjacency.neighbour.reshape(batch, 1, steps, -1).expand(-1, channels, -1, -1)
+    near = torch.gather(features, 3, slots).view(batch, channels, steps, count, -1)  # (B, C, T, N, K)
+    return features * adjacency.self_weight[:, None] + (near * adjacency.weight[:, None]).sum(dim=-1)
+
+
 def build_graph(
     positions: torch.Tensor, mask: torch.Tensor | None, kernel: str = "npa", normalisation: str = "symmetric"
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -101,3 +204,16 @@ def build_graph(
     nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
     adjacency = normalise(edge_weights(positions, mask, kernel), mask, normalisation)
     return nodes, adjacency
+
+
+def build_sparse_graph(
+    positions: torch.Tensor, mask: torch.Tensor | None, neighbours: int, kernel: str = "npa",
+    normalisation: str = "symmetric",
+) -> tuple[torch.Tensor, SparseAdjacency]:
+    """``build_graph`` with the sparse ``neighbours``-nearest NPA graph (see the module docstring)."""
+    if kernel != "npa":
+        raise ValueError(f"the sparse graph needs the npa kernel (its weights fall with distance), got {kernel!r}")
+    if mask is not None:
+        positions = positions * mask[:, :, None, None]
+    nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
+    return nodes, sparse_graph(positions, mask, neighbours, normalisation)

@@ -23,6 +23,9 @@ import torch
 from torch import nn
 
 from .gaussian import SAMPLERS
+from .graph import SparseAdjacency, aggregate
+
+Adjacency = torch.Tensor | SparseAdjacency  # dense (B, T, N, N) or sparse neighbour edges (graph.py)
 
 HEADS = ("probabilistic", "deterministic")
 LAYOUTS = ("transpose", "reference")
@@ -146,9 +149,9 @@ class STGCNN(nn.Module):
         self.residual_bn = MaskedBatchNorm(out_channels)
         self.act_out = nn.PReLU()
 
-    def forward(self, x: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None) -> torch.Tensor:
         residual = self.residual_bn(self.residual_conv(x), mask)
-        h = torch.einsum("bctw,btvw->bctv", self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w
+        h = aggregate(self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w, dense or over gathered neighbours
         h = self.act_in(self.bn_in(h, mask))
         h = self.dropout(self.bn_out(self.temporal_conv(h), mask))
         out = _masked(self.act_out(h + residual), mask)
@@ -238,7 +241,7 @@ class AttentionalGCNN(nn.Module):
             self.register_buffer("horizon_log", torch.arange(1, config.pred_len + 1).log()[:, None, None],
                                  persistent=False)
 
-    def forward(self, nodes: torch.Tensor, adjacency: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, nodes: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``mask`` (B, N) marks real pedestrians; None means no padding (skips the masking work)."""
         config = self.config
         batch, _, _, count = nodes.shape

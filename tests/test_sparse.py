@@ -1,0 +1,87 @@
+import math
+import time
+
+import pytest
+import torch
+
+from agcnn.graph import (
+    SPARSE_ABOVE,
+    SPARSE_NEIGHBOURS,
+    aggregate,
+    build_graph,
+    build_sparse_graph,
+    graph_neighbours,
+    sparse_threshold,
+)
+from agcnn.model import AttentionalGCNN, ModelConfig
+
+
+def _scenes(batch: int, count: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    positions = (torch.randn(batch, count, 8, 2, generator=generator) * 0.3).cumsum(2) + \
+        torch.rand(batch, count, 1, 2, generator=generator) * 10
+    mask = torch.ones(batch, count, dtype=torch.bool)
+    mask[1, count - 3:] = False  # a padded scene
+    mask[2, 1:] = False  # a pedestrian alone
+    return positions, mask
+
+
+@pytest.mark.parametrize("normalisation", ["symmetric", "laplacian"])
+def test_sparse_equals_dense_when_every_neighbour_is_kept(normalisation):
+    positions, mask = _scenes(3, 9)
+    nodes, dense = build_graph(positions, mask, "npa", normalisation)
+    sparse_nodes, sparse = build_sparse_graph(positions, mask, 8, "npa", normalisation)  # k = N - 1
+    assert torch.equal(nodes, sparse_nodes)
+    features = torch.randn(3, 5, 8, 9)
+    assert torch.allclose(aggregate(features, sparse), aggregate(features, dense), atol=1e-6)
+    torch.manual_seed(0)
+    model = AttentionalGCNN(ModelConfig(normalisation=normalisation)).eval()
+    with torch.no_grad():
+        assert torch.allclose(model(nodes, sparse, mask), model(nodes, dense, mask), atol=1e-5)
+
+
+def test_sparse_keeps_the_k_nearest_with_npa_weights_among_them():
+    # three pedestrians standing on a line at x = 0, 1 and 10: with k = 1 each keeps only its nearest
+    positions = torch.tensor([0.0, 1.0, 10.0])[None, :, None, None].expand(1, 3, 8, 1)
+    positions = torch.cat([positions, torch.zeros_like(positions)], dim=-1)
+    _, sparse = build_sparse_graph(positions, None, 1, "npa", "symmetric")
+    assert sparse.neighbour[0, 0, :, 0].tolist() == [1, 0, 1]
+    # one neighbour: NPA weight 1, degree 2 for all, so Â = (A + I) / 2
+    assert torch.allclose(sparse.weight[0, 0, :, 0], torch.full((3,), 0.5))
+    assert torch.allclose(sparse.self_weight[0, 0], torch.full((3,), 0.5))
+    # the dense graph gives pedestrian 0 the far one too: weight e^-10 / (e^-1 + e^-10) of its row
+    dense = build_graph(positions, None, "npa", "symmetric")[1][0, 0]
+    assert dense[0, 2] == pytest.approx(0.5 * math.exp(-10) / (math.exp(-1) + math.exp(-10)), rel=1e-4)
+
+
+def test_run_network_switches_to_the_sparse_graph_above_the_threshold():
+    assert graph_neighbours(SPARSE_ABOVE, "npa") is None
+    assert graph_neighbours(SPARSE_ABOVE + 1, "npa") == SPARSE_NEIGHBOURS
+    assert graph_neighbours(10_000, "stgcnn") is None  # its 1/|Δv| weights do not fall with distance
+    with sparse_threshold(0):
+        assert graph_neighbours(2, "npa") == SPARSE_NEIGHBOURS
+    with sparse_threshold(None):
+        assert graph_neighbours(10_000, "npa") is None
+    assert graph_neighbours(SPARSE_ABOVE + 1, "npa") == SPARSE_NEIGHBOURS  # restored
+    with pytest.raises(ValueError, match="needs the npa kernel"):
+        build_sparse_graph(torch.zeros(1, 3, 8, 2), None, 2, "stgcnn")
+
+
+def test_sparse_cost_grows_linearly():
+    torch.set_num_threads(1)
+    model = AttentionalGCNN(ModelConfig(equivariant=True)).eval()
+
+    def seconds(count: int) -> float:
+        side = math.sqrt(count / 0.25)  # constant density
+        positions = torch.rand(1, count, 1, 2) * side + torch.randn(1, count, 8, 2).cumsum(2) * 0.2
+        best = math.inf
+        for _ in range(3):
+            start = time.process_time()
+            with torch.inference_mode():
+                model(*build_sparse_graph(positions, None, 8, "npa", "laplacian"))
+            best = min(best, time.process_time() - start)
+        return best
+
+    seconds(500)  # warm-up
+    small, large = seconds(2000), seconds(8000)
+    assert large / small < 8  # 4× the pedestrians: linear 4×, the dense graph's quadratic cost 16×
