@@ -404,6 +404,7 @@ def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) 
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
+    from .scaling import format_scaling
 
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),
@@ -414,6 +415,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
         ("velocity_window", ["velocity_window.json", "eth_ucy.json"], format_velocity_window),
         ("deploy", ["benchmark.json"], format_benchmark),
+        ("scaling", ["benchmark_scaling.json", "sparse_graph.json"], format_scaling),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
         ("onvehicle_seeds", ["on_vehicle.json", "on_vehicle_seed1.json", "on_vehicle_seed2.json"], format_seed_check),
