@@ -50,6 +50,32 @@ def test_windowed_constant_velocity_averages_the_last_displacements():
             baselines.constant_velocity(obs, 12, window)
 
 
+def test_speed_spread_sampler_fans_out_by_the_observed_spread():
+    t = torch.arange(8.0)
+    steady = torch.stack([0.5 * t, torch.zeros(8)], -1)  # the same step every time: no spread, no fan
+    wobbly = torch.stack([0.5 * t, 0.1 * (-1.0) ** t], -1)  # y steps alternate ±0.2: spread in y only
+    obs = torch.stack([steady, wobbly])[None]  # (1, 2, 8, 2)
+    samples = baselines.speed_spread_constant_velocity(obs, 12, 4000, scale=1.5,
+                                                       generator=torch.Generator().manual_seed(0))
+    cv = baselines.constant_velocity(obs, 12)
+    assert torch.allclose(samples[:, 0, :, 0], cv[0, :, 0].expand(4000, -1, -1), atol=1e-5)
+    spread_y = obs[0, 1].diff(dim=0)[:, 1].std()  # the y-steps' standard deviation, 0.2 · √(8/7)
+    fan = samples[:, 0, -1, 1].std(dim=0)  # at step 12 the velocity noise is multiplied by 12
+    assert float(fan[0]) == pytest.approx(0.0, abs=1e-5)  # x steps never varied
+    assert float(fan[1]) == pytest.approx(12 * 1.5 * float(spread_y), rel=0.05)
+
+
+def test_baseline_spread_is_chosen_on_the_given_scenes(data_root):
+    from agcnn.data import load_split
+    from agcnn.evaluate import fit_baseline_scale
+
+    scenes = load_split(data_root, "zara1", "val")
+    best, scores = fit_baseline_scale("cv-sampled", scenes, scales=(0.01, 0.5, 3.0))
+    assert best == 0.5 and scores["0.5"] < min(scores["0.01"], scores["3"])  # neither no spread nor a huge one
+    again, _ = fit_baseline_scale("cv-sampled", scenes, scales=(0.01, 0.5, 3.0))
+    assert again == best  # the same noise for every candidate: reproducible
+
+
 def test_coverage_of_a_known_gaussian():
     from agcnn.gaussian import mahalanobis_squared
 

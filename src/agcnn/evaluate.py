@@ -73,7 +73,7 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
 
 SAMPLED_BASELINES = {"cv-sampled": baselines.sampled_constant_velocity,
                      "cv-spread": baselines.speed_spread_constant_velocity}
-BASELINE_SCALES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, 2.0)  # the spreads a sampled baseline is chosen from
+BASELINE_SCALES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 4.0)  # the spreads a sampled baseline is chosen from
 
 
 def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20, window: int = 1,
@@ -100,12 +100,21 @@ def baseline_forecaster(name: str, pred_len: int, num_samples: int = 20, window:
 def fit_baseline_scale(name: str, scenes: SceneSet, num_samples: int = 20,
                        scales: tuple[float, ...] = BASELINE_SCALES) -> tuple[float, dict[str, float]]:
     """The spread of a sampled baseline with the lowest best-of-N (per pedestrian) ADE + FDE on ``scenes``
-    (validation), and that score for every candidate: the baseline gets the same selection as a model."""
-    scores = {}
-    for scale in scales:
-        metrics = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples, scale=scale), scenes, seeds=(0,))
-        scores[f"{scale:g}"] = metrics["bon_ped_ade"] + metrics["bon_ped_fde"]
-    best = min(scales, key=lambda s: scores[f"{s:g}"])
+    (validation), and that score for every candidate: the baseline gets the same selection as a model.
+    Every candidate sees the same noise (one generator seed per batch), so the grid compares spreads alone."""
+    sampler = SAMPLED_BASELINES[name]
+    totals, pedestrians = [0.0] * len(scales), 0
+    for indices in batch_order(scenes, 1024, shuffle=False):
+        batch = make_batch(scenes, indices)
+        truth = batch.future.transpose(1, 2)
+        for i, scale in enumerate(scales):
+            noise = torch.Generator().manual_seed(int(indices[0]))
+            ade, fde = best_of_n_per_pedestrian(sampler(batch.obs, scenes.pred_len, num_samples, scale=scale,
+                                                        generator=noise), truth)
+            totals[i] += float((ade + fde)[batch.mask].sum())
+        pedestrians += int(batch.mask.sum())
+    scores = {f"{scale:g}": total / pedestrians for scale, total in zip(scales, totals)}
+    best = min(scales, key=lambda scale: scores[f"{scale:g}"])
     return best, scores
 
 
