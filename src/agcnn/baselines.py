@@ -42,9 +42,7 @@ def sampled_constant_velocity(
     """
     velocity = obs[:, :, -1:] - obs[:, :, -2:-1]  # (B, N, 1, 2)
     factors = 1.0 + scale * torch.randn((num_samples, *velocity.shape), generator=generator)
-    steps = torch.arange(1, pred_len + 1, dtype=obs.dtype)
-    future = obs[None, :, :, -1:] + factors * velocity[None] * steps[None, None, None, :, None]
-    return future.transpose(2, 3)
+    return _extrapolate(obs, factors * velocity[None], pred_len)
 
 
 def speed_spread_constant_velocity(
@@ -64,6 +62,10 @@ def speed_spread_constant_velocity(
     spread = steps_observed.std(dim=2, keepdim=True)  # (B, N, 1, 2)
     velocity = steps_observed[:, :, -1:]
     noise = torch.randn((num_samples, *velocity.shape), generator=generator)
+    return _extrapolate(obs, velocity + scale * spread * noise, pred_len)
+
+
+def _extrapolate(obs: torch.Tensor, velocities: torch.Tensor, pred_len: int) -> torch.Tensor:
+    """K straight futures (K, B, T_pred, N, 2) from the last observed positions at velocities (K, B, N, 1, 2)."""
     steps = torch.arange(1, pred_len + 1, dtype=obs.dtype)
-    future = obs[None, :, :, -1:] + (velocity + scale * spread * noise) * steps[None, None, None, :, None]
-    return future.transpose(2, 3)
+    return (obs[None, :, :, -1:] + velocities * steps[None, None, None, :, None]).transpose(2, 3)
