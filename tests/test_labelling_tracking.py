@@ -89,6 +89,13 @@ def test_pose_interpolation_linear_position_and_slerp_yaw():
     np.testing.assert_allclose(world[0], [-1.0, 0.0, 0.0], atol=1e-9)
 
 
+def test_a_single_pose_is_held_for_a_one_sweep_log():
+    poses = PoseTrack(np.array([100]), np.array([[1.0, 2.0, 0.0]]), Rotation.from_euler("z", [[90.0]], degrees=True))
+    assert poses.covers(np.array([100, 150, 300]), 100).tolist() == [True, True, False]
+    np.testing.assert_allclose(to_world(np.array([[1.0, 0.0, 0.0]]), np.array([100]), poses)[0], [1.0, 3.0, 0.0],
+                               atol=1e-9)
+
+
 def test_pose_track_rejects_backwards_time():
     with pytest.raises(DataError, match=r"/odom.*backwards"):
         PoseTrack(np.array([0, 2, 1]), np.zeros((3, 3)), Rotation.identity(3))

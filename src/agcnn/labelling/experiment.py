@@ -225,10 +225,13 @@ def classifier_rows(result: LabelResult, truth: Truth, rule: object) -> dict:
             for name, keep in decisions.items()}
 
 
+PARTS = ("all", "tracking", "on-vehicle")
+
+
 def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: int = 20, seed: int = 0,
-                   progress: bool = True) -> dict:
+                   part: str = "all", progress: bool = True) -> dict:
     """Tracking and classifier scores on the test logs, speed, and the on-vehicle model trained on auto-labels
-    versus on the truth (both tested on the truth of the test logs)."""
+    versus on the truth (both tested on the truth of the test logs); ``part`` runs one of the two."""
     from dataclasses import replace
 
     from ..onvehicle import OBS_LEN, PRED_LEN
@@ -244,7 +247,7 @@ def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: i
         "max_misses": config.tracker.max_misses}}
     tracking, classifier, speed = {}, {}, {}
     labelled: dict[str, list[tuple[Path, LabelResult]]] = {}
-    for method in ("cnn", "geometric", "none"):
+    for method in ("cnn", "geometric", "none") if part != "on-vehicle" else ():
         runs = [(log, label_bag(log / "bag", config=replace(config, classifier=method), classifier=weights,
                                 progress=False)) for log in tqdm(log_folders(data / "test"), desc=f"test ({method})",
                                                                 disable=not progress)]
@@ -269,13 +272,16 @@ def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: i
                     "poster_rejected": sum(x[name]["poster_rejected"] * x[name]["posters"] for x in rows) / posters,
                     "pedestrians_kept": sum(x[name]["pedestrians_kept"] * x[name]["pedestrians"] for x in rows) / peds,
                     "posters": posters, "pedestrians": peds}
-    results.update({"tracking": tracking, "classifier": classifier, "speed": speed})
+    if part != "on-vehicle":
+        results.update({"tracking": tracking, "classifier": classifier, "speed": speed})
+    if part == "tracking":
+        return results
 
     # the on-vehicle model on auto-labels versus on the truth (visible pedestrians, gaps filled the same way)
     root = out / "datasets"
     for phase in ("train", "val", "test"):
         logs = log_folders(data / phase)
-        runs = labelled["cnn"] if phase == "test" else [
+        runs = labelled["cnn"] if phase == "test" and "cnn" in labelled else [
             (log, label_bag(log / "bag", config=config, classifier=weights, progress=False))
             for log in tqdm(logs, desc=f"{phase} (labelling)", disable=not progress)]
         for log, r in runs:

@@ -22,8 +22,12 @@ class PoseTrack:
     topic: str = "/odom"
 
     def __post_init__(self) -> None:
-        if len(self.times_ns) < 2:
-            raise DataError(f"{self.topic}: need at least two poses, got {len(self.times_ns)}")
+        if len(self.times_ns) == 0:
+            raise DataError(f"{self.topic}: no poses")
+        if len(self.times_ns) == 1:  # a one-sweep log: the pose is held (``covers`` allows a tolerance)
+            self.times_ns = np.array([self.times_ns[0], self.times_ns[0] + 1])
+            self.positions = np.repeat(self.positions, 2, axis=0)
+            self.rotations = Rotation.concatenate([self.rotations, self.rotations])
         check_increasing(self.times_ns, self.topic)
         bad = ~np.isfinite(self.positions).all(1)
         if bad.any():
