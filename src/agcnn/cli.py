@@ -547,6 +547,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
     p.add_argument("--json", help="None: results/on_vehicle.json or results/velocity_window.json")
+    p.add_argument("--part", choices=["all", "tracking", "on-vehicle"], default="all",
+                   help="labelling: run one part (tracking/classifier/speed, or the on-vehicle model) and update "
+                        "its keys of the --json file")
     p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
     p.set_defaults(func=cmd_experiment)
 
