@@ -542,7 +542,9 @@ def format_labelling(results: dict) -> str:
         c = results["classifier"][method]
         lines.append(f"| {label} | {100 * c['poster_rejected']:.1f} % of {c['posters']} | "
                      f"{100 * c['pedestrians_kept']:.1f} % of {c['pedestrians']} |")
-    ov = results["on_vehicle"]
+    ov = results.get("on_vehicle")
+    if ov is None:  # experiment labelling --part tracking only
+        return "\n".join(lines)
     lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs), tested on the truth "
               f"({ov['test']['scenes']} scenes) | ADE/FDE | best of 20 per pedestrian | 2σ coverage at 0.4 / 1.2 s |",
               "|---|---|---|---|"]
