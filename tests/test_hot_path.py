@@ -11,7 +11,7 @@ import torch
 
 from agcnn.gaussian import quantizer, standard_normal
 from agcnn.model import AttentionalGCNN, ModelConfig
-from agcnn.predictor import NumpyGenerator, Prediction, Predictor, all_finite, numpy_normal
+from agcnn.predictor import InputError, NonFiniteForecastError, NumpyGenerator, Prediction, Predictor, all_finite, numpy_normal
 
 HEADING = ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized", width=8)
 WALKERS = np.stack([np.stack([0.4 * np.arange(8) + x, np.full(8, y)], -1) for x, y in ((0, 0), (1, 2), (-3, 1))])
@@ -156,7 +156,7 @@ def test_all_finite_is_exact_where_the_sum_overflows():
     assert not all_finite(np.array([1.0, np.nan])) and not all_finite(np.array([1e308, 1e308, -np.inf]))
 
 
-def test_fast_finiteness_agrees_with_the_per_pedestrian_test():
+def test_finite_flags_exactly_the_pedestrians_past_the_bounds():
     raw = np.zeros((12, 3, 5), dtype=np.float32)
     point = np.full((3, 12, 2), 1e308)  # finite world coordinates whose sum overflows
     assert Prediction(point=point, raw=raw).finite().tolist() == [True, True, True]
@@ -183,3 +183,27 @@ def test_forecasts_are_the_scene_rows_built_on_reading():
     assert np.array_equal(out["w1"].samples, out.scene.samples[:, 2:3]) and out == dict(out.items())
     with pytest.raises(KeyError):
         out["w9"]
+
+
+def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_still_work(tmp_path):
+    from agcnn.export import EndToEnd, OnnxForecaster, _export, export_onnx
+
+    model = _model(ModelConfig(step_correlation=0.5))
+    normal = np.random.default_rng(0).standard_normal((20, 12, 3, 2)).astype(np.float32)
+    session = OnnxForecaster(export_onnx(model, tmp_path / "new.onnx"))
+    (path, samples, raw), check = session.run_checked(WALKERS, normal)
+    expected = WALKERS.sum() + path.sum() + samples.sum() + raw.astype(np.float64).sum()
+    assert session.checked and check == pytest.approx(expected, rel=1e-9, abs=1e-6)
+    jump = WALKERS.copy()
+    jump[0, -1, 0] += 1e5  # its covariance overflows: the bound makes the check infinite
+    assert not math.isfinite(session.run_checked(jump, normal)[1])
+    axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"}, "samples": {0: "K", 1: "N"},
+            "raw": {1: "N"}}  # a file exported before the check
+    old = _export(EndToEnd(model), (torch.from_numpy(WALKERS), torch.from_numpy(normal)), tmp_path / "old.onnx",
+                  ["positions", "normal"], ["path", "samples", "raw"], axes)
+    predictor = Predictor(model, backend="onnx", onnx_path=old)
+    assert not predictor._onnx.checked and predictor.predict(WALKERS).samples.shape == (20, 3, 12, 2)
+    with pytest.raises(InputError, match="non-finite"):
+        predictor.predict(np.where(WALKERS > 2, np.nan, WALKERS))
+    with pytest.raises(NonFiniteForecastError, match="of 3 is not finite"):
+        predictor.predict(jump)

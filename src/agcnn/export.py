@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -13,6 +14,8 @@ from torch import nn
 from .forecast import position_gaussians, run_network
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
+
+COVARIANCE_LIMIT = 1e37  # m², safely inside float32 (3.4e38): larger covariance bounds count as not finite
 
 
 def scene_origin(positions: torch.Tensor) -> torch.Tensor:
@@ -27,15 +30,21 @@ class EndToEnd(nn.Module):
 
     deterministic head: ``path`` (N, T_pred, 2) float64;
     probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) float64 and ``raw`` (T_pred, N, 5) float32
-    Gaussian parameters.
+    Gaussian parameters;
+    ``checked=True`` (the exported file, ``Predictor``): and last ``check``, a float64 scalar that is finite
+    when every number of the input and the outputs is finite and the covariance bound of ``Prediction.finite``
+    holds for the whole scene: one sum, which NaN and inf reach (it may also overflow from huge finite
+    numbers; the caller then tests each number).
 
     The scene is re-centred on ``scene_origin`` in float64 before anything becomes float32, and the origin is
     added back in float64: UTM-sized coordinates (10⁶ m, float32 spacing 0.5 m) keep their centimetres.
     """
 
-    def __init__(self, model: AttentionalGCNN):
+    def __init__(self, model: AttentionalGCNN, checked: bool = False):
         super().__init__()
         self.model = model
+        self.checked = checked
+        self.max_scale = max(model.config.position_scale or (1.0,))
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
         self.noise_factor = step_noise_factor(model.config.pred_len, correlation) if correlation else None
@@ -51,7 +60,8 @@ class EndToEnd(nn.Module):
         last = local[:, -1][None]  # (1, N, 2)
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
-            return path.double() + origin
+            path = path.double() + origin
+            return (path, self._check(positions, path)) if self.checked else path
         normal = normal.expand(normal.shape[0], raw.shape[0], raw.shape[1], 2)  # (K, T, N, 2)
         if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
             offsets = position_gaussians(raw).transform(normal[:, :1].expand_as(normal))  # (K, T, N, 2)
@@ -62,7 +72,18 @@ class EndToEnd(nn.Module):
         samples = (last[None] + offsets).transpose(1, 2)
         if self.sample_spread is not None:
             samples = path + self.sample_spread * (samples - path)
-        return path.double() + origin, samples.double() + origin, raw
+        outputs = (path.double() + origin, samples.double() + origin, raw)
+        return (*outputs, self._check(positions, *outputs)) if self.checked else outputs
+
+    def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: torch.Tensor | None = None,
+               raw: torch.Tensor | None = None) -> torch.Tensor:
+        total = lambda x: x.double().reshape(1, -1).sum(1)  # noqa: E731  # (1,): the exporter casts 0-d sums to float
+        check = total(positions) + total(path)
+        if samples is not None and raw is not None:
+            # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once
+            spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp()) ** 2 * self.max_scale
+            check = check + total(samples) + total(raw) + torch.where(spread < COVARIANCE_LIMIT, 0.0, math.inf).double()
+        return check.reshape(())
 
 
 class NetworkOnly(nn.Module):
@@ -90,16 +111,17 @@ def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: lis
 
 def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
     """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples); ``positions`` and
-    the returned paths are float64 world coordinates (see ``EndToEnd``)."""
+    the returned paths are float64 world coordinates, the last output is ``check`` (see ``EndToEnd``)."""
     config = model.config
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
         args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
         axes = {"positions": {0: "N"}, "normal": {0: "K", 1: "T_normal", 2: "N_normal"}, "path": {0: "N"},
                 "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
-        return _export(EndToEnd(model), args, path, ["positions", "normal"], ["path", "samples", "raw"], axes)
+        return _export(EndToEnd(model, checked=True), args, path, ["positions", "normal"],
+                       ["path", "samples", "raw", "check"], axes)
     axes = {"positions": {0: "N"}, "path": {0: "N"}}
-    return _export(EndToEnd(model), (positions,), path, ["positions"], ["path"], axes)
+    return _export(EndToEnd(model, checked=True), (positions,), path, ["positions"], ["path", "check"], axes)
 
 
 def export_network_onnx(model: AttentionalGCNN, path: str | os.PathLike) -> Path:
@@ -107,6 +129,13 @@ def export_network_onnx(model: AttentionalGCNN, path: str | os.PathLike) -> Path
     nodes, adjacency = torch.randn(1, 2, model.config.obs_len, 3), torch.rand(1, model.config.obs_len, 3, 3)
     axes = {"nodes": {3: "N"}, "adjacency": {2: "N", 3: "N"}, "raw": {2: "N"}}
     return _export(NetworkOnly(model), (nodes, adjacency), path, ["nodes", "adjacency"], ["raw"], axes)
+
+
+def _feed(array: np.ndarray, dtype: type) -> np.ndarray:
+    """``array`` as a C-contiguous array of ``dtype``, itself when it is one already (no numpy call)."""
+    if type(array) is np.ndarray and array.dtype == dtype and array.flags.c_contiguous:
+        return array
+    return np.ascontiguousarray(array, dtype=dtype)
 
 
 class OnnxForecaster:
@@ -121,12 +150,20 @@ class OnnxForecaster:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.probabilistic = len(self.session.get_inputs()) == 2
+        self.checked = self.session.get_outputs()[-1].name == "check"  # files exported before it have none
 
     def run(self, positions: np.ndarray, normal: np.ndarray | None = None) -> list[np.ndarray]:
-        feeds = {"positions": np.ascontiguousarray(positions, dtype=np.float64)}
+        """``path`` [, ``samples``, ``raw``] of a scene (see ``EndToEnd``)."""
+        return self.run_checked(positions, normal)[0]
+
+    def run_checked(self, positions: np.ndarray, normal: np.ndarray | None = None
+                    ) -> tuple[list[np.ndarray], float | None]:
+        """The outputs of ``run`` and the file's ``check`` (None when it has none)."""
+        feeds = {"positions": _feed(positions, np.float64)}
         if self.probabilistic:
             if normal is None:
                 raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2) "
                                  "or a shape that broadcasts to it")
-            feeds["normal"] = np.ascontiguousarray(normal, dtype=np.float32)
-        return self.session.run(None, feeds)
+            feeds["normal"] = _feed(normal, np.float32)
+        outputs = self.session.run(None, feeds)
+        return (outputs[:-1], float(outputs[-1])) if self.checked else (outputs, None)

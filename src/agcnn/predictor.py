@@ -6,8 +6,10 @@ eager, or ONNX Runtime on the exported file (faster on a vehicle CPU).
 
 The ONNX Runtime path calls no PyTorch per call: its standard normals come from numpy
 (``NumpyGenerator``, ``numpy_normal``), inputs are converted once (a float64 array is used as
-given), validation is one sum when the input is finite, and per-track results are built only
-when read (``Forecasts``). The ``qmc`` sampler draws with PyTorch on either backend.
+given), the finiteness of the input and of the whole forecast is one number the graph computes
+(``EndToEnd``'s ``check``; each number is tested only when it is not finite), and per-track
+results are built only when read (``Forecasts``). The ``qmc`` sampler draws with PyTorch on
+either backend.
 
 Guarantees: inputs must be real, finite numbers of the documented shape (``InputError``
 otherwise); a forecast that is not finite is never returned (``NonFiniteForecastError`` from
@@ -29,13 +31,12 @@ import numpy as np
 import torch
 
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
-from .export import EndToEnd, OnnxForecaster, export_onnx
+from .export import COVARIANCE_LIMIT, EndToEnd, OnnxForecaster, export_onnx
 from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
 from .model import AttentionalGCNN
 
 BACKENDS = ("torch", "onnx")
 NOISE = ("torch", "numpy")  # where the standard normals come from (``Predictor(noise=...)``)
-COVARIANCE_LIMIT = 1e37  # m², safely inside float32 (3.4e38): larger covariance bounds count as not finite
 DEFAULT_TIME_STEP = 0.4  # seconds per model step of the ETH/UCY models, for checkpoints without "time_step"
 
 
@@ -176,10 +177,7 @@ class Prediction:
         The covariances are not computed for this: every entry of a step or position covariance is at
         most (Σ_t max σ_t)² times the largest ``position_scale`` (|ρ| ≤ 1, AR(1) weights ≤ 1), so a bound
         below ``COVARIANCE_LIMIT`` proves them finite in float32; a forecast above it counts as not finite.
-        A few sums decide the usual case, every pedestrian finite; the per-pedestrian tests run otherwise.
         """
-        if self._surely_finite():
-            return np.ones(len(self.point), dtype=bool)
         ok = np.isfinite(self.point).all(axis=(1, 2))
         if self.samples is not None:
             ok &= np.isfinite(self.samples).all(axis=(0, 2, 3))
@@ -189,19 +187,6 @@ class Prediction:
                 spread = np.exp(self.raw[..., 2:4].astype(np.float64)).max(-1).sum(0) ** 2  # (N,)
                 ok &= spread * max(self.position_scale or (1.0,)) < COVARIANCE_LIMIT
         return ok
-
-    def _surely_finite(self) -> bool:
-        """True when every pedestrian passes ``finite``, shown by whole-array sums (NaN and inf reach a sum)
-        and the covariance bound of the largest step spreads of the scene; False: not shown this way."""
-        total = self.point.sum()
-        if self.samples is not None:
-            total += self.samples.sum()
-        if self.raw is not None:
-            total += self.raw.sum(dtype=np.float64)
-            spread = np.exp(self.raw[..., 2:4].max(axis=(1, 2)), dtype=np.float64).sum() ** 2  # ≥ every pedestrian's
-            if not spread * max(self.position_scale or (1.0,)) < COVARIANCE_LIMIT:
-                return False
-        return math.isfinite(total)
 
     def track(self, index: int, timestamps: np.ndarray | None = None, coasted: bool = False) -> Prediction:
         """The part of a scene prediction that belongs to pedestrian ``index`` (its covariances are its rows
@@ -356,7 +341,7 @@ class Predictor:
         if self._time_step == 0:
             raise ValueError("time_step must be positive")
         self.max_gap = float(max_gap)
-        self._end_to_end = EndToEnd(self.model)
+        self._end_to_end = EndToEnd(self.model, checked=True)
         self._onnx: OnnxForecaster | None = None
         if backend == "onnx":
             if onnx_path is None:
@@ -391,21 +376,23 @@ class Predictor:
                                 self._design)
         return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator)
 
-    def _forecast(self, histories: np.ndarray) -> Prediction:
-        """The forecast of validated float64 histories (N, T_obs, 2), not yet checked for finiteness."""
+    def _forecast(self, histories: np.ndarray) -> tuple[Prediction, bool]:
+        """The forecast of float64 histories (N, T_obs, 2), and whether the graph's ``check`` shows every number
+        of them and of the forecast finite (False: not shown; the caller tests each number)."""
         normal = self._normal(len(histories)) if self.probabilistic else None
         if self._onnx is not None:
-            outputs = self._onnx.run(histories, None if normal is None else np.asarray(normal))
+            outputs, check = self._onnx.run_checked(histories, None if normal is None else np.asarray(normal))
         else:
             positions = torch.from_numpy(histories if histories.flags.writeable else histories.copy())
             with torch.inference_mode():
-                result = self._end_to_end(positions, None if normal is None else torch.as_tensor(normal))
-            outputs = [t.numpy() for t in (result if normal is not None else (result,))]
+                *result, check_tensor = self._end_to_end(positions, None if normal is None else torch.as_tensor(normal))
+            outputs, check = [t.numpy() for t in result], float(check_tensor)
+        shown = check is not None and math.isfinite(check)
         if not self.probabilistic:
-            return Prediction(point=outputs[0])
+            return Prediction(point=outputs[0]), shown
         point, samples, raw = outputs
         return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation,
-                          position_scale=self.config.position_scale, uncertainty=self.config.uncertainty)
+                          position_scale=self.config.position_scale, uncertainty=self.config.uncertainty), shown
 
     def predict(self, histories: np.ndarray | torch.Tensor) -> Prediction:
         """Forecast one scene from (N, T_obs, 2) absolute observed positions (world frame, any origin).
@@ -418,9 +405,13 @@ class Predictor:
             raise InputError(f"histories must be (N, {self.config.obs_len}, 2), got {array.shape}")
         if array.shape[0] == 0:
             raise InputError("histories holds no pedestrian")
-        if not all_finite(array):
+        if self._onnx is None and not all_finite(array):  # before the PyTorch graph (large crowds: a k-d tree)
             raise InputError("histories contain non-finite positions")
-        prediction = self._forecast(array)
+        prediction, shown_finite = self._forecast(array)
+        if shown_finite:
+            return prediction
+        if not all_finite(array):  # ONNX Runtime ran on it harmlessly; its check says which case this is
+            raise InputError("histories contain non-finite positions")
         bad = np.nonzero(~prediction.finite())[0]
         if len(bad):
             raise NonFiniteForecastError(
@@ -523,14 +514,14 @@ class Predictor:
             return Forecasts(stamps)
         generator = self.generator.get_state()
         try:
-            scene = self._forecast(histories)
+            scene, shown_finite = self._forecast(histories)
         except BaseException:
             self.generator.set_state(generator)  # type: ignore[arg-type]  # the draws too: a retry gives the same
             raise
-        finite = scene.finite()
+        finite = None if shown_finite else scene.finite()
         self._state = state
         ids = [state.ids[row] for row in ready.tolist()]
-        if finite.all():
+        if finite is None or finite.all():
             return Forecasts(stamps, scene, tuple(ids), coasted=coasted)
         rows = np.flatnonzero(finite)
         return Forecasts(stamps, scene, tuple(ids[i] for i in rows.tolist()), rows, coasted,
