@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -339,10 +340,13 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
 
     The setting of each head is chosen among ``settings`` on validation, trained on all the data; the single-
     dataset models use the chosen one. Sampled baselines get their spread on the training source's validation.
-    ``ship``: a folder to write the chosen all-data models into (``SHIPPED`` names, time_step 0.1 s).
+    ``epochs`` is the all-data models'; a single dataset's model takes as many optimiser steps (more epochs over
+    its fewer batches), so a small dataset is not also trained less. ``ship``: a folder to write the chosen
+    all-data models into (``SHIPPED`` names, time_step 0.1 s).
     """
     from .data import load_split
     from .evaluate import baseline_forecaster, evaluate, fit_baseline_scale, network_forecaster
+    from .train import TrainConfig
 
     folders = dataset_folders(root, datasets)
     sources = dict(folders)
@@ -361,6 +365,9 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
             rows.append({"method": name, "trained_on": source, "scale": scale, "val_bon_ped_ade_plus_fde": fit,
                          "tests": {t: evaluate(forecaster, s, seeds=seeds) for t, s in tests.items()}})
     largest = ALL if ALL in sources else next(iter(sources))
+    batches = {s: math.ceil(min(len(load[s]("train")), limit_scenes or math.inf) / TrainConfig().batch_size)
+               for s in sources}
+    epochs_of = {s: max(1, round(epochs * batches[largest] / batches[s])) for s in sources}
     selection, shipped = {}, {}
     for head in CROSS_HEADS:
         trained = {s: _cross_model(sources[largest].parent, sources[largest].name, head, s, out_dir, epochs, seed,
@@ -373,11 +380,12 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
         models = {largest: trained[chosen]}
         for source, folder in sources.items():
             if source not in models:
-                models[source] = _cross_model(folder.parent, folder.name, head, chosen, out_dir, epochs, seed,
-                                              limit_scenes)
+                models[source] = _cross_model(folder.parent, folder.name, head, chosen, out_dir,
+                                              epochs_of[source], seed, limit_scenes)
         for source in sources:
             model, blob = models[source]
-            rows.append({"method": head, "trained_on": source, "setting": chosen, "best_epoch": blob["epoch"],
+            rows.append({"method": head, "trained_on": source, "setting": chosen, "epochs": epochs_of[source],
+                         "best_epoch": blob["epoch"],
                          "tests": {t: evaluate(network_forecaster(model), s, seeds=seeds) for t, s in tests.items()}})
         shipped[head] = models[largest]
     results = {"datasets": list(folders), "sources": {s: list(folders) if s == ALL else [s] for s in sources},

@@ -560,8 +560,7 @@ def format_labelling(results: dict) -> str:
 
 CROSS_LABELS = {  # methods of the cross-dataset table, in table order
     "linear": "Linear", "cv": "Constant velocity",
-    "cv-sampled": "Constant velocity, velocity axes scaled (σ on validation)",
-    "cv-spread": "Constant velocity, observed speed spread (scale on validation)",
+    "cv-sampled": "Constant velocity, velocity axes scaled", "cv-spread": "Constant velocity, observed speed spread",
     "deterministic": "Ours, deterministic", "probabilistic": "Ours, probabilistic (μ path)",
 }
 POINT_METHODS = ("linear", "cv", "deterministic", "probabilistic")  # the single-path table's rows
@@ -594,18 +593,19 @@ def format_cross(results: dict) -> str:
                  for t, m in r["tests"].items()]
         lines.append(f"| {CROSS_LABELS[r['method']]} | {_trained_on(results, r['trained_on'])} | "
                      + " | ".join(cells) + " |")
-    k = "20"
-    lines += ["", f"| sampled: best of {k} per pedestrian / per scene, position NLL, 2σ coverage over the steps % "
+    lines += ["", "| sampled: best of 20 per pedestrian / per scene, position NLL, 2σ coverage over the steps % "
               "(nominal 86.5) | trained on | " + " | ".join(f"test: {t}" for t in tests) + " |",
               "|---|---|" + "---|" * len(tests)]
     for r in _cross_rows(results, ("cv-sampled", "cv-spread", "probabilistic")):
+        label = "Ours, probabilistic (20 samples)" if r["method"] == "probabilistic" else \
+            f"{CROSS_LABELS[r['method']]} ({'σ' if r['method'] == 'cv-sampled' else 'scale'} {r['scale']:g} on validation)"
         cells = []
         for m in r["tests"].values():
             cell = f"{m['bon_ped_ade']:.3f}/{m['bon_ped_fde']:.3f} / {m['bon_scene_ade']:.3f}/{m['bon_scene_fde']:.3f}"
             if "position_nll" in m:
                 cell += f", NLL {m['position_nll']:.2f}, 2σ {_coverage_range(m, pred_len)}"
             cells.append(cell)
-        lines.append(f"| {CROSS_LABELS[r['method']]} | {_trained_on(results, r['trained_on'])} | "
+        lines.append(f"| {label} | {_trained_on(results, r['trained_on'])} | "
                      + " | ".join(cells) + " |")
     heads = list(results["selection"])
     lines += ["", "| validation (trained on " + _trained_on(results, results["selection"][heads[0]]["trained_on"])
