@@ -79,7 +79,8 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
 
 
 def plot_latency(results: dict, path: Path) -> None:
-    """Log-log latency versus N, one line per (graph, backend)."""
+    """Log-log latency (median CPU time per call: robust to other jobs on the machine) versus N, one line per
+    (graph, backend)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,10 +89,10 @@ def plot_latency(results: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5, 3.4))
     for graph, backend in sorted({(r["graph"], r["backend"]) for r in results["rows"]}):
         rows = [r for r in results["rows"] if (r["graph"], r["backend"]) == (graph, backend)]
-        ax.loglog([r["pedestrians"] for r in rows], [r["median_ms"] for r in rows], "o-" if graph == "sparse" else "s--",
+        ax.loglog([r["pedestrians"] for r in rows], [r["cpu_median_ms"] for r in rows], "o-" if graph == "sparse" else "s--",
                   label=f"{graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'}", markersize=3)
     ax.set_xlabel("pedestrians N")
-    ax.set_ylabel(f"Predictor.predict, ms ({results['samples']} samples)")
+    ax.set_ylabel(f"Predictor.predict, CPU ms ({results['samples']} samples)")
     ax.set_title(f"end-to-end latency, one thread (sparse k = {results['neighbours']})", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
@@ -136,10 +137,11 @@ def format_scaling(scaling: dict, change: dict) -> str:
     sizes = sorted({r["pedestrians"] for r in scaling["rows"]})
     runs = sorted({(r["graph"], r["backend"]) for r in scaling["rows"]}, reverse=True)
     cell = {(r["graph"], r["backend"], r["pedestrians"]): r for r in scaling["rows"]}
-    lines = ["| end-to-end, ms (peak RSS MiB) | " + " | ".join(f"N={n:,}" for n in sizes) + " |",
+    lines = ["| end-to-end, CPU ms / wall ms (process peak RSS so far, MiB) | " + " | ".join(f"N={n:,}" for n in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for graph, backend in runs:
-        values = [f"{cell[graph, backend, n]['median_ms']:.1f} ({cell[graph, backend, n]['peak_rss_mib']:.0f})"
+        values = [f"{cell[graph, backend, n]['cpu_median_ms']:.1f} / {cell[graph, backend, n]['median_ms']:.1f} "
+                  f"({cell[graph, backend, n]['peak_rss_mib']:.0f})"
                   if (graph, backend, n) in cell else "–" for n in sizes]
         lines.append(f"| {graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} | " + " | ".join(values) + " |")
     ks = change["neighbours"]
