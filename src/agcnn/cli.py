@@ -543,7 +543,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "under --data or paths holding train/ val/ test/ (e.g. what 'agcnn label' wrote)")
     p.add_argument("--ship", action="store_true", help="on-vehicle-cross: write the chosen models trained on all "
                                                         "datasets into the package's pretrained/ (onvehicle-<head>)")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=150, help="training epochs of every model")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=150,
+                   help="training epochs of every model (on-vehicle-cross: of the all-data models; a single "
+                        "dataset's take as many optimiser steps)")
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
     p.add_argument("--json", help="None: results/on_vehicle.json or results/velocity_window.json")
