@@ -171,3 +171,21 @@ def test_end_to_end_path_samples_and_evaluator_agree_for_the_heading_variant():
     expected = (local[0, :, -1][None, None] + offsets).transpose(1, 2).double() + obs[:, -1].mean(0)
     assert torch.allclose(samples, expected, atol=1e-4)
     assert torch.allclose(path, samples.mean(0), atol=0.5)  # the design is centred on the μ path
+
+
+@pytest.mark.parametrize("head", ["probabilistic", "deterministic"])
+def test_speed_units_make_a_lone_walker_scale_equivariant(head):
+    """With speed_floor, a walker twice as fast (above the floor) gets exactly twice the forecast; without, not."""
+    t = torch.arange(8.0)[:, None]
+    wobble = 0.03 * torch.randn(8, 2, generator=torch.Generator().manual_seed(4))
+    obs = (torch.tensor([1.0, -2.0]) + torch.tensor([0.5, 0.2]) * t + wobble)[None, None]  # one walker: no graph
+    assert float((obs[0, 0, -1] - obs[0, 0, -2]).norm()) > 0.2
+    for floor, equivariant in ((0.2, True), (None, False)):
+        model = _trained_like(ModelConfig(**{**HEADING.to_dict(), "head": head, "speed_floor": floor}))
+        with torch.inference_mode():
+            mean, cov = position_moments(run_network(model, obs, None), model.config)
+            mean2, cov2 = position_moments(run_network(model, 2 * obs, None), model.config)
+        same = torch.allclose(mean2, 2 * mean, rtol=1e-4, atol=1e-5)
+        if head == "probabilistic":
+            same = same and torch.allclose(cov2, 4 * cov, rtol=1e-3, atol=1e-6)
+        assert same == equivariant, floor

@@ -402,12 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(p)
     p.add_argument("--splits", type=_splits, default="zara1", help="comma list or 'all'")
     p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic", help="output head")
-    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading", "heading-stgcnn"],
+    p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading", "heading-stgcnn",
+                                         "heading-speed"],
                    default="agcnn",
                    help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
                         "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation); "
                         "heading: own-frame pedestrians, position Gaussians, quantized joint samples (README); "
-                        "heading-stgcnn: the same with the Social-STGCNN kernel")
+                        "heading-stgcnn: the same with the Social-STGCNN kernel; heading-speed: motion in units "
+                        "of each walker's own speed")
     p.add_argument("--width", type=_number(int, 5), default=None,
                    help="ST-GCNN channels (None: the variant's; the paper's 5)")
     p.add_argument("--velocity-estimate", choices=["last", "lsq"], default=None,

@@ -59,6 +59,10 @@ class ModelConfig:
     # are exactly the samples')
     uncertainty: str = "steps"
     width: int = OUT_CHANNELS  # ST-GCNN channels; above 5 a linear map per step and pedestrian gives the 5 outputs
+    # with frame "heading": also measure each pedestrian's motion in units of its own speed (at least speed_floor
+    # meters per step), so means and spreads scale with the walking pace: a crowd walking twice as fast gets twice
+    # the forecast (exactly so for a lone walker); None: meters
+    speed_floor: float | None = None
     sampler: str = "mc"  # probabilistic head: how its samples are drawn unless the caller says (gaussian.SAMPLERS)
     # probabilistic head: AR(1) correlation of the sampling noise across steps, fit on validation after
     # training (gaussian.correlate_steps; 0: independent steps, as Social-STGCNN samples); not a weight
@@ -73,6 +77,8 @@ class ModelConfig:
                               ("sampler", SAMPLERS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if self.speed_floor is not None and (self.frame != "heading" or not 0 < self.speed_floor < math.inf):
+            raise ValueError(f"speed_floor needs frame 'heading' and a positive number, got {self.speed_floor!r}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < OUT_CHANNELS:
             raise ValueError(f"width must be an integer of at least {OUT_CHANNELS}, got {self.width!r}")
         # a checkpoint's config comes from a file: a bad field must fail here, naming it, not in a Cholesky later
@@ -247,10 +253,14 @@ class AttentionalGCNN(nn.Module):
         batch, _, _, count = nodes.shape
         mask4 = None if mask is None else mask[:, None, None, :].to(nodes.dtype)
         velocity = observed_velocity(nodes, config.velocity_estimate)  # (B, N, 2)
+        unit = None  # meters per model unit, (B, N), with speed_floor
         if config.frame == "heading":
             cos, sin = heading(velocity)
             nodes = rotate(nodes.permute(0, 2, 3, 1), cos[:, None], -sin[:, None]).permute(0, 3, 1, 2)
             velocity = torch.stack([velocity.norm(dim=-1), torch.zeros_like(cos)], dim=-1)
+            if config.speed_floor is not None:
+                unit = velocity[..., 0].clamp(min=config.speed_floor)
+                nodes, velocity = nodes / unit[:, None, None], velocity / unit[..., None]
         h = self.stgcnn(nodes, adjacency, mask4)  # (B, C, T_obs, N)
         if config.layout == "reference":
             u = self.txpcnn(h.reshape(batch, config.obs_len, -1, count), mask4)
@@ -264,6 +274,9 @@ class AttentionalGCNN(nn.Module):
             mean = mean + velocity[:, None]
         if config.uncertainty == "positions":
             spread = torch.cat([spread[..., :2] + self.horizon_log, spread[..., 2:]], dim=-1)
+        if unit is not None:  # back to meters: means and standard deviations scale, correlations do not
+            mean = mean * unit[:, None, :, None]
+            spread = torch.cat([spread[..., :2] + unit.log()[:, None, :, None], spread[..., 2:]], dim=-1)
         raw = torch.cat([mean, spread], dim=-1)
         if config.frame == "heading":
             if config.head == "deterministic":  # only the path is trained: rotate it, leave the rest

@@ -27,12 +27,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
                 "width": 16},
 }
 VARIANTS["heading-stgcnn"] = {**VARIANTS["heading"], "graph_kernel": "stgcnn"}  # NPA vs the kernel, same recipe
+VARIANTS["heading-speed"] = {**VARIANTS["heading"], "speed_floor": 0.2}  # motion in units of the walker's own pace
 # training recipe of a variant where it is not the paper's (150 epochs, SGD 0.01 / Adam 0.0015, constant), per head
 TRAINING: dict[str, dict[str, dict[str, Any]]] = {
     "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine", "epochs": 60},
                 "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine", "epochs": 60}},
 }
-TRAINING["heading-stgcnn"] = TRAINING["heading"]
+TRAINING["heading-stgcnn"] = TRAINING["heading-speed"] = TRAINING["heading"]
 
 
 def model_name(head: str, variant: str = "agcnn", nll_on: str = "steps") -> str:

@@ -45,6 +45,8 @@ LABELS = {
     "heading-probabilistic": "Ours, heading frame, position Gaussians, quantized joint samples",
     "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians, random samples",
     "heading-deterministic": "Ours, deterministic, heading frame",
+    "heading-speed-probabilistic": "Ours, heading frame in units of the walker's speed, quantized joint samples",
+    "heading-speed-probabilistic" + "-mc": "Ours, heading frame in units of the walker's speed, random samples",
     "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians, quantized samples",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
