@@ -77,12 +77,13 @@ class EndToEnd(nn.Module):
 
     def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: torch.Tensor | None = None,
                raw: torch.Tensor | None = None) -> torch.Tensor:
-        total = lambda x: x.double().reshape(1, -1).sum(1)  # noqa: E731  # (1,): the exporter casts 0-d sums to float
+        total = lambda x: x.reshape(1, -1).sum(1)  # noqa: E731  # (1,): the exporter casts 0-d float64 sums to float32
         check = total(positions) + total(path)
         if samples is not None and raw is not None:
             # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once
             spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp()) ** 2 * self.max_scale
-            check = check + total(samples) + total(raw) + torch.where(spread < COVARIANCE_LIMIT, 0.0, math.inf).double()
+            bound = torch.where(spread < COVARIANCE_LIMIT, 0.0, math.inf).double()
+            check = check + total(samples) + total(raw.double()) + bound
         return check.reshape(())
 
 
