@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from agcnn.data import DataError
 from agcnn.labelling.tracking import Tracker, TrackerConfig
-from agcnn.labelling.world import PoseTrack, fill_gaps, subsample, to_world
+from agcnn.labelling.world import PoseTrack, fill_gaps, smooth, subsample, to_world
 
 
 def run(tracker: Tracker, detections: list[np.ndarray], dt: float = 0.1) -> list[np.ndarray]:
@@ -75,6 +75,20 @@ def test_fill_gaps_interpolates_short_gaps_and_splits_long_ones():
     np.testing.assert_allclose(first[2:4, 2:4], [[2.0, 2 / 3], [3.0, 4 / 3]])
     assert filled[filled[:, 1] == 2][:, 0].tolist() == [10, 11]
     assert subsample(filled, 4)[:, 0].tolist() == [0, 4]
+
+
+def test_smoothing_keeps_a_quadratic_path_and_removes_noise():
+    frames = np.arange(30.0)
+    path = np.column_stack([0.14 * frames, 0.002 * frames**2])
+    noisy = path + np.random.default_rng(0).normal(0, 0.03, path.shape)
+    rows = np.concatenate([np.column_stack([frames, np.full(30, 2), noisy]),
+                           np.column_stack([frames[:5], np.full(5, 1), path[:5]])])  # too short: unchanged
+    out = smooth(rows, window=9)
+    np.testing.assert_allclose(smooth(np.column_stack([frames, np.full(30, 2), path]), 9)[:, 2:4], path, atol=1e-9)
+    long = out[out[:, 1] == 2]
+    rms = lambda error: np.sqrt(np.mean(error**2))  # noqa: E731
+    assert rms(long[:, 2:4] - path) < 0.7 * rms(noisy - path)
+    np.testing.assert_allclose(out[out[:, 1] == 1][:, 2:4], path[:5])
 
 
 def test_pose_interpolation_linear_position_and_slerp_yaw():

@@ -22,7 +22,7 @@ from .projection import ground_points, in_boxes, project
 from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
 from .sync import nearest
 from .tracking import Tracker, TrackerConfig
-from .world import fill_gaps, to_world
+from .world import fill_gaps, smooth, to_world
 
 CLASSIFIERS = ("cnn", "geometric", "none")
 # times are offsets from LabelResult.first_ns (exact in float64 for 100 days of log)
@@ -44,6 +44,7 @@ class LabelConfig:
     threshold: float = 0.5  # pedestrian probability of the CNN
     surface_offset: float | None = None  # m from the visible surface to the body centre; None: the classifier file's
     max_gap: int = 3  # longest gap of sweeps filled by linear interpolation (G)
+    smooth_window: int = 9  # sweeps of the Savitzky–Golay smoothing of every track (0: off)
     lidar_search: float = 1.0  # m around a confirmed track with no box this sweep searched for its cluster (0: off)
     rate_hz: float = 10.0  # lidar rate: frame numbers are time × rate
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
@@ -268,6 +269,7 @@ class Labeller:
     def result(self, seconds: float, cpu_seconds: float) -> LabelResult:
         tracked = self.tracker.rows()
         rows, interpolated, tracks = fill_gaps(tracked[:, :4], self.config.max_gap)
+        rows = smooth(rows, self.config.smooth_window)
         detections = np.concatenate(self.detections) if self.detections else np.zeros((0, len(DETECTION_COLUMNS)))
         counts = {**self.counts, "detections_used": len(detections), "rejected": len(self.rejected),
                   "tracks": tracks, "interpolated_points": interpolated, "track_points": len(rows)}

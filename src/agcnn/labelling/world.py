@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
+from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..data import DataError
@@ -65,6 +67,22 @@ def fill_gaps(rows: np.ndarray, max_gap: int) -> tuple[np.ndarray, int, int]:
     grid[at, track_index] = rows[:, 2:4]
     visible[at, track_index] = True
     return build_tracks(grid, visible, max_gap, first_frame=first)
+
+
+def smooth(rows: np.ndarray, window: int, order: int = 2) -> np.ndarray:
+    """Rows (frame, track id, x, y) of continuous tracks with each track's positions smoothed by a
+    Savitzky–Golay filter (a local polynomial of ``order`` over ``window`` frames): offline, the frames
+    after a position are known too. Tracks shorter than the window are kept as they are."""
+    out = rows.copy()
+    if window <= order:
+        return out
+    order_rows = np.lexsort((rows[:, 0], rows[:, 1]))
+    out = out[order_rows]
+    starts = np.flatnonzero(np.r_[True, np.diff(out[:, 1]) != 0, True])
+    for begin, end in pairwise(starts):  # once per track, not per frame
+        if end - begin >= window:
+            out[begin:end, 2:4] = savgol_filter(out[begin:end, 2:4], window, order, axis=0)
+    return out
 
 
 def subsample(rows: np.ndarray, every: int) -> np.ndarray:
