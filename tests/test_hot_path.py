@@ -192,7 +192,8 @@ def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_sti
     normal = np.random.default_rng(0).standard_normal((20, 12, 3, 2)).astype(np.float32)
     session = OnnxForecaster(export_onnx(model, tmp_path / "new.onnx"))
     (path, samples, raw), check = session.run_checked(WALKERS, normal)
-    expected = WALKERS.sum() + path.sum() + samples.sum() + raw.astype(np.float64).sum()
+    spread = np.exp(raw[..., 2:4].astype(np.float64)).max(axis=(1, 2)).sum()  # Σ_t max σ_t
+    expected = WALKERS.sum() + path.sum() + samples.sum() + raw.astype(np.float64).sum() + math.log(1e37**0.5 - spread)
     assert session.checked and check == pytest.approx(expected, rel=1e-9, abs=1e-6)
     jump = WALKERS.copy()
     jump[0, -1, 0] += 1e5  # its covariance overflows: the bound makes the check infinite

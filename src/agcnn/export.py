@@ -33,8 +33,8 @@ class EndToEnd(nn.Module):
     Gaussian parameters;
     ``checked=True`` (the exported file, ``Predictor``): and last ``check``, a float64 scalar that is finite
     when every number of the input and the outputs is finite and the covariance bound of ``Prediction.finite``
-    holds for the whole scene: one sum, which NaN and inf reach (it may also overflow from huge finite
-    numbers; the caller then tests each number).
+    holds for the whole scene: the sum of every number, which NaN and inf reach (it may also overflow from huge
+    finite numbers; the caller then tests each number), plus a log that is finite exactly when the bound holds.
 
     The scene is re-centred on ``scene_origin`` in float64 before anything becomes float32, and the origin is
     added back in float64: UTM-sized coordinates (10⁶ m, float32 spacing 0.5 m) keep their centimetres.
@@ -44,7 +44,7 @@ class EndToEnd(nn.Module):
         super().__init__()
         self.model = model
         self.checked = checked
-        self.max_scale = max(model.config.position_scale or (1.0,))
+        self.spread_limit = math.sqrt(COVARIANCE_LIMIT / max(model.config.position_scale or (1.0,)))  # on Σ_t max σ_t
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
         self.noise_factor = step_noise_factor(model.config.pred_len, correlation) if correlation else None
@@ -77,13 +77,14 @@ class EndToEnd(nn.Module):
 
     def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: torch.Tensor | None = None,
                raw: torch.Tensor | None = None) -> torch.Tensor:
-        total = lambda x: x.reshape(1, -1).sum(1)  # noqa: E731  # (1,): the exporter casts 0-d float64 sums to float32
+        # sums kept 1-element, not 0-d: the TorchScript exporter casts 0-d float64 arithmetic to float32
+        total = lambda x: x.sum(dim=tuple(range(x.dim())), keepdim=True)  # noqa: E731
         check = total(positions) + total(path)
         if samples is not None and raw is not None:
-            # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once
-            spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp()) ** 2 * self.max_scale
-            bound = torch.where(spread < COVARIANCE_LIMIT, 0.0, math.inf).double()
-            check = check + total(samples) + total(raw.double()) + bound
+            # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once;
+            # the log is finite exactly when the bound holds (NaN above it, or for a NaN spread)
+            spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp())
+            check = check + total(samples) + total(raw.double()) + (self.spread_limit - spread).log()
         return check.reshape(())
 
 
