@@ -96,8 +96,9 @@ def test_onnx_predict_and_update_call_no_pytorch(config):
     assert set(predictor.update(3.2, {"w0": (3.2, 0.0)})) == {"w0", "w1", "w2"}  # the others coasted
 
 
-@pytest.mark.parametrize("config", [ModelConfig(step_correlation=0.7), HEADING, ModelConfig(uncertainty="positions")],
-                         ids=["ar1", "quantized", "positions-mc"])
+@pytest.mark.parametrize("config", [ModelConfig(step_correlation=0.7), HEADING, ModelConfig(uncertainty="positions"),
+                                    ModelConfig(step_correlation=0.7, sampler="quantized")],
+                         ids=["ar1", "quantized", "positions-mc", "ar1-quantized"])
 def test_onnx_samples_from_broadcast_normals_match_torch(config):
     """(K, 1, N, 2) and (K, 1, 1, 2) normals go through the ONNX file as through PyTorch."""
     model = _model(config)

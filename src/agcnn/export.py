@@ -48,6 +48,7 @@ class EndToEnd(nn.Module):
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
         self.noise_factor = step_noise_factor(model.config.pred_len, correlation) if correlation else None
+        self.step_ones = torch.ones(model.config.pred_len, 1, 1)  # (T, 1, 1): spreads a (K, 1, ·, 2) draw over the steps
         scale = model.config.position_scale  # recalibration: samples spread √scale around the μ path
         self.sample_spread = None if scale is None else torch.tensor(scale).sqrt()[:, None]  # (T, 1)
         self.eval()  # the wrapper too: exporters restore the wrapper's mode, recursively
@@ -62,12 +63,12 @@ class EndToEnd(nn.Module):
         if normal is None:
             path = path.double() + origin
             return (path, self._check(positions, path)) if self.checked else path
-        normal = normal.expand(normal.shape[0], raw.shape[0], raw.shape[1], 2)  # (K, T, N, 2)
+        # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
         if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
-            offsets = position_gaussians(raw).transform(normal[:, :1].expand_as(normal))  # (K, T, N, 2)
+            offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
         else:
-            if self.noise_factor is not None:
-                normal = apply_noise_factor(normal, self.noise_factor)
+            if self.noise_factor is not None:  # the mixing over steps needs every step's draw
+                normal = apply_noise_factor(normal * self.step_ones, self.noise_factor)
             offsets = StepGaussians.from_raw(raw).transform(normal).cumsum(1)
         samples = (last[None] + offsets).transpose(1, 2)
         if self.sample_spread is not None:
