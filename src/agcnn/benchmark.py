@@ -14,6 +14,7 @@ data have left the caches by its next call), beside the tight loop where they st
 from __future__ import annotations
 
 import functools
+import os
 import resource
 import statistics
 import tempfile
@@ -168,7 +169,8 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
                   sizes: tuple[int, ...] = (1, 4, 16, 64), num_samples: int = 20, repeats: int = 300) -> dict:
     """Everything ``agcnn benchmark`` reports; single-threaded PyTorch and ONNX Runtime."""
     torch.set_num_threads(1)
-    results: dict = {"threads": 1, "torch": torch.__version__, "models": {}}
+    results: dict = {"threads": 1, "torch": torch.__version__, "models": {},
+                     "load_average": {"start": os.getloadavg()[0]}}  # 1-minute: other jobs on the machine
     workdir = Path(tempfile.mkdtemp(prefix="agcnn-bench-"))
     for name, model in models.items():
         onnx_path = export_onnx(model, workdir / f"{name}.onnx", num_samples)
@@ -182,6 +184,7 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
             "throughput": throughput(model, throughput_scenes, num_samples),
         }
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results["load_average"]["end"] = os.getloadavg()[0]
     results["scene_split"] = {"scenes": len(scenes)}
     return results
 
@@ -227,4 +230,7 @@ def format_benchmark(results: dict) -> str:
             lines.append(_interleaved_table(sl, res["streaming"]))
         lines.append("")
     lines.append(f"Peak resident memory of the benchmark process: {results['peak_rss_mib']:.0f} MiB.")
+    if "load_average" in results:
+        load = results["load_average"]
+        lines.append(f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end.")
     return "\n".join(lines)
