@@ -15,6 +15,7 @@ from .forecast import position_gaussians, run_network
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
+FLOAT64, FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)  # native dtype objects, shared by native arrays
 COVARIANCE_LIMIT = 1e37  # m², safely inside float32 (3.4e38): larger covariance bounds count as not finite
 
 
@@ -134,9 +135,9 @@ def export_network_onnx(model: AttentionalGCNN, path: str | os.PathLike) -> Path
     return _export(NetworkOnly(model), (nodes, adjacency), path, ["nodes", "adjacency"], ["raw"], axes)
 
 
-def _feed(array: np.ndarray, dtype: type) -> np.ndarray:
+def _feed(array: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """``array`` as a C-contiguous array of ``dtype``, itself when it is one already (no numpy call)."""
-    if type(array) is np.ndarray and array.dtype == dtype and array.flags.c_contiguous:
+    if type(array) is np.ndarray and array.dtype is dtype and array.flags.c_contiguous:
         return array
     return np.ascontiguousarray(array, dtype=dtype)
 
@@ -162,11 +163,11 @@ class OnnxForecaster:
     def run_checked(self, positions: np.ndarray, normal: np.ndarray | None = None
                     ) -> tuple[list[np.ndarray], float | None]:
         """The outputs of ``run`` and the file's ``check`` (None when it has none)."""
-        feeds = {"positions": _feed(positions, np.float64)}
+        feeds = {"positions": _feed(positions, FLOAT64)}
         if self.probabilistic:
             if normal is None:
                 raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2) "
                                  "or a shape that broadcasts to it")
-            feeds["normal"] = _feed(normal, np.float32)
+            feeds["normal"] = _feed(normal, FLOAT32)
         outputs = self.session.run(None, feeds)
         return (outputs[:-1], float(outputs[-1])) if self.checked else (outputs, None)

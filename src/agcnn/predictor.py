@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
-from .export import COVARIANCE_LIMIT, EndToEnd, OnnxForecaster, export_onnx
+from .export import COVARIANCE_LIMIT, FLOAT64, EndToEnd, OnnxForecaster, export_onnx
 from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
 from .model import AttentionalGCNN
 
@@ -58,9 +58,11 @@ def real_array(value, what: str) -> np.ndarray:
             value = np.asarray(value)
         except (ValueError, TypeError) as error:
             raise InputError(f"{what} is not an array of numbers: {error}") from None
+    if value.dtype is FLOAT64:  # the usual case, decided without a numpy call
+        return value
     if value.dtype.kind not in "iuf":
         raise InputError(f"{what} must hold real numbers, got dtype {value.dtype}")
-    return value.astype(np.float64, copy=False)
+    return value.astype(np.float64)
 
 
 def all_finite(array: np.ndarray) -> bool:
