@@ -224,6 +224,9 @@ def _worst_coverage_gap(metrics: dict, pred_len: int) -> float:
     return max(abs(100 * metrics[f"coverage_2sigma@{t}"] - nominal) for t in range(1, pred_len + 1))
 
 
+# shipped models trained once, shown beside the seeded rows: the paper-style deployment default and the
+# speed-unit ablation (validation preferred the plain heading frame)
+SINGLE_SEED_ROWS = ("equivariant-probabilistic", "equivariant-deterministic", "heading-speed-probabilistic")
 SEED_COLUMNS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
                 ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"),
                 ("single path", "ade", "fde"))
@@ -235,7 +238,8 @@ def format_seed_table(*runs: dict) -> str:
     first = runs[0]
     pred_len = first["protocol"]["pred_len"]
     seeded = [m for m in LABELS if all(m in run["average"] for run in runs)]
-    single = [m for m in LABELS if m in first["average"] and m not in seeded and m in BASELINES]
+    single = [m for m in LABELS if m in first["average"] and m not in seeded
+              and (m in BASELINES or m in SINGLE_SEED_ROWS)]
     lines = ["| five-split average, test | " + " | ".join(c[0] for c in SEED_COLUMNS)
              + " | NLL of the positions | worst step's 2σ coverage gap, points |", "|---|" + "---|" * 5]
     for method in single + seeded:
@@ -245,15 +249,17 @@ def format_seed_table(*runs: dict) -> str:
         nll = _spread([v["position_nll"] for v in values]) if "position_nll" in values[0] else "–"
         gap = (_spread([_worst_coverage_gap(v, pred_len) for v in values]) if "coverage_2sigma@1" in values[0]
                else "–")
-        lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + f" | {nll} | {gap} |")
+        label = LABELS[method] + (" (seed 0 only)" if method in SINGLE_SEED_ROWS else "")
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {nll} | {gap} |")
     splits = list(first["splits"])
     lines += ["", "| single-path FDE, test | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " |",
               "|---|" + "---|" * len(splits)]
-    for method in ["cv", "linear"] + [m for m in seeded if "fde" in first["average"][m]]:
+    for method in ["cv", "linear"] + [m for m in single + seeded if m not in BASELINES and "fde" in first["average"][m]]:
         if method not in first["splits"][splits[0]]:
             continue
         pool = runs if method in seeded else runs[:1]
-        lines.append(f"| {LABELS[method]} | "
+        label = LABELS[method] + (" (seed 0 only)" if method in SINGLE_SEED_ROWS else "")
+        lines.append(f"| {label} | "
                      + " | ".join(_spread([run["splits"][s][method]["fde"] for run in pool]) for s in splits) + " |")
     lines.append(f"\n_{len(runs)} training seeds (0, 1, 2) for the heading-frame rows; the baselines have none._")
     return "\n".join(lines)
