@@ -45,6 +45,7 @@ heading: setup     ## the heading-frame variants (README, "A forecaster worth le
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant heading $(HEADING_ALPHAS) --ship
 	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --ship
 
 seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
 	for seed in 1 2; do \
