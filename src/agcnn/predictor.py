@@ -440,7 +440,7 @@ class Predictor:
         ids = list(detections)
         try:
             xy = real_array(list(detections.values()), "detections") if ids else np.zeros((0, 2))
-            ok = xy.shape == (len(ids), 2) and bool(np.isfinite(xy).all())
+            ok = xy.shape == (len(ids), 2) and all_finite(xy)
         except InputError:
             ok = False
         if not ok:  # name the first bad track (error path only)
@@ -462,7 +462,8 @@ class Predictor:
         all_ids = state.ids + new_ids
         index.update({t: len(state.ids) + i for i, t in enumerate(new_ids)})
         rows = np.array([index[t] for t in ids], dtype=np.int64)
-        history = np.concatenate([state.xy, np.full((len(new_ids), state.xy.shape[1], 2), np.nan)])
+        history = state.xy.copy() if not new_ids else np.concatenate(
+            [state.xy, np.full((len(new_ids), state.xy.shape[1], 2), np.nan)])
         column = np.full((len(all_ids), 1, 2), np.nan)
         column[rows, 0] = xy
         _, last_seen = first_and_last(state.times, history)
