@@ -89,21 +89,10 @@ def all_reduce(values: torch.Tensor) -> torch.Tensor:
 class SyncMaskedBatchNorm(MaskedBatchNorm):
     """``MaskedBatchNorm`` whose training statistics cover the real pedestrians of every rank."""
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
-            return super().forward(x, mask)
-        shape = (1, -1, 1, 1)
-        weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
-        sums = all_reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
-        count = sums[0].clamp(min=2.0)
-        mean = sums[1:] / count
-        var = all_reduce((((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3))) / count
-        with torch.no_grad():
-            self.num_batches_tracked += 1
-            self.running_mean.lerp_(mean, self.momentum)
-            self.running_var.lerp_(var * count / (count - 1), self.momentum)
-        scale = self.weight * (var + self.eps).rsqrt()
-        return (x - mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
+    def reduce(self, total: torch.Tensor) -> torch.Tensor:
+        if dist.is_initialized() and dist.get_world_size() > 1:
+            return all_reduce(total)
+        return total
 
 
 def sync_batch_norm(model: torch.nn.Module) -> torch.nn.Module:

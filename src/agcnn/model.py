@@ -121,15 +121,21 @@ class MaskedBatchNorm(nn.Module):
         self.running_var: torch.Tensor
         self.num_batches_tracked: torch.Tensor
 
+    def reduce(self, total: torch.Tensor) -> torch.Tensor:
+        """The sum of ``total`` over every process whose pedestrians share these statistics: this one alone
+        (``distributed.SyncMaskedBatchNorm`` sums over the ranks)."""
+        return total
+
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         shape = (1, -1, 1, 1)
         if not self.training:  # plain batch norm: exporters emit one op that fuses into the preceding conv
             return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                             training=False, eps=self.eps)
         weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
-        count = weight.sum().clamp(min=2.0)
-        mean = (x * weight).sum(dim=(0, 2, 3)) / count
-        var = (((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3)) / count
+        sums = self.reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
+        count = sums[0].clamp(min=2.0)
+        mean = sums[1:] / count
+        var = self.reduce((((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3))) / count
         with torch.no_grad():
             self.num_batches_tracked += 1
             self.running_mean.lerp_(mean, self.momentum)
