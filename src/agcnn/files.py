@@ -4,6 +4,7 @@ file unless asked, and always atomically (a temporary file beside the target, re
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -52,6 +53,26 @@ def atomic_output(path: Path) -> Iterator[Path]:
         os.replace(tmp, path)  # renames the link itself should one appear meanwhile: never writes through it
     except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_folder(out: Path) -> Iterator[Path]:
+    """A temporary folder beside ``out`` that replaces it (and whatever it held) only if the block succeeds;
+    on failure it is removed and ``out`` is untouched. Callers check first that ``out`` may be replaced."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield temporary
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            out.rename(old / out.name)
+            temporary.rename(out)
+            shutil.rmtree(old)
+        else:
+            temporary.rename(out)
+    except BaseException:
+        shutil.rmtree(temporary, ignore_errors=True)
         raise
 
 

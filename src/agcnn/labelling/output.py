@@ -10,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import cast
@@ -20,6 +18,7 @@ import numpy as np
 from rosbags.interfaces import ConnectionExtRosbag2
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
+from .. import files
 from ..data import PHASES
 from ..onvehicle import SPLIT_FRACTIONS
 from . import rosio
@@ -39,20 +38,8 @@ def atomic_folder(out: Path, inputs: list[Path], force: bool = False) -> Iterato
             raise ValueError(f"--out {out} overlaps the input {source}; write the labels elsewhere")
     if out.exists() and not force:
         raise ValueError(f"{out} exists; pass --force to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with files.atomic_folder(out) as temporary:
         yield temporary
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            out.rename(old / out.name)
-            temporary.rename(out)
-            shutil.rmtree(old)
-        else:
-            temporary.rename(out)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
 
 
 def phase_of(frames: np.ndarray, total: int) -> np.ndarray:

@@ -11,8 +11,6 @@ between sweeps.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 import time
 import zlib
 from dataclasses import asdict, dataclass, field, replace
@@ -22,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import PHASES
+from ..files import atomic_folder
 from ..labelling.config import Topics
 from ..onvehicle import SPLIT_FRACTIONS, _clips, _phase_of, session_offsets
 from ..vehicle import Platform, SensorConfig
@@ -190,9 +189,7 @@ def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, i
                topics: Topics | None = None, progress: bool = True) -> list[dict]:
     """Write one log at ``out`` (``single``) or one per source under ``out/<clip>/``, atomically."""
     check_output(out, inputs, force)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with atomic_folder(out) as temporary:
         summaries = []
         for source in tqdm(sources, desc="logs", unit="log", disable=not progress or single):
             log = temporary if single else temporary / source.clip
@@ -201,14 +198,4 @@ def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, i
             index = [{"log": s["source"]["clip"], **{k: s[k] for k in ("sweeps", "detections")},
                       "session": s["source"]["session"]} for s in summaries]
             (temporary / "index.json").write_text(json.dumps({"phase": sources[0].phase, "logs": index}, indent=1) + "\n")
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            out.rename(old / out.name)
-            temporary.rename(out)
-            shutil.rmtree(old)
-        else:
-            temporary.rename(out)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
     return summaries
