@@ -55,6 +55,8 @@ seeds: setup       ## the heading-frame variants with training seeds 1 and 2 →
 			--seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
 		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --seed $$seed \
+			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
 	done
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)

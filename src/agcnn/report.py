@@ -249,7 +249,7 @@ def format_seed_table(*runs: dict) -> str:
         nll = _spread([v["position_nll"] for v in values]) if "position_nll" in values[0] else "–"
         gap = (_spread([_worst_coverage_gap(v, pred_len) for v in values]) if "coverage_2sigma@1" in values[0]
                else "–")
-        label = LABELS[method] + (" (seed 0 only)" if method in SINGLE_SEED_ROWS else "")
+        label = LABELS[method] + (" (seed 0 only)" if method in single and method not in BASELINES else "")
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {nll} | {gap} |")
     splits = list(first["splits"])
     lines += ["", "| single-path FDE, test | " + " | ".join(SPLIT_LABELS.get(s, s) for s in splits) + " |",
@@ -258,7 +258,7 @@ def format_seed_table(*runs: dict) -> str:
         if method not in first["splits"][splits[0]]:
             continue
         pool = runs if method in seeded else runs[:1]
-        label = LABELS[method] + (" (seed 0 only)" if method in SINGLE_SEED_ROWS else "")
+        label = LABELS[method] + (" (seed 0 only)" if method in single and method not in BASELINES else "")
         lines.append(f"| {label} | "
                      + " | ".join(_spread([run["splits"][s][method]["fde"] for run in pool]) for s in splits) + " |")
     lines.append(f"\n_{len(runs)} training seeds (0, 1, 2) for the heading-frame rows; the baselines have none._")
