@@ -222,3 +222,30 @@ def test_download_extracts_the_official_weights_but_no_pickles(tmp_path):
     assert main(["download", "--archive", str(archive), "--out", str(tmp_path / "data"), "--anchors", str(anchors)]) == 0
     assert _snapshot(anchors).keys() == {"eth/val_best.pth", "zara1/val_best.pth"}
     assert (anchors / "zara1" / "val_best.pth").read_text() == "weights zara1"
+
+
+def test_atomic_folder_replaces_only_its_own_earlier_output(tmp_path):
+    from agcnn.files import OutputError, atomic_folder
+
+    def ours(folder):
+        return (folder / "marker.json").is_file()
+
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "mine.txt").write_text("keep me")
+    with pytest.raises(OutputError, match="not the output of an earlier run"):
+        with atomic_folder(foreign, ours):
+            pass
+    assert (foreign / "mine.txt").read_text() == "keep me"
+    out = tmp_path / "out"
+    with atomic_folder(out, ours) as folder:
+        (folder / "marker.json").write_text("{}")
+        (folder / "first.txt").write_text("1")
+    with atomic_folder(out, ours) as folder:  # an earlier run's output: replaced whole
+        (folder / "marker.json").write_text("{}")
+    assert sorted(p.name for p in out.iterdir()) == ["marker.json"]
+    with pytest.raises(RuntimeError), atomic_folder(out, ours) as folder:  # a failed run leaves it as it was
+        (folder / "half.txt").write_text("x")
+        raise RuntimeError("interrupted")
+    assert sorted(p.name for p in out.iterdir()) == ["marker.json"]
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

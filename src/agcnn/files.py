@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -57,9 +57,13 @@ def atomic_output(path: Path) -> Iterator[Path]:
 
 
 @contextmanager
-def atomic_folder(out: Path) -> Iterator[Path]:
-    """A temporary folder beside ``out`` that replaces it (and whatever it held) only if the block succeeds;
-    on failure it is removed and ``out`` is untouched. Callers check first that ``out`` may be replaced."""
+def atomic_folder(out: Path, ours: Callable[[Path], bool]) -> Iterator[Path]:
+    """A temporary folder beside ``out`` that replaces it only if the block succeeds; on failure it is removed
+    and ``out`` is untouched. An existing ``out`` is replaced only if ``ours`` recognises it as the output of
+    an earlier run of the same command (its own marker file): never a folder of the user's."""
+    if out.exists() and not (out.is_dir() and not out.is_symlink() and ours(out)):
+        raise OutputError(f"{out} exists and is not the output of an earlier run of this command; "
+                          "refusing to replace it (choose another output)")
     out.parent.mkdir(parents=True, exist_ok=True)
     temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:

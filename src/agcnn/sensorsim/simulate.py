@@ -189,7 +189,8 @@ def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, i
                topics: Topics | None = None, progress: bool = True) -> list[dict]:
     """Write one log at ``out`` (``single``) or one per source under ``out/<clip>/``, atomically."""
     check_output(out, inputs, force)
-    with atomic_folder(out) as temporary:
+    with atomic_folder(out, ours=lambda folder: (folder / "index.json").is_file()
+                       or (folder / "truth" / "meta.json").is_file()) as temporary:
         summaries = []
         for source in tqdm(sources, desc="logs", unit="log", disable=not progress or single):
             log = temporary if single else temporary / source.clip
