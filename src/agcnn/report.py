@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -364,15 +364,21 @@ def format_qmc(mc: dict, qmc: dict) -> str:
     return "\n".join(lines)
 
 
-def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
-    """Training time of every shipped model (epochs + data preparation, from its checkpoint), minutes:seconds."""
-    times: dict[str, dict[str, float]] = {}
+def _shipped_eth_ucy(models_dir: Path) -> Iterator[tuple[str, str, dict]]:
+    """(name, split, checkpoint) of every shipped ETH/UCY model ``<split>-<name>.pt``; the on-vehicle models
+    (onvehicle-<head>) have their own section."""
     for path in sorted(models_dir.glob("*.pt")):
         blob = read_checkpoint(path)
         split = blob["train_config"]["split"]
-        if split not in SPLIT_LABELS:  # the on-vehicle models (onvehicle-<head>) have their own section
-            continue
-        times.setdefault(path.stem[len(split) + 1 :], {})[split] = blob["train_seconds"]
+        if split in SPLIT_LABELS:
+            yield path.stem[len(split) + 1 :], split, blob
+
+
+def format_training(models_dir: Path = PRETRAINED_DIR) -> str:
+    """Training time of every shipped model (epochs + data preparation, from its checkpoint), minutes:seconds."""
+    times: dict[str, dict[str, float]] = {}
+    for name, split, blob in _shipped_eth_ucy(models_dir):
+        times.setdefault(name, {})[split] = blob["train_seconds"]
     splits = [s for s in SPLIT_LABELS if any(s in row for row in times.values())]
     lines = ["| model | " + " | ".join(SPLIT_LABELS[s] for s in splits) + " |", "|" + "---|" * (len(splits) + 1)]
     for name, row in times.items():
@@ -386,14 +392,11 @@ def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) 
     averaged over the five leave-one-out splits, under constant velocity's (from the velocity-window study); the
     test split plays no part in them."""
     rows: dict[str, list[dict]] = {}
-    for path in sorted(models_dir.glob("*.pt")):
-        blob = read_checkpoint(path)
-        split = blob["train_config"]["split"]
-        if split in SPLIT_LABELS:
-            val, fit = dict(blob["val"]), blob.get("step_correlation_fit")
-            if "position_nll" not in val and fit:  # older checkpoints: the NLL with the fitted step correlation
-                val["position_nll"] = fit["val_position_nll"][f"{fit['chosen']:g}"]
-            rows.setdefault(path.stem[len(split) + 1 :], []).append(val)
+    for name, _, blob in _shipped_eth_ucy(models_dir):
+        val, fit = dict(blob["val"]), blob.get("step_correlation_fit")
+        if "position_nll" not in val and fit:  # older checkpoints: the NLL with the fitted step correlation
+            val["position_nll"] = fit["val_position_nll"][f"{fit['chosen']:g}"]
+        rows.setdefault(name, []).append(val)
     lines = ["| validation, five-split average (best epoch) | ADE/FDE of the single path | NLL of the positions |",
              "|---|---|---|"]
     cv = [velocity_window["splits"][s]["val"]["1"] for s in SPLIT_LABELS]
