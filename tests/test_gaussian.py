@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from agcnn.gaussian import StepGaussians, position_covariance, position_nll, sample_displacements, standard_normal
+from agcnn.gaussian import StepGaussians, correlate_steps, position_covariance, position_nll, standard_normal
 from agcnn.losses import cde_loss, gaussian_nll_loss, gaussian_position_nll_loss
 
 
@@ -32,7 +32,7 @@ def test_nll_is_finite_for_tiny_sigma_and_extreme_rho():
 
 def test_samples_have_the_model_covariance():
     g = _gaussians(0.5, -1.0, 0.3, 0.6, 0.7)
-    samples = sample_displacements(g, 200_000, generator=torch.Generator().manual_seed(0))[:, 0]
+    samples = g.transform(standard_normal(200_000, tuple(g.mean.shape), generator=torch.Generator().manual_seed(0)))[:, 0]
     assert np.allclose(samples.mean(0).numpy(), [0.5, -1.0], atol=0.01)
     assert np.allclose(np.cov(samples.numpy().T), g.covariance()[0].numpy(), atol=0.01)
 
@@ -84,7 +84,8 @@ def test_correlated_steps_keep_each_step_and_widen_the_positions():
     assert torch.allclose(g.cholesky() @ g.cholesky().transpose(-1, -2), g.covariance())
     assert torch.equal(position_covariance(g, 0.0), g.covariance().cumsum(0))
     correlation = 0.8
-    steps = sample_displacements(g, 100_000, generator=torch.Generator().manual_seed(1), correlation=correlation)
+    normal = standard_normal(100_000, tuple(g.mean.shape), generator=torch.Generator().manual_seed(1))
+    steps = g.transform(correlate_steps(normal, correlation))
     # every step keeps its own Gaussian ...
     for t in (0, 11):
         assert np.allclose(np.cov(steps[:, t, 1].numpy().T), g.covariance()[t, 1].numpy(), rtol=0.05, atol=1e-3)

@@ -232,13 +232,3 @@ def quantizer(count: int, draws: int = 20_000, seed: int = 0, iterations: int = 
             centres = np.stack([np.bincount(nearest, weight * points[:, axis], minlength=count) for axis in (0, 1)],
                                axis=1) / total[:, None]
     return torch.from_numpy(centres - centres.mean(axis=0)).float()
-
-
-def sample_displacements(
-    gaussians: StepGaussians, num_samples: int, sampler: str = "mc", generator: torch.Generator | None = None,
-    correlation: float = 0.0,
-) -> torch.Tensor:
-    """(K, ..., T_pred, N, 2) displacement samples, independent per pedestrian; over steps independent
-    or AR(1)-correlated (``correlation``)."""
-    normal = standard_normal(num_samples, tuple(gaussians.mean.shape), sampler, generator)
-    return gaussians.transform(correlate_steps(normal, correlation))
