@@ -20,6 +20,12 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default="labels", help="dataset name: <out>/<name>{,-2.5hz}/{train,val,test}/<log>.txt")
     p.add_argument("--max-gap", type=int, default=3, help="longest gap (sweeps) filled by linear interpolation")
     p.add_argument("--min-score", type=float, default=0.3, help="detector confidence below which boxes are dropped")
+    p.add_argument("--detector", metavar="MODEL.onnx",
+                   help="a YOLO ONNX export (Ultralytics YOLOv8/YOLO11 or YOLOv5 layout) run on each camera's images "
+                        "(the topics file's image topic) instead of reading the detections topics")
+    p.add_argument("--detector-score", type=float, default=0.25, help="with --detector: score threshold")
+    p.add_argument("--detector-iou", type=float, default=0.45, help="with --detector: non-maximum suppression IoU")
+    p.add_argument("--person-class", type=int, default=0, help="with --detector: the model's person class index")
     p.add_argument("--bag", action="store_true", help="also write <out>/bag: a copy of the input with /agcnn/tracks")
     p.add_argument("--forecast-model", metavar="MODEL",
                    help="with --bag: also draw each track's forecast by this model (e.g. onvehicle-probabilistic)")
@@ -70,8 +76,14 @@ def cmd_label(args: argparse.Namespace) -> None:
     out = Path(args.out)
     if args.forecast_model and not args.bag:
         raise ValueError("--forecast-model draws into the bag copy: give --bag too")
+    detector = None
+    if args.detector:
+        from .detector import DetectorConfig, OnnxDetector
+
+        detector = OnnxDetector(args.detector, DetectorConfig(score=args.detector_score, iou=args.detector_iou,
+                                                              person_class=args.person_class))
     with atomic_folder(out, [source], args.force) as folder:
-        result = label_bag(bag, topics, config, args.weights)
+        result = label_bag(bag, topics, config, args.weights, detector=detector)
         summary = write_result(folder, source.name, result, config.rate_hz, args.name)
         if args.bag:
             forecasts = forecast_tracks(result.rows, config.rate_hz, args.forecast_model) if args.forecast_model else None

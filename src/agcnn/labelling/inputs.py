@@ -1,5 +1,6 @@
 """A vehicle log's small topics in memory: calibrated cameras with their detections, the pose track and the
-lidar's mounting; the lidar sweeps themselves are streamed by the pipeline."""
+lidar's mounting; the lidar sweeps themselves are streamed by the pipeline. With an ``OnnxDetector`` the
+detections come from running it on each camera's images instead of a Detection2DArray topic."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from .config import Topics
+from .detector import COMPRESSED_IMAGE, IMAGE, OnnxDetector, read_image
 from .projection import Camera
 from .rosio import BagError, BagReader, read_camera_info, read_detections, read_tf, stamp_ns
 from .sync import check_increasing
@@ -53,12 +56,42 @@ def _chain(tf: dict[str, tuple[str, np.ndarray]], frame: str, base: str, where: 
     return matrix
 
 
-def read_inputs(reader: BagReader, topics: Topics) -> LogInputs:
-    """Everything but the lidar sweeps; raises a BagError naming the topic (and time) of what is missing or bad."""
+def require_images(reader: BagReader, topic: str) -> None:
+    """Raise a BagError unless ``topic`` is in the bag as Image or CompressedImage."""
+    found = reader.topics.get(topic)
+    if found not in (IMAGE, COMPRESSED_IMAGE):
+        raise BagError(f"{reader.path}: topic {topic} ({IMAGE} or {COMPRESSED_IMAGE}) "
+                       + (f"has type {found}" if found else f"not in the bag; it has {sorted(reader.topics)}"))
+
+
+def detect(reader: BagReader, topic: str, detector: OnnxDetector, width: int, height: int, person: str,
+           progress: bool) -> list[tuple[int, tuple[np.ndarray, np.ndarray, list[str]]]]:
+    """(image time, (boxes, scores, classes)) of the detector on every image of ``topic``, with a progress bar."""
+    frames = []
+    bar = tqdm(reader.messages([topic]), total=reader.count(topic), desc=f"detector {topic}", unit="image",
+               disable=not progress)
+    for _, _, message in bar:
+        t = stamp_ns(message.header)
+        image = read_image(message, f"{topic} at t={t} ns")
+        if image.shape[:2] != (height, width):
+            raise BagError(f"{topic} at t={t} ns: image is {image.shape[1]}x{image.shape[0]}, "
+                           f"its camera_info says {width}x{height}")
+        found = detector(image)
+        frames.append((t, (found.boxes, found.scores, [person] * len(found.scores))))
+    return frames
+
+
+def read_inputs(reader: BagReader, topics: Topics, detector: OnnxDetector | None = None, person: str = "person",
+                progress: bool = False) -> LogInputs:
+    """Everything but the lidar sweeps; raises a BagError naming the topic (and time) of what is missing or bad.
+    With ``detector`` each camera's boxes come from its image topic (class ``person``), not its detections."""
     needed = {topics.lidar: CLOUD, topics.odom: ODOMETRY, topics.tf_static: TF}
     for camera in topics.cameras:
         needed[topics.camera_info_topic(camera)] = CAMERA_INFO
-        needed[topics.detections_topic(camera)] = DETECTIONS
+        if detector is None:
+            needed[topics.detections_topic(camera)] = DETECTIONS
+        else:
+            require_images(reader, topics.image_topic(camera))
     for topic, msgtype in needed.items():
         reader.require(topic, msgtype)
     infos: dict[str, tuple[int, object]] = {}
@@ -88,16 +121,21 @@ def read_inputs(reader: BagReader, topics: Topics) -> LogInputs:
     poses = PoseTrack(times, np.array([o[1:4] for o in odom]), Rotation.from_quat([o[4] for o in odom]), topics.odom)
     streams = []
     for camera in topics.cameras:
-        info_topic, det_topic = topics.camera_info_topic(camera), topics.detections_topic(camera)
+        info_topic = topics.camera_info_topic(camera)
         if info_topic not in infos:
             raise BagError(f"{reader.path}: camera {camera} has no calibration: {info_topic} has no messages")
         time_ns, info = infos[info_topic]
         model = read_camera_info(info, f"{info_topic} at t={time_ns} ns")
         pose = _chain(tf, model.frame_id, base, f"{topics.tf_static} (camera {camera})")
-        frames = detections[det_topic]
+        if detector is None:
+            det_topic = topics.detections_topic(camera)
+            frames = [(t, read_detections(m, f"{det_topic} at t={t} ns")) for t, m in detections[det_topic]]
+        else:
+            det_topic = topics.image_topic(camera)
+            frames = detect(reader, det_topic, detector, model.width, model.height, person, progress)
         frame_times = np.array([t for t, _ in frames], dtype=np.int64)
         check_increasing(frame_times, det_topic)
-        parsed = [read_detections(m, f"{det_topic} at t={t} ns") for t, m in frames]
+        parsed = [p for _, p in frames]
         streams.append(DetectionStream(Camera(camera, model.k, model.d, model.width, model.height, pose), det_topic,
                                        frame_times, [p[0] for p in parsed], [p[1] for p in parsed],
                                        [p[2] for p in parsed]))

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from .classifier import ClusterNet, GeometricRule, load_classifier, pedestrian_probability, shape_features, voxelise
 from .clustering import ClusterConfig, best_cluster, cluster_labels
 from .config import Topics
+from .detector import OnnxDetector
 from .inputs import DetectionStream, LogInputs, read_inputs
 from .projection import ground_points, in_boxes, project
 from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
@@ -283,8 +284,10 @@ class Labeller:
 
 
 def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,
-              classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True) -> LabelResult:
-    """Run every stage over the bag directory ``bag``; nothing is written."""
+              classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True,
+              detector: OnnxDetector | None = None) -> LabelResult:
+    """Run every stage over the bag directory ``bag``; nothing is written. With ``detector`` the boxes come from
+    running it on the camera images (``topics.image``) instead of the detections topics."""
     start, start_cpu = time.perf_counter(), time.process_time()
     topics, config = topics or Topics(), config or LabelConfig()
     model, rule, offset = None, None, 0.0
@@ -296,7 +299,7 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
     if config.surface_offset is not None:
         offset = config.surface_offset
     with BagReader(bag) as reader:
-        inputs = read_inputs(reader, topics)
+        inputs = read_inputs(reader, topics, detector, config.person_class, progress)
         labeller = Labeller(inputs, config, model, rule, offset, keep_voxels)
         bar = tqdm(reader.messages([topics.lidar]), total=inputs.sweeps, desc="sweeps", unit="sweep",
                    disable=not progress)

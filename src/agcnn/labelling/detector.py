@@ -1,0 +1,156 @@
+"""A YOLO-family person detector on ONNX Runtime, for bags that carry camera images but no detections.
+
+``OnnxDetector`` letterboxes an RGB image to the graph's input size, runs the model and decodes its
+output in either of the two layouts YOLO exports use, told apart by shape:
+
+* Ultralytics YOLOv8 / YOLO11: ``(1, 4 + C, A)``: per anchor cx, cy, w, h, then C class scores;
+* YOLOv5: ``(1, A, 5 + C)``: per anchor cx, cy, w, h, objectness, then C class scores (score = objectness × class).
+
+An anchor whose best class is the person class and whose score passes the threshold becomes a box; the
+letterbox is undone, boxes are clipped to the image and overlapping ones suppressed (``cv2.dnn.NMSBoxes``).
+``read_image`` turns ``sensor_msgs`` Image (rgb8, bgr8, mono8) and CompressedImage messages into RGB arrays.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from .rosio import BagError
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}  # raw Image encodings read, with their channels
+PAD = 114  # grey of the letterbox padding, as in Ultralytics
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    score: float = 0.25  # boxes scoring at most this are dropped
+    iou: float = 0.45  # non-maximum suppression: a box overlapping a better one by more is dropped
+    person_class: int = 0  # index of the person class in the model's classes (COCO: 0)
+    input_size: int = 640  # the model's input height and width when the graph leaves them dynamic
+    threads: int = 1  # ONNX Runtime intra-op threads
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score < 1.0 or not 0.0 < self.iou <= 1.0:
+            raise ValueError(f"detector score must be in [0, 1) and iou in (0, 1], got {self.score}, {self.iou}")
+        if self.person_class < 0 or self.input_size <= 0 or self.threads <= 0:
+            raise ValueError("detector person_class must be >= 0, input_size and threads positive")
+
+
+@dataclass
+class Detections:
+    """One image's boxes (n, 4) as centre x, centre y, width, height in image pixels, scores (n,), classes (n,)."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """Model pixel = image pixel × scale + (left, top)."""
+
+    scale: float
+    left: int
+    top: int
+
+
+def letterbox(image: np.ndarray, height: int, width: int) -> tuple[np.ndarray, Letterbox]:
+    """(H, W, 3) uint8 RGB → (1, 3, height, width) float32 in 0..1: resized keeping the aspect ratio, centred on grey."""
+    h, w = image.shape[:2]
+    scale = min(height / h, width / w)
+    new_w, new_h = round(w * scale), round(h * scale)
+    left, top = (width - new_w) // 2, (height - new_h) // 2
+    canvas = np.full((height, width, 3), PAD, dtype=np.uint8)
+    canvas[top:top + new_h, left:left + new_w] = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    return (canvas.transpose(2, 0, 1)[None].astype(np.float32) / 255.0), Letterbox(scale, left, top)
+
+
+def output_layout(shape: tuple, where: str) -> str:
+    """``"v8"`` for (1, 4 + C, A), ``"v5"`` for (1, A, 5 + C); anything else is refused."""
+    if len(shape) == 3 and shape[0] == 1 and all(isinstance(n, int) for n in shape):
+        rows, columns = shape[1], shape[2]
+        if 5 <= rows < columns:
+            return "v8"
+        if 6 <= columns < rows:
+            return "v5"
+    raise BagError(f"{where}: unknown YOLO output shape {tuple(shape)}; expected (1, 4 + classes, anchors) "
+                   "(Ultralytics YOLOv8/YOLO11) or (1, anchors, 5 + classes) (YOLOv5)")
+
+
+def decode(output: np.ndarray, layout: str, config: DetectorConfig,
+           where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Person anchors above the score threshold: boxes (n, 4) x1, y1, x2, y2 in model pixels, scores, classes."""
+    rows = output[0].T if layout == "v8" else output[0]  # (A, 4 + C) or (A, 5 + C)
+    scores = rows[:, 4:] if layout == "v8" else rows[:, 5:] * rows[:, 4:5]
+    if config.person_class >= scores.shape[1]:
+        raise BagError(f"{where}: person class {config.person_class} but the model has {scores.shape[1]} classes")
+    classes = scores.argmax(1)
+    best = scores[np.arange(len(rows)), classes]
+    keep = (classes == config.person_class) & (best > config.score)
+    cx, cy, w, h = rows[keep, :4].T.astype(np.float64)
+    return np.column_stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]), best[keep].astype(np.float64), classes[keep]
+
+
+class OnnxDetector:
+    """A YOLO ONNX export run by ONNX Runtime (``config.threads`` threads); call it on an (H, W, 3) RGB image."""
+
+    def __init__(self, path: str | os.PathLike, config: DetectorConfig | None = None) -> None:
+        self.path, self.config = Path(path), config or DetectorConfig()
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = self.config.threads
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        except Exception as error:  # ORT raises its own types for a missing, truncated or invalid model
+            raise BagError(f"{self.path}: not a readable ONNX model: {error}") from None
+        graph_input = self.session.get_inputs()[0]
+        shape = graph_input.shape
+        if len(shape) != 4 or shape[1] not in (3, "3"):
+            raise BagError(f"{self.path}: model input {graph_input.name} has shape {shape}, expected (1, 3, H, W)")
+        self.input = graph_input.name
+        size = self.config.input_size
+        self.height, self.width = (int(n) if isinstance(n, int) else size for n in shape[2:])
+        out_shape = self.session.get_outputs()[0].shape
+        if all(isinstance(n, int) for n in out_shape):  # a static graph: refuse an unknown layout before any image
+            output_layout(tuple(out_shape), str(self.path))
+
+    def __call__(self, image: np.ndarray) -> Detections:
+        tensor, box = letterbox(image, self.height, self.width)
+        output = np.asarray(self.session.run(None, {self.input: tensor})[0])
+        corners, scores, classes = decode(output, output_layout(output.shape, str(self.path)), self.config,
+                                          str(self.path))
+        h, w = image.shape[:2]
+        corners = (corners - [box.left, box.top, box.left, box.top]) / box.scale
+        corners = np.clip(corners, 0.0, [w, h, w, h])
+        sizes = corners[:, 2:] - corners[:, :2]
+        keep = np.asarray(cv2.dnn.NMSBoxes(np.column_stack([corners[:, :2], sizes]).tolist(), scores.tolist(),
+                                           self.config.score, self.config.iou), dtype=np.int64).reshape(-1)
+        centres = (corners[keep, :2] + corners[keep, 2:]) / 2
+        return Detections(np.column_stack([centres, sizes[keep]]).reshape(-1, 4), scores[keep], classes[keep])
+
+
+def read_image(message: Any, where: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an Image (rgb8, bgr8, mono8) or CompressedImage (any format OpenCV decodes)."""
+    if message.__msgtype__ == COMPRESSED_IMAGE:
+        decoded = cv2.imdecode(np.asarray(message.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if decoded is None:
+            raise BagError(f"{where}: CompressedImage (format {message.format!r}) cannot be decoded")
+        return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+    if message.encoding not in ENCODINGS:
+        raise BagError(f"{where}: image encoding {message.encoding!r} not supported; use one of {sorted(ENCODINGS)}")
+    channels, height, width, step = ENCODINGS[message.encoding], int(message.height), int(message.width), int(message.step)
+    raw = np.asarray(message.data, dtype=np.uint8)
+    if height <= 0 or width <= 0 or step < width * channels or len(raw) != step * height:
+        raise BagError(f"{where}: image {width}x{height} {message.encoding} with step {step} has {len(raw)} bytes")
+    pixels = raw.reshape(height, step)[:, : width * channels].reshape(height, width, channels)
+    if message.encoding == "mono8":
+        return np.repeat(pixels, 3, axis=2)
+    return pixels[..., ::-1].copy() if message.encoding == "bgr8" else pixels
