@@ -38,10 +38,10 @@ def constant_model(path: Path, output: np.ndarray, size: int = 640) -> Path:
     return save(helper.make_graph([node], "constant", [images], [out]), path)
 
 
-def rectangle_model(path: Path, size: int = 640) -> Path:
+def rectangle_model(path: Path, size: int | str = 640) -> Path:
     """A one-box 'detector' computed from the image: the bounding box of the pixels brighter than 0.75 in the
     red channel, score = 1 when there are any, in the v8 layout with two classes (person, other = 0) and
-    eight anchors (the other seven empty)."""
+    eight anchors (the other seven empty); a str ``size`` leaves the input's height and width dynamic."""
     images = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
     out = helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 6, 8])
     constants = {"threshold": np.float32(0.75), "half": np.float32(0.5), "one": np.float32(1.0),
@@ -142,6 +142,9 @@ def test_a_detector_that_reads_the_image_finds_the_drawn_box(tmp_path):
     np.testing.assert_allclose(found.boxes, [[600, 500, 200, 400]], atol=2 * K)  # one model pixel each edge
     assert found.scores.tolist() == [1.0]
     assert len(detector(image()).boxes) == 0  # nothing bright: score 0
+    dynamic = OnnxDetector(rectangle_model(tmp_path / "dynamic.onnx", "side"), DetectorConfig(input_size=320))
+    assert (dynamic.height, dynamic.width) == (320, 320)
+    np.testing.assert_allclose(dynamic(picture).boxes, [[600, 500, 200, 400]], atol=2 * 1928 / 320)
 
 
 def test_unknown_output_shape_and_bad_files_are_refused_naming_the_file(tmp_path):
