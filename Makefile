@@ -14,11 +14,14 @@ SEED_MODELS = results/seed-models
 
 .PHONY: setup demo test lint table benchmark pretrained heading seeds on-vehicle on-vehicle-cross report labelling
 
+# TrackEval (HOTA in experiment labelling) goes in without its declared dependencies: they ask for
+# opencv-python, which clashes with opencv-python-headless; its HOTA code needs numpy and scipy only
 $(BIN)/agcnn: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(if $(TORCH_INDEX),$(BIN)/pip install -q -c constraints.txt torch --index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -c constraints.txt -e ".[test]"
+	$(BIN)/pip install -q --no-deps trackeval==1.3.0
 	touch $@
 
 setup: $(BIN)/agcnn
@@ -86,7 +89,7 @@ labelling: setup   ## simulated CITR logs → shipped pedestrian classifier → 
 	for phase in train val test; do $(BIN)/agcnn simulate-log --citr $(CITR) --phase $$phase \
 		--out data/labelling/$$phase --force || exit 1; done
 	$(BIN)/agcnn label train-classifier data/labelling/train --out runs/labelling/classifier.pt --ship
-	$(BIN)/agcnn experiment labelling --data data/labelling --out runs/labelling --epochs 20 --json results/labelling.json
+	$(BIN)/agcnn experiment labelling --data data/labelling --out runs/labelling --epochs 100 --json results/labelling.json
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

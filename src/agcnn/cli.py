@@ -549,6 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training epochs of every model (on-vehicle-cross: of the all-data models; a single "
                         "dataset's take as many optimiser steps)")
     p.add_argument("--seed", type=int, default=0, help="training seed of every model")
+    p.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2],
+                   help="labelling: training seeds of the on-vehicle models (rows are means over them)")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
     p.add_argument("--json", help="None: results/on_vehicle.json or results/velocity_window.json")
     p.add_argument("--part", choices=["all", "tracking", "on-vehicle"], default="all",

@@ -540,12 +540,13 @@ LABELLING_METHODS = {"cnn": "3D CNN (shipped)", "geometric": "geometric rule (PC
 
 def format_labelling(results: dict) -> str:
     """Tracking, classifier, speed and the on-vehicle model on auto-labels versus on the truth."""
-    lines = ["| classifier | truth | MOTA | IDF1 | ID switches | precision | recall | position error median / 95 % (m) "
-             "| sweeps/s (one core) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| classifier | truth | MOTA | IDF1 | HOTA (DetA / AssA) | ID switches | precision | recall "
+             "| position error median / 95 % (m) | sweeps/s (one core) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for method, label in LABELLING_METHODS.items():
         for truth, name in (("visible", "visible (lidar or camera)"), ("camera_visible", "visible to a camera")):
             t = results["tracking"][method][truth]
-            lines.append(f"| {label} | {name} | {t['mota']:.3f} | {t['idf1']:.3f} | {int(t['num_switches'])} | "
+            hota = f"{t['hota']:.3f} ({t['deta']:.3f} / {t['assa']:.3f})"
+            lines.append(f"| {label} | {name} | {t['mota']:.3f} | {t['idf1']:.3f} | {hota} | {int(t['num_switches'])} | "
                          f"{t['precision']:.3f} | {t['recall']:.3f} | {t['position_error_median_m']:.3f} / "
                          f"{t['position_error_p95_m']:.3f} | {results['speed'][method]['sweeps_per_second']:.1f} |")
     lines += ["", "| classifier | poster detections rejected | pedestrian detections kept |", "|---|---|---|"]
@@ -556,14 +557,23 @@ def format_labelling(results: dict) -> str:
     ov = results.get("on_vehicle")
     if ov is None:  # experiment labelling --part tracking only
         return "\n".join(lines)
-    lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs), tested on the truth "
-              f"({ov['test']['scenes']} scenes) | ADE/FDE | best of 20 per pedestrian | 2σ coverage at 0.4 / 1.2 s |",
-              "|---|---|---|---|"]
-    for name, label in (("auto", "trained on auto-labels"), ("truth", "trained on the ground truth")):
+    seeds = len(ov["seeds"])
+    lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs, mean of {seeds} training seeds), "
+              f"tested on the truth ({ov['test']['scenes']} scenes) | ADE/FDE | best of 20 per pedestrian "
+              "| 2σ coverage at 0.4 / 1.2 s |", "|---|---|---|---|"]
+    for name in ("linear", "cv"):
         r = ov["rows"][name]
-        lines.append(f"| {label} | {r['ade']:.3f}/{r['fde']:.3f} | {r['bon_ped_ade']:.3f}/{r['bon_ped_fde']:.3f} | "
-                     f"{100 * r['coverage_2sigma@4']:.0f} % / {100 * r['coverage_2sigma@12']:.0f} % |")
-    lines += ["", f"ADE on auto-labels / ADE on the truth: {ov['ade_ratio']:.3f}."]
+        lines.append(f"| {BASELINES[name]} | {r['ade']:.3f}/{r['fde']:.3f} | – | – |")
+    for head, setting in ov["settings"].items():
+        for name, label in (("auto", "trained on auto-labels"), ("truth", "trained on the ground truth")):
+            r = ov["rows"][f"{head}-{name}"]
+            sampled = (f"{r['bon_ped_ade']:.3f}/{r['bon_ped_fde']:.3f} | {100 * r['coverage_2sigma@4']:.0f} % / "
+                       f"{100 * r['coverage_2sigma@12']:.0f} %" if head == "probabilistic" else "– | –")
+            lines.append(f"| {head} (`{setting}`, as the shipped `onvehicle-{head}`), {label} | "
+                         f"{r['ade']:.3f} ± {r['ade_seed_std']:.3f} / {r['fde']:.3f} ± {r['fde_seed_std']:.3f} | "
+                         f"{sampled} |")
+    lines += ["", "ADE on auto-labels / ADE on the truth: "
+              + ", ".join(f"{head} {ratio:.3f}" for head, ratio in ov["ade_ratio"].items()) + "."]
     return "\n".join(lines)
 
 

@@ -97,8 +97,8 @@ def experiment_labelling(args: argparse.Namespace) -> None:
     from .experiment import run_experiment
 
     part = getattr(args, "part", "all")
-    results = run_experiment(Path(args.data or "data/labelling"), Path(args.out), epochs=args.epochs, seed=args.seed,
-                             part=part)
+    results = run_experiment(Path(args.data or "data/labelling"), Path(args.out), epochs=args.epochs,
+                             seeds=tuple(args.train_seeds), part=part)
     path = Path(args.json or "results/labelling.json")
     if part != "all" and path.exists():  # one part updates its keys of an earlier run's results
         results = {**json.loads(path.read_text()), **results}

@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import motmetrics as mm
 import numpy as np
@@ -51,12 +51,23 @@ def truth_rows(truth: Truth, rate_hz: float) -> np.ndarray:
     return np.column_stack([np.round(p[:, 0] * 1e-9 * rate_hz), p[:, 1:4]])
 
 
-def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> mm.MOTAccumulator:
-    """A motmetrics accumulator over the log's frames: visible pedestrians versus tracks (frame, id, x, y)."""
+@dataclass
+class TrackedLog:
+    """One log's tracks against its truth, frame by frame: a motmetrics accumulator (CLEAR, identity) and
+    TrackEval's HOTA input (contiguous ids and similarities per frame)."""
+
+    accumulator: mm.MOTAccumulator
+    hota_data: dict[str, Any]
+
+
+def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> TrackedLog:
+    """Visible pedestrians versus tracks (frame, id, x, y) over the log's frames. HOTA's similarity of a pair is
+    ``1 - d / MATCH_RADIUS`` (0 beyond it), so its thresholds α = 0.05 … 0.95 are radii of 0.475 … 0.025 m."""
     acc = mm.MOTAccumulator(auto_id=False)
     p = truth.pedestrians
     frame_of = np.round(p[:, 0] * 1e-9 * rate_hz).astype(np.int64)
     hyp_frame = rows[:, 0].astype(np.int64)
+    gt_ids, hyp_ids, similarities = [], [], []
     for frame in np.unique(frame_of):  # evaluation only: one motmetrics update per frame
         gt = p[frame_of == frame]
         hyp = rows[hyp_frame == frame]
@@ -70,18 +81,54 @@ def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> mm.MOTAccumula
         gt = gt[gt[:, 4] == 1]
         distances = mm.distances.norm2squared_matrix(gt[:, 2:4], hyp[:, 2:4], max_d2=MATCH_RADIUS**2)
         acc.update(gt[:, 1].astype(int).tolist(), hyp[:, 1].astype(int).tolist(), distances, frameid=int(frame))
-    return acc
+        gt_ids.append(gt[:, 1].astype(np.int64))
+        hyp_ids.append(hyp[:, 1].astype(np.int64))
+        gap = np.linalg.norm(gt[:, None, 2:4] - hyp[None, :, 2:4], axis=-1)  # (G, H) even when one side is empty
+        similarities.append(np.clip(1.0 - gap / MATCH_RADIUS, 0.0, 1.0))
+    return TrackedLog(acc, hota_input(gt_ids, hyp_ids, similarities))
 
 
-def tracking_metrics(accumulators: list[mm.MOTAccumulator], names: list[str]) -> dict:
-    """MOTA, IDF1, ID switches and the position error of matched pairs over all logs together."""
+def hota_input(gt_ids: list[np.ndarray], hyp_ids: list[np.ndarray], similarities: list[np.ndarray]) -> dict:
+    """TrackEval's per-sequence data: ids renumbered 0 … K-1 over the sequence, one similarity matrix per frame."""
+    data: dict[str, Any] = {"num_timesteps": len(gt_ids), "similarity_scores": similarities}
+    for side, ids in (("gt", gt_ids), ("tracker", hyp_ids)):
+        every = np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64)
+        unique = np.unique(every)
+        data[f"{side}_ids"] = [np.searchsorted(unique, frame_ids) for frame_ids in ids]
+        data[f"num_{side}_ids"], data[f"num_{side}_dets"] = len(unique), len(every)
+    return data
+
+
+def hota(sequences: list[dict[str, Any]]) -> dict[str, float]:
+    """HOTA, DetA, AssA and LocA (means over the thresholds α) of all sequences together, by TrackEval."""
+    import contextlib
+    import io
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # TrackEval prints about datasets it cannot load
+            from trackeval.metrics import HOTA
+    except ImportError as error:
+        raise RuntimeError("HOTA needs TrackEval: pip install --no-deps trackeval==1.3.0 (its metadata asks for "
+                           "opencv-python, which clashes with opencv-python-headless; HOTA uses numpy and scipy only)"
+                           ) from error
+    metric = HOTA()
+    combined = metric.combine_sequences({str(i): metric.eval_sequence(data) for i, data in enumerate(sequences)})
+    return {name: float(np.mean(combined[name])) for name in ("HOTA", "DetA", "AssA", "LocA")}
+
+
+def tracking_metrics(logs: list[TrackedLog], names: list[str]) -> dict:
+    """MOTA, IDF1, ID switches (py-motmetrics), HOTA (TrackEval) and the position error of matched pairs over all
+    logs together."""
+    accumulators = [s.accumulator for s in logs]
     metrics = ["mota", "idf1", "num_switches", "num_false_positives", "num_misses", "num_objects", "precision",
                "recall", "num_unique_objects", "mostly_tracked"]
     summary = mm.metrics.create().compute_many(accumulators, metrics=metrics, names=names, generate_overall=True)
     overall = summary.loc["OVERALL"]
     errors = np.sqrt(np.concatenate([a.mot_events.loc[a.mot_events["Type"].isin(["MATCH", "SWITCH"]), "D"]
                                      .to_numpy(dtype=float) for a in accumulators]))
-    return {**{k: float(overall[k]) for k in metrics}, "matched": len(errors),
+    scores = hota([s.hota_data for s in logs])
+    return {**{k: float(overall[k]) for k in metrics}, **{k.lower(): v for k, v in scores.items()},
+            "matched": len(errors),
             "position_error_median_m": float(np.median(errors)) if len(errors) else float("nan"),
             "position_error_p95_m": float(np.percentile(errors, 95)) if len(errors) else float("nan"),
             "match_radius_m": MATCH_RADIUS}
@@ -228,8 +275,8 @@ def classifier_rows(result: LabelResult, truth: Truth, rule: object) -> dict:
 PARTS = ("all", "tracking", "on-vehicle")
 
 
-def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: int = 20, seed: int = 0,
-                   part: str = "all", progress: bool = True) -> dict:
+def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: int = 100,
+                   seeds: tuple[int, ...] = (0, 1, 2), part: str = "all", progress: bool = True) -> dict:
     """Tracking and classifier scores on the test logs, speed, and the on-vehicle model trained on auto-labels
     versus on the truth (both tested on the truth of the test logs); ``part`` runs one of the two."""
     from dataclasses import replace
@@ -288,33 +335,36 @@ def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: i
             write_dataset(root, "auto", log.name, r.rows, phase)
             truth_filled, _, _ = fill_gaps(truth_rows(read_truth(log, r.first_ns), config.rate_hz), config.max_gap)
             write_dataset(root, "truth", log.name, truth_filled, phase)
-    results["on_vehicle"] = train_compare(root, out, epochs, seed, OBS_LEN, PRED_LEN)
+    results["on_vehicle"] = train_compare(root, out, epochs, seeds, OBS_LEN, PRED_LEN)
     return results
 
 
-def train_compare(root: Path, out: Path, epochs: int, seed: int, obs_len: int, pred_len: int) -> dict:
-    """Train the on-vehicle probabilistic model (as ``agcnn experiment on-vehicle``) on ``auto`` and on
-    ``truth``; test both on the truth."""
+def train_compare(root: Path, out: Path, epochs: int, seeds: tuple[int, ...], obs_len: int, pred_len: int) -> dict:
+    """Train each shipped on-vehicle model's recipe (its head and the setting ``experiment on-vehicle-cross``
+    chose on validation) on ``auto`` and on ``truth``, once per seed; test all on the truth. Rows hold the mean
+    and std over the seeds; ``ade_ratio`` per head is the mean auto ADE over the mean truth ADE."""
     from ..checkpoint import load_checkpoint
     from ..data import load_split
-    from ..evaluate import coverage_intervals, evaluate, fit_step_correlation, network_forecaster, with_calibration
-    from ..model import ModelConfig
-    from ..onvehicle import EXPERIMENT_MODELS
-    from ..train import TrainConfig, train
+    from ..evaluate import baseline_forecaster, coverage_intervals, evaluate, network_forecaster
+    from ..onvehicle import CROSS_HEADS, SHIPPED, _cross_model
 
-    spec = EXPERIMENT_MODELS["probabilistic"]
-    head, nll_on, overrides = str(spec[1]), str(spec[2]), cast(dict[str, Any], spec[3])
     test = load_split(root, "truth", "test", obs_len, pred_len, min_peds=1)
-    rows: dict[str, dict[str, Any]] = {}
-    for name in ("auto", "truth"):
-        config = TrainConfig(split=name, model=ModelConfig(head=head, obs_len=obs_len, pred_len=pred_len, **overrides),
-                             epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
-        model, _ = load_checkpoint(train(config, root, out / f"model-{name}", resume=False))
-        val = load_split(root, name, "val", obs_len, pred_len, min_peds=1)
-        correlation, _ = fit_step_correlation(model, val)
-        model = with_calibration(model, step_correlation=correlation)
-        forecaster = network_forecaster(model)
-        rows[name] = {**evaluate(forecaster, test, seeds=(0, 1, 2)), **coverage_intervals(forecaster, test),
-                      "train_scenes": len(load_split(root, name, "train", obs_len, pred_len, min_peds=1))}
-    return {"test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "rows": rows,
-            "ade_ratio": rows["auto"]["ade"] / rows["truth"]["ade"]}
+    rows: dict[str, dict[str, Any]] = {b: evaluate(baseline_forecaster(b, pred_len), test, seeds=(0,))
+                                       for b in ("linear", "cv")}
+    ratios, settings = {}, {}
+    for head in CROSS_HEADS:
+        settings[head] = str(load_checkpoint(SHIPPED[head])[1]["selection"]["chosen"])
+        for name in ("auto", "truth"):
+            runs: list[dict[str, Any]] = []
+            for seed in seeds:
+                model, _ = _cross_model(root, name, head, settings[head], out / f"seed{seed}", epochs, seed, None)
+                forecaster = network_forecaster(model)
+                runs.append({**evaluate(forecaster, test, seeds=(seed,)),
+                             **(coverage_intervals(forecaster, test) if head == "probabilistic" else {})})
+            rows[f"{head}-{name}"] = {**{k: float(np.mean([r[k] for r in runs])) for k in runs[0]
+                                         if isinstance(runs[0][k], float)},
+                                      **{f"{k}_seed_std": float(np.std([r[k] for r in runs])) for k in ("ade", "fde")},
+                                      "train_scenes": len(load_split(root, name, "train", obs_len, pred_len, min_peds=1))}
+        ratios[head] = rows[f"{head}-auto"]["ade"] / rows[f"{head}-truth"]["ade"]
+    return {"test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seeds": list(seeds),
+            "settings": settings, "rows": rows, "ade_ratio": ratios}
