@@ -320,7 +320,7 @@ def cmd_simulate_log(args: argparse.Namespace) -> None:
     if args.seconds is not None and args.seconds <= 0:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
     check_output(out, [source], args.force)  # before reading the data
-    config = SimConfig(lidar=LidarConfig(nan_fraction=args.nan_fraction), storage=args.storage)
+    config = SimConfig(lidar=LidarConfig(nan_fraction=args.nan_fraction), storage=args.storage, images=args.images)
     if args.min_points is not None:
         config = replace(config, min_points=args.min_points)
     sources = find_sources(Path(args.citr) if args.citr else None, Path(args.eth_ucy) if args.eth_ucy else None,
@@ -530,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", default="sqlite3", choices=["sqlite3", "mcap"], help="rosbag2 storage plugin")
     p.add_argument("--nan-fraction", type=float, default=0.0, help="share of lidar returns written as NaN points")
     p.add_argument("--min-points", type=int, help="lidar points that make a pedestrian visible in the truth (5)")
+    p.add_argument("--images", action="store_true",
+                   help="also render each camera's image at every sweep (CompressedImage JPEG on the image topic)")
     p.set_defaults(func=cmd_simulate_log)
 
     p = sub.add_parser("experiment", help="experiments: 'on-vehicle' reproduces Table 3 and the calibration study; "

@@ -88,8 +88,14 @@ class ClusterNet(nn.Module):
 
 def train_classifier(voxels: torch.Tensor, labels: torch.Tensor, patches: torch.Tensor | None = None,
                      config: ClassifierConfig = ClassifierConfig(), epochs: int = 30, seed: int = 0,
-                     batch_size: int = 128, progress: bool = True) -> ClusterNet:
-    """Fit a ``ClusterNet`` on grids (K, 1, G, G, G) with labels (K,) 1 = pedestrian; classes weighted equally."""
+                     batch_size: int = 128, progress: bool = True, blank: float = 0.1) -> ClusterNet:
+    """Fit a ``ClusterNet`` on grids (K, 1, G, G, G) with labels (K,) 1 = pedestrian; classes weighted equally.
+
+    With the image branch, ``patches`` (K, 3, H, W) are float in 0..1 or uint8 (divided by 255 per batch); a
+    ``blank`` share of them is zeroed in each batch, so the model also decides on a cluster with no image view
+    (the labeller's lidar-only clusters get blank patches)."""
+    if config.image_branch != (patches is not None):
+        raise ValueError("give image patches exactly when the classifier has an image branch")
     torch.manual_seed(seed)
     model = ClusterNet(config)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -101,7 +107,12 @@ def train_classifier(voxels: torch.Tensor, labels: torch.Tensor, patches: torch.
         for batch in torch.randperm(len(labels), generator=generator).split(batch_size):
             flip = torch.rand(1, generator=generator).item() < 0.5  # mirror left/right: no side is special
             grid = voxels[batch].flip(3) if flip else voxels[batch]
-            loss = loss_fn(model(grid, None if patches is None else patches[batch]), labels[batch].float())
+            image = None
+            if patches is not None:
+                image = patches[batch].float() / 255.0 if patches.dtype == torch.uint8 else patches[batch]
+                image = (image.flip(3) if flip else image) * (torch.rand(len(batch), 1, 1, 1, generator=generator)
+                                                               >= blank)
+            loss = loss_fn(model(grid, image), labels[batch].float())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

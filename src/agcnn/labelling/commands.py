@@ -9,9 +9,12 @@ from pathlib import Path
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("label", help="automatic labelling: a vehicle's ROS 2 bag → world-frame pedestrian tracks; "
-                                     "'label train-classifier LOG...' trains the pedestrian classifier")
+                                     "'label train-classifier LOG...' trains the pedestrian classifier; "
+                                     "'label evaluate-image-branch DATA' compares it with and without images")
     p.add_argument("log", nargs="+", help="a bag directory or a log folder holding bag/; or 'train-classifier' "
-                                          "followed by simulated log folders (or folders of them)")
+                                          "followed by simulated log folders (or folders of them); or "
+                                          "'evaluate-image-branch' and a folder holding train/ and test/ logs "
+                                          "simulated with --images")
     p.add_argument("--out", required=True, help="output folder (labels); with train-classifier the weights file")
     p.add_argument("--topics", help="TOML file of topic names (defaults: the simulated logs' topics)")
     p.add_argument("--classifier", choices=["cnn", "geometric", "none"], default="cnn",
@@ -33,6 +36,11 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=10, help="train-classifier: epochs")
     p.add_argument("--seed", type=int, default=0, help="train-classifier: seed")
     p.add_argument("--ship", action="store_true", help="train-classifier: also install the weights as the shipped ones")
+    p.add_argument("--image-branch", action="store_true",
+                   help="train-classifier: add the 2D CNN on each box's image patch (the logs need camera images: "
+                        "agcnn simulate-log --images)")
+    p.add_argument("--json", default="results/labelling_image_branch.json", help="evaluate-image-branch: results file")
+    p.add_argument("--readme", help="evaluate-image-branch: also fill this README's labelling-image-branch block")
     p.set_defaults(func=cmd_label)
 
 
@@ -59,12 +67,30 @@ def cmd_label(args: argparse.Namespace) -> None:
             logs += [folder] if (folder / "bag").is_dir() else log_folders(folder)
         if not logs:
             raise ValueError("train-classifier needs simulated log folders (agcnn simulate-log)")
-        report = train_from_logs(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
+        if args.image_branch:
+            from .image_branch import train_with_images
+
+            report = train_with_images(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
+        else:
+            report = train_from_logs(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
         print(json.dumps(report, indent=1))
         print(f"wrote {args.out}")
         if args.ship:
             shutil.copyfile(args.out, SHIPPED)
             print(f"installed as {SHIPPED}")
+        return
+    if args.log[0] == "evaluate-image-branch":
+        from .image_branch import evaluate, write_results, write_section
+
+        if len(args.log) != 2:
+            raise ValueError("evaluate-image-branch takes one folder holding train/ and test/ simulated logs")
+        results = evaluate(Path(args.log[1]), epochs=args.epochs, seed=args.seed)
+        write_results(results, Path(args.json))
+        print(json.dumps({k: results[k] for k in ("3d", "3d+2d")}, indent=1))
+        print(f"wrote {args.json}")
+        if args.readme:
+            write_section(Path(args.readme), results)
+            print(f"updated {args.readme}")
         return
     from .output import atomic_folder, copy_bag_with_markers, forecast_tracks, track_markers, write_result
 

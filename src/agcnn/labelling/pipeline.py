@@ -1,12 +1,15 @@
 """Bag → world-frame pedestrian tracks: per sweep, detections → frustum clusters → classifier → world → tracker.
 
 ``label_bag`` streams the lidar sweeps once (memory stays flat on long logs); every other topic is
-read first (``inputs.read_inputs``). Everything a stage rejects is kept with its reason.
+read first (``inputs.read_inputs``). A classifier with an image branch (or ``keep_patches``) streams the
+camera images beside the sweeps (``patches.ImageBuffer``) and gets each box's patch from the image
+nearest to its detection. Everything a stage rejects is kept with its reason.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,11 +17,21 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .classifier import ClusterNet, GeometricRule, load_classifier, pedestrian_probability, shape_features, voxelise
+from .classifier import (
+    PATCH,
+    SHIPPED,
+    ClusterNet,
+    GeometricRule,
+    load_classifier,
+    pedestrian_probability,
+    shape_features,
+    voxelise,
+)
 from .clustering import ClusterConfig, best_cluster, cluster_labels
 from .config import Topics
 from .detector import OnnxDetector
-from .inputs import DetectionStream, LogInputs, read_inputs
+from .inputs import DetectionStream, LogInputs, read_inputs, require_images
+from .patches import ImageBuffer, as_float
 from .projection import ground_points, in_boxes, project
 from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
 from .sync import nearest
@@ -67,6 +80,7 @@ class LabelResult:
     seconds: float  # wall-clock time
     cpu_seconds: float  # CPU time of this process (one thread): the one-core cost on a shared machine
     voxels: torch.Tensor | None = None  # (D, 1, G, G, G) with keep_voxels (classifier training)
+    patches: np.ndarray | None = None  # (D, 3, H, W) uint8 RGB with keep_patches (classifier training)
 
 
 @dataclass
@@ -84,10 +98,13 @@ class Labeller:
     """The per-sweep stages for one log; ``run`` feeds it every sweep."""
 
     def __init__(self, inputs: LogInputs, config: LabelConfig, model: ClusterNet | None, rule: GeometricRule | None,
-                 surface_offset: float, keep_voxels: bool = False) -> None:
+                 surface_offset: float, keep_voxels: bool = False, images: ImageBuffer | None = None,
+                 keep_patches: bool = False) -> None:
         self.inputs, self.config, self.model, self.rule = inputs, config, model, rule
         self.surface_offset = surface_offset
-        self.keep_voxels = keep_voxels
+        self.keep_voxels, self.keep_patches = keep_voxels, keep_patches
+        self.images = images  # the camera images, when patches are cut
+        self.patches: list[np.ndarray] = []
         self.sensor = inputs.base_from_lidar[:2, 3]
         self.tracker = Tracker(config.tracker)
         self.rejected: list[tuple] = []
@@ -129,6 +146,7 @@ class Labeller:
             ("outside_image", (boxes[:, 0] < 0) | (boxes[:, 0] >= cam.width) | (boxes[:, 1] < 0)
              | (boxes[:, 1] >= cam.height)),
             ("low_score", scores < self.config.min_score),
+            ("no_image", np.full(len(boxes), self.images is not None and not self.images.has(index, t))),
         ]
         keep = np.ones(len(boxes), dtype=bool)
         for reason, bad in checks:
@@ -185,11 +203,28 @@ class Labeller:
         return (surface, voxelise(cloud_points, cluster, surface, self.sensor),
                 shape_features(cloud_points, cluster, len(members)))
 
-    def decide(self, voxels: torch.Tensor, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Pedestrian probability (NaN without the CNN), CNN embeddings and the decision of K clusters."""
+    def crop(self, sweep: Sweep) -> np.ndarray:
+        """uint8 patches (K, 3, H, W) of the sweep's boxes, each from the image nearest to its detection."""
+        assert self.images is not None
+        boxes, keys = np.stack(sweep.box), list(zip(sweep.camera, sweep.image_ns))
+        out = np.zeros((len(boxes), 3, *PATCH), dtype=np.uint8)
+        for camera, t in dict.fromkeys(keys):  # each image decoded once
+            rows = [i for i, key in enumerate(keys) if key == (camera, t)]
+            cam = self.inputs.cameras[camera].camera
+            out[rows] = self.images.patches(camera, t, boxes[rows], cam.width, cam.height)
+        return out
+
+    def decide(self, voxels: torch.Tensor, shape: np.ndarray,
+               patches: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Pedestrian probability (NaN without the CNN), CNN embeddings and the decision of K clusters; a CNN with
+        an image branch given no patches (lidar-only clusters: no box, so no image view) sees blank ones."""
         count = len(shape)
         if self.model is not None:
-            probability, embeddings = pedestrian_probability(self.model, voxels)
+            image = None
+            if self.model.image is not None:
+                image = torch.from_numpy(as_float(patches) if patches is not None
+                                         else np.zeros((count, 3, *PATCH), dtype=np.float32))
+            probability, embeddings = pedestrian_probability(self.model, voxels, image)
             return probability, embeddings, probability >= self.config.threshold
         keep = self.rule(shape) if self.rule is not None else np.ones(count, dtype=bool)
         return np.full(count, np.nan), None, keep
@@ -242,7 +277,8 @@ class Labeller:
         else:
             used[np.concatenate(sweep.members)] = True
             surface, voxels, shape = self.describe(points, sweep.members)
-            probability, embeddings, pedestrian = self.decide(voxels, shape)
+            patches = self.crop(sweep) if self.images is not None else None
+            probability, embeddings, pedestrian = self.decide(voxels, shape, patches)
             world, sensor = self.centres(surface, t)
         lidar, lidar_embeddings = self.lidar_only(t, points, used, world[pedestrian])
         z = np.concatenate([world[pedestrian], lidar])
@@ -263,6 +299,8 @@ class Labeller:
                                                 [len(m) for m in sweep.members], pedestrian, track]))
         if self.keep_voxels:
             self.voxels.append(voxels.to(torch.bool))
+        if self.keep_patches and patches is not None:
+            self.patches.append(patches)
         for i in np.nonzero(~pedestrian)[0]:
             self.reject(sweep.image_ns[i], sweep.camera[i], boxes[i][None], np.array([sweep.score[i]]),
                         "classifier" if self.model is not None else "geometric_rule")
@@ -279,15 +317,16 @@ class Labeller:
             reasons[row[-1]] = reasons.get(row[-1], 0) + 1
         counts.update({f"rejected_{k}": v for k, v in sorted(reasons.items())})
         return LabelResult(rows, detections, self.rejected, self.first_ns or 0, self.last_ns or 0, counts, seconds,
-                           cpu_seconds,
-                           torch.cat(self.voxels) if self.voxels else None)
+                           cpu_seconds, torch.cat(self.voxels) if self.voxels else None,
+                           np.concatenate(self.patches) if self.patches else None)
 
 
 def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,
               classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True,
-              detector: OnnxDetector | None = None) -> LabelResult:
+              detector: OnnxDetector | None = None, keep_patches: bool = False) -> LabelResult:
     """Run every stage over the bag directory ``bag``; nothing is written. With ``detector`` the boxes come from
-    running it on the camera images (``topics.image``) instead of the detections topics."""
+    running it on the camera images (``topics.image``) instead of the detections topics. A CNN with an image
+    branch, or ``keep_patches``, needs every camera's image topic (a BagError names the missing one)."""
     start, start_cpu = time.perf_counter(), time.process_time()
     topics, config = topics or Topics(), config or LabelConfig()
     model, rule, offset = None, None, 0.0
@@ -298,19 +337,45 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
         offset = float(blob.get("surface_offset", 0.0))
     if config.surface_offset is not None:
         offset = config.surface_offset
+    branch = model is not None and model.image is not None
     with BagReader(bag) as reader:
+        images = None
+        if branch or keep_patches:
+            why = (f"the classifier {classifier or SHIPPED} has an image branch" if branch
+                   else "image patches were asked for (train-classifier --image-branch)")
+            image_topics = [topics.image_topic(camera) for camera in topics.cameras]
+            for topic in image_topics:
+                try:
+                    require_images(reader, topic)
+                except BagError as error:
+                    raise BagError(f"{error}; {why}, which needs every camera's images") from None
+            images = ImageBuffer(image_topics, int(config.max_dt_ms * 1e6))
         inputs = read_inputs(reader, topics, detector, config.person_class, progress)
-        labeller = Labeller(inputs, config, model, rule, offset, keep_voxels)
-        bar = tqdm(reader.messages([topics.lidar]), total=inputs.sweeps, desc="sweeps", unit="sweep",
-                   disable=not progress)
+        labeller = Labeller(inputs, config, model, rule, offset, keep_voxels, images, keep_patches)
+        bar = tqdm(total=inputs.sweeps, desc="sweeps", unit="sweep", disable=not progress)
+        pending: deque[tuple[int, np.ndarray]] = deque()  # sweeps waiting for their images
         previous = None
-        for topic, _, message in bar:
-            t = stamp_ns(message.header)
-            if previous is not None and t <= previous:
-                raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={previous} ns")
-            previous = t
-            if not inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
-                labeller.counts["sweeps_without_pose"] += 1
-                continue
-            labeller.step(t, read_pointcloud2(message, f"{topic} at t={t} ns"))
+        for topic, _, message in reader.messages([topics.lidar, *(images.topics if images else [])]):
+            if images is not None and topic != topics.lidar:
+                images.add(topic, message)
+            else:
+                bar.update()
+                t = stamp_ns(message.header)
+                if previous is not None and t <= previous:
+                    raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={previous} ns")
+                previous = t
+                if not inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
+                    labeller.counts["sweeps_without_pose"] += 1
+                    continue
+                pending.append((t, read_pointcloud2(message, f"{topic} at t={t} ns")))
+            while pending and (images is None or images.ready(pending[0][0])):
+                t, cloud = pending.popleft()
+                labeller.step(t, cloud)
+                if images is not None:  # later sweeps are later than the next pending one (or this one)
+                    images.forget(pending[0][0] if pending else t)
+        if images is not None:
+            images.ended = True
+        while pending:
+            labeller.step(*pending.popleft())
+        bar.close()
     return labeller.result(time.perf_counter() - start, time.process_time() - start_cpu)

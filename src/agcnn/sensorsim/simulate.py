@@ -5,7 +5,9 @@ synthetic back-and-forth drive; ETH/UCY raw files with the synthetic drive), res
 10 Hz by the same code. Phases split each recording session by time exactly as vehicle-view does
 (3/5 : 1/5 : 1/5), so ``--phase test`` gives the logs of the test part of every session: one log per
 clip with frames in that phase. Camera frames (30 Hz) interpolate pedestrians and the vehicle linearly
-between sweeps.
+between sweeps. With ``images`` each camera also publishes a rendered JPEG (``render.py``) at the lidar
+rate, at the sweep's own camera frame (the one the labeller pairs with the sweep), as
+``sensor_msgs/msg/CompressedImage`` on the topics' image topic.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from ..vehicle import Platform, SensorConfig
 from .cameras import CameraConfig, DetectorConfig, Rig
 from .lidar import LidarConfig, ray_directions, sweep
 from .raycast import PERSON
+from .render import RenderConfig, Renderer
 from .scene import WorldConfig, build_scene
 from .writer import LogWriter, source_counts
 
@@ -42,6 +45,8 @@ class SimConfig:
     min_points: int = 5  # a pedestrian hit by this many lidar points counts as visible (K of the contract)
     stamp_base_s: int = 1_700_000_000  # bag time of a session's first frame
     storage: str = "sqlite3"
+    images: bool = False  # also render each camera's image at every sweep (CompressedImage JPEG)
+    render: RenderConfig = field(default_factory=RenderConfig)
 
     def __post_init__(self) -> None:
         if self.min_points < 1:
@@ -123,6 +128,9 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
     rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(source.clip.encode())]))
     scene = build_scene(positions[frames], source.ped_ids, pose[frames, :2], config.world, rng)
     rig, directions = Rig(config.camera, config.detector), ray_directions(config.lidar)
+    # appearance draws from its own generator: with or without images the lidar and the detections are the same
+    renderer = (Renderer(config.camera, scene, np.random.default_rng(
+        np.random.SeedSequence([seed, zlib.crc32(source.clip.encode()), 1])), config.render) if config.images else None)
     step_ns = round(1e9 / config.lidar.rate_hz)
 
     def stamp(frame: int, sub: int = 0) -> int:
@@ -147,12 +155,16 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
                 objects = scene.objects(ped) if sub else (cylinders, boards)
                 images.append((sub, at, rig.detect(scene, ped, at[0], at[1], at[2], objects[0], objects[1], rng)))
             camera_visibility = np.max([d.visibility for d in images[0][2]], axis=0)
+            pictures = [renderer.encode(renderer.render(i, x, y, yaw, positions[k], found))
+                        for i, found in enumerate(images[0][2])] if renderer is not None else []
             visible = (lidar_points >= config.min_points) | (camera_visibility >= config.detector.visibility_low)
             sim_seconds += time.perf_counter() - start
             writer.cloud(stamp(k), cloud.points)
             for sub, at, found in images:
                 writer.odometry(stamp(k, sub), at, velocity[k])
                 writer.images(stamp(k, sub), found)
+            if pictures:
+                writer.pictures(stamp(k), pictures)
             writer.truth(stamp(k), scene, positions[k], lidar_points, camera_visibility, visible)
         meta = {"source": {"dataset": source.dataset, "session": source.session, "clip": source.clip,
                            "platform": source.platform_kind, "phase": source.phase,

@@ -74,6 +74,12 @@ class LogWriter:
             self.detections.extend([stamp, index, *np.round(box, 2).tolist(), round(float(score), 4), SOURCES[int(kind)], int(i)]
                                    for box, score, kind, i in zip(found.boxes, found.scores, found.source, found.source_index))
 
+    def pictures(self, stamp: int, jpegs: list[np.ndarray]) -> None:
+        """One JPEG per camera as sensor_msgs/CompressedImage on its image topic."""
+        for name, data in zip(self.topics.cameras, jpegs):
+            self.bag.write(self.topics.image_topic(name), stamp, rosio.msg(
+                "sensor_msgs/msg/CompressedImage", header=rosio.header(stamp, name), format="jpeg", data=data))
+
     def truth(self, stamp: int, scene: Scene, positions: np.ndarray, lidar_points: np.ndarray,
               camera_visibility: np.ndarray, visible: np.ndarray) -> None:
         """One sweep's pedestrians (P, 2) with NaN where absent; per-pedestrian counts and flags (P,)."""

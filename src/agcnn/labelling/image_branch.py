@@ -1,0 +1,182 @@
+"""The classifier's 2D CNN branch on simulated logs with camera images (``agcnn simulate-log --images``).
+
+``patch_set`` collects the clusters ``experiment.cluster_set`` collects (the front end with no classifier,
+each cluster labelled by what caused its box in the simulator's truth) together with each box's image
+patch; ``fit`` trains a ``ClusterNet`` on them with or without the image branch;
+``agcnn label train-classifier LOGS --image-branch`` ships such a file, and
+``agcnn label evaluate-image-branch DATA`` trains both kinds on ``DATA/train`` and scores them on the
+held-out ``DATA/test`` logs (poster rejection, pedestrian retention): results/labelling_image_branch.json.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .classifier import (
+    ClassifierConfig,
+    ClusterNet,
+    fit_geometric_rule,
+    pedestrian_probability,
+    save_classifier,
+    train_classifier,
+)
+from .config import Topics
+from .detector import COMPRESSED_IMAGE, IMAGE
+from .experiment import SOURCES, ClusterSet, detection_sources, log_folders, nearest_truth, read_truth
+from .pipeline import DETECTION_COLUMNS, LabelConfig, label_bag
+from .rosio import BagReader
+
+BEGIN, END = "<!-- BEGIN labelling-image-branch -->", "<!-- END labelling-image-branch -->"
+MODELS = {"3d": "3D CNN (occupancy grid only)", "3d+2d": "3D CNN + 2D CNN on the image patch"}
+
+
+@dataclass
+class PatchSet:
+    """Labelled clusters with their image patches (K, 3, H, W) uint8 and what caused each box (K,)."""
+
+    clusters: ClusterSet
+    patches: torch.Tensor
+    source: np.ndarray  # index into experiment.SOURCES: person, poster, clutter
+
+
+def check_images(logs: list[Path], topics: Topics) -> None:
+    """Refuse logs whose bag lacks a camera's image topic, naming the log and the topic."""
+    for log in logs:
+        with BagReader(log / "bag") as reader:
+            for camera in topics.cameras:
+                topic = topics.image_topic(camera)
+                if reader.topics.get(topic) not in (IMAGE, COMPRESSED_IMAGE):
+                    raise ValueError(f"{log}: the image branch needs camera images, but topic {topic} "
+                                     f"({IMAGE} or {COMPRESSED_IMAGE}) is not in its bag "
+                                     "(simulate the log with agcnn simulate-log --images)")
+
+
+def patch_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> PatchSet:
+    """``experiment.cluster_set``'s clusters and labels, each with the patch of its box."""
+    config = replace(config, classifier="none", surface_offset=0.0)
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    parts = []
+    for index, log in enumerate(tqdm(logs, desc="logs", disable=not progress)):
+        result = label_bag(log / "bag", config=config, keep_voxels=True, keep_patches=True, progress=False)
+        if result.voxels is None or result.patches is None:
+            continue
+        truth = read_truth(log, result.first_ns)
+        source = detection_sources(result, truth)
+        known = source >= 0
+        xy, _ = nearest_truth(result, truth)
+        surface = result.detections[:, [col["x"], col["y"]]]
+        ray = surface - result.detections[:, [col["sensor_x"], col["sensor_y"]]]
+        along = np.einsum("kd,kd->k", xy - surface, ray / np.linalg.norm(ray, axis=1, keepdims=True))
+        shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
+        parts.append((result.voxels[known].float(), torch.from_numpy(result.patches[known]), shape[known],
+                      (source[known] == 0).astype(np.int64), np.where(source[known] == 0, along[known], np.nan),
+                      np.full(known.sum(), index), source[known]))
+    if not parts:
+        raise ValueError("no clusters in the given logs")
+    clusters = ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in (2, 3, 4, 5)))
+    return PatchSet(clusters, torch.cat([p[1] for p in parts]), np.concatenate([p[6] for p in parts]))
+
+
+def fit(data: PatchSet, rows: np.ndarray, image_branch: bool, epochs: int, seed: int,
+        progress: bool = True) -> ClusterNet:
+    """A ClusterNet trained on the clusters ``rows`` of ``data``, with or without the image branch."""
+    c = data.clusters
+    return train_classifier(c.voxels[rows], torch.from_numpy(c.label[rows]), data.patches[rows] if image_branch else None,
+                            ClassifierConfig(image_branch=image_branch), epochs=epochs, seed=seed, progress=progress)
+
+
+def probabilities(model: ClusterNet, data: PatchSet, rows: np.ndarray) -> np.ndarray:
+    patches = data.patches[rows].float() / 255.0 if model.image is not None else None
+    return pedestrian_probability(model, data.clusters.voxels[rows], patches)[0]
+
+
+def scores(keep: np.ndarray, source: np.ndarray) -> dict[str, float | int]:
+    """Share kept of the pedestrians' boxes, rejected of the posters' and the clutter's, and their counts."""
+    out: dict[str, float | int] = counts(source)
+    for index, key in enumerate(("pedestrians_kept", "posters_rejected", "clutter_rejected")):
+        mine = source == index
+        if mine.any():
+            out[key] = float(keep[mine].mean() if index == 0 else (~keep[mine]).mean())
+    return out
+
+
+def counts(source: np.ndarray) -> dict[str, float | int]:
+    return {f"{name}_count": int((source == index).sum()) for index, name in enumerate(SOURCES)}
+
+
+def train_with_images(logs: list[Path], out: Path, config: LabelConfig, epochs: int = 10, seed: int = 0,
+                      held_out: float = 0.2, max_clusters: int = 6000, progress: bool = True) -> dict:
+    """``experiment.train_from_logs`` with the image branch: the last ``held_out`` share of the logs is scored,
+    at most ``max_clusters`` random clusters of the others train; saves the file ``out``."""
+    check_images(logs, Topics())
+    data = patch_set(logs, config, progress)
+    c = data.clusters
+    first_held = int(np.ceil(len(logs) * (1 - held_out))) if len(logs) > 1 else len(logs)
+    train = np.random.default_rng(seed).permutation(np.nonzero(c.logs < first_held)[0])[:max_clusters]
+    test = np.nonzero(c.logs >= first_held)[0]
+    model = fit(data, train, True, epochs, seed, progress)
+    rule = fit_geometric_rule(c.shape[train], c.label[train])
+    along = c.along_error[train][c.label[train] == 1]
+    offset = float(np.median(along[np.isfinite(along)]))
+    report: dict[str, object] = {"logs": len(logs), "train_clusters": len(train), "held_out_clusters": len(test),
+                                 "train_pedestrians": int(c.label[train].sum()), "surface_offset": offset,
+                                 "epochs": epochs, "seed": seed, "image_branch": True}
+    if len(test):
+        report["held_out_cnn"] = scores(probabilities(model, data, test) >= 0.5, data.source[test])
+    save_classifier(model, rule, out, {"surface_offset": offset, "training": report})
+    return report
+
+
+def evaluate(root: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 6000, progress: bool = True) -> dict:
+    """Both classifiers trained on the clusters of ``root/train`` (the same ones, the same seed), scored on
+    ``root/test``: poster and clutter rejection and pedestrian retention at probability 0.5."""
+    train_logs, test_logs = log_folders(root / "train"), log_folders(root / "test")
+    check_images(train_logs + test_logs, Topics())
+    config = LabelConfig()
+    train, test = patch_set(train_logs, config, progress), patch_set(test_logs, config, progress)
+    rows = np.random.default_rng(seed).permutation(len(train.source))[:max_clusters]
+    every = np.arange(len(test.source))
+    results: dict[str, object] = {
+        "data": str(root), "train_logs": [p.name for p in train_logs], "test_logs": [p.name for p in test_logs],
+        "train_clusters": counts(train.source[rows]), "epochs": epochs, "seed": seed}
+    for name, branch in (("3d", False), ("3d+2d", True)):
+        model = fit(train, rows, branch, epochs, seed, progress)
+        results[name] = scores(probabilities(model, test, every) >= 0.5, test.source)
+    return results
+
+
+def format_section(results: dict) -> str:
+    """The README paragraph and table of ``results`` (the JSON ``evaluate`` wrote)."""
+    test = results["3d"]
+    clusters = sum(results["train_clusters"].values())
+    lines = [f"_Generated by `agcnn label evaluate-image-branch` from `results/labelling_image_branch.json`: "
+             f"{len(results['train_logs'])} train logs ({clusters} clusters), {len(results['test_logs'])} held-out "
+             f"test logs ({test['person_count']} pedestrian, {test['poster_count']} poster, {test['clutter_count']} "
+             f"clutter boxes), {results['epochs']} epochs, seed {results['seed']}._", "",
+             "| classifier | posters rejected | clutter rejected | pedestrians kept |", "|---|---|---|---|"]
+    for key, label in MODELS.items():
+        r = results[key]
+        lines.append(f"| {label} | {100 * r.get('posters_rejected', float('nan')):.1f} % | "
+                     f"{100 * r.get('clutter_rejected', float('nan')):.1f} % | {100 * r['pedestrians_kept']:.1f} % |")
+    return "\n".join(lines)
+
+
+def write_section(readme: Path, results: dict) -> None:
+    """Replace the text between the BEGIN / END markers of ``readme`` with ``format_section(results)``."""
+    text = readme.read_text()
+    pattern = re.compile(re.escape(BEGIN) + ".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"{readme}: no {BEGIN} ... {END} block to fill")
+    readme.write_text(pattern.sub(lambda _: f"{BEGIN}\n{format_section(results)}\n{END}", text))
+
+
+def write_results(results: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=1) + "\n")
