@@ -90,11 +90,10 @@ class ImageBuffer:
         (``has``) and be ``width`` × ``height`` (its camera_info)."""
         i = self.nearest(camera, t)
         stamp = self.stamps[camera][i]
+        where = f"{self.topics[camera]} at t={stamp} ns"
         if self.decoded is None or self.decoded[:2] != (camera, stamp):
-            where = f"{self.topics[camera]} at t={stamp} ns"
-            image = read_image(self.messages[camera][i], where)
-            if image.shape[:2] != (height, width):
-                raise BagError(f"{where}: image is {image.shape[1]}x{image.shape[0]}, "
-                               f"its camera_info says {width}x{height}")
-            self.decoded = (camera, stamp, image)
-        return crop_patches(self.decoded[2], boxes)
+            self.decoded = (camera, stamp, read_image(self.messages[camera][i], where))
+        image = self.decoded[2]
+        if image.shape[:2] != (height, width):
+            raise BagError(f"{where}: image is {image.shape[1]}x{image.shape[0]}, its camera_info says {width}x{height}")
+        return crop_patches(image, boxes)

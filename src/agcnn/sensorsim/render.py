@@ -108,9 +108,9 @@ class Renderer:
         for i in np.nonzero(~np.isnan(positions[:, 0]))[0]:
             sight = positions[i] - eye[:2]
             lateral = np.array([-sight[1], sight[0], 0.0]) / max(float(np.linalg.norm(sight)), 1e-9)
-            width = 2.0 * scene.radius[i] / 0.72 * 0.9  # the torso (0.72 of the figure) about the body's width
-            objects.append((float(np.linalg.norm(sight)),
-                            figure(np.array([*positions[i], 0.0]), lateral, width, scene.height[i], self.people[i])))
+            objects.append((float(np.linalg.norm(sight)),  # arm to arm the body's diameter: inside its box
+                            figure(np.array([*positions[i], 0.0]), lateral, 2.0 * scene.radius[i], scene.height[i],
+                                   self.people[i])))
         boards = scene.posters
         for q in range(len(boards.xy)):
             normal = np.array([np.cos(boards.yaw[q]), np.sin(boards.yaw[q])])

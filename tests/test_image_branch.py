@@ -1,0 +1,172 @@
+"""The classifier's image branch end to end: patches cut from hand-made images, a classifier with an image
+branch refused on a log without images, train-classifier --image-branch on a tiny simulated clip with
+rendered images, and the renderer drawing posters and pedestrians where the detector model puts their boxes."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agcnn.cli import main
+from agcnn.data import DataError
+from agcnn.labelling import rosio
+from agcnn.labelling.classifier import (
+    PATCH,
+    ClassifierConfig,
+    ClusterNet,
+    GeometricRule,
+    load_classifier,
+    pedestrian_probability,
+    save_classifier,
+)
+from agcnn.labelling.patches import ImageBuffer, as_float, crop_patches
+from agcnn.labelling.pipeline import LabelConfig, label_bag
+from agcnn.sensorsim.cameras import CameraConfig, DetectorConfig, Rig
+from agcnn.sensorsim.raycast import PERSON, POSTER, WALL, Boards
+from agcnn.sensorsim.render import FRAME, PAPER, Renderer
+from agcnn.sensorsim.scene import Scene, WorldConfig
+
+CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
+needs_citr = pytest.mark.skipif(not CITR.is_dir(), reason="needs the CITR data (AGCNN_CITR)")
+
+
+def test_patches_are_the_boxes_contents_resized_upright_and_in_rgb():
+    image = np.zeros((120, 200, 3), np.uint8)
+    image[20:50, 50:70] = (0, 0, 255)  # the box's upper half blue
+    image[50:80, 50:70] = (255, 0, 0)  # its lower half red
+    image[:, 190:] = (0, 255, 0)  # a green band at the right border
+    boxes = np.array([[60.0, 50.0, 20.0, 60.0],  # exactly the blue-over-red rectangle
+                      [200.0, 60.0, 20.0, 40.0]])  # crosses the right border: clipped to the green band
+    patches = crop_patches(image, boxes)
+    assert patches.shape == (2, 3, *PATCH) == (2, 3, 64, 32) and patches.dtype == np.uint8
+    top, bottom = patches[0, :, :32], patches[0, :, 32:]
+    assert (top[2] == 255).all() and (top[:2] == 0).all()  # RGB order: channel 2 is blue
+    assert (bottom[0] == 255).all() and (bottom[1:] == 0).all()
+    assert (patches[1, 1] == 255).all() and (patches[1, [0, 2]] == 0).all()
+    floats = as_float(patches)
+    assert floats.dtype == np.float32 and floats.max() == 1.0 and floats.min() == 0.0
+    assert crop_patches(image, np.zeros((0, 4))).shape == (0, 3, 64, 32)
+
+
+def test_image_buffer_finds_the_nearest_image_and_forgets_old_ones():
+    def image(t: int, value: int):
+        return rosio.msg("sensor_msgs/msg/Image", header=rosio.header(t, "camera_0"), height=4, width=4,
+                         encoding="rgb8", is_bigendian=0, step=12, data=np.full(48, value, np.uint8))
+
+    ms = 1_000_000
+    buffer = ImageBuffer(["/camera_0/image_raw"], 50 * ms)
+    for t in (0, 100, 200):
+        buffer.add("/camera_0/image_raw", image(t * ms, t // 100))
+    assert buffer.nearest(0, 40 * ms) == 0 and buffer.nearest(0, 60 * ms) == 1 and buffer.nearest(0, 260 * ms) == -1
+    assert buffer.ready(140 * ms) and not buffer.ready(160 * ms)
+    patch = buffer.patches(0, 190 * ms, np.array([[2.0, 2.0, 4.0, 4.0]]), 4, 4)
+    assert (patch == 2).all()  # the image at 200 ms
+    buffer.forget(160 * ms)  # later times are nearest to 100 ms (kept) or 200 ms
+    assert list(buffer.stamps[0]) == [100 * ms, 200 * ms]
+    with pytest.raises(DataError, match=r"/camera_0/image_raw: image timestamps go backwards .* at t=150000000 ns"):
+        buffer.add("/camera_0/image_raw", image(150 * ms, 0))
+    with pytest.raises(DataError, match=r"/camera_0/image_raw at t=200000000 ns: image is 4x4, its camera_info says 8x4"):
+        buffer.patches(0, 200 * ms, np.array([[2.0, 2.0, 4.0, 4.0]]), 8, 4)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> dict[str, Path]:
+    """The same 1.5 s CITR clip simulated without and with images."""
+    if not CITR.is_dir():
+        pytest.skip("needs the CITR data (AGCNN_CITR)")
+    from agcnn.sensorsim.simulate import SimConfig, find_sources, simulate_log
+
+    root = tmp_path_factory.mktemp("image_branch")
+    source = find_sources(CITR, None, clip="front_interaction_01")[0]
+    for name, images in (("plain", False), ("images", True)):
+        simulate_log(source, root / name, SimConfig(images=images), seed=3, seconds=1.5, progress=False)
+    return {"plain": root / "plain", "images": root / "images"}
+
+
+@needs_citr
+def test_images_are_jpegs_at_the_lidar_rate_and_change_nothing_else(logs):
+    with rosio.BagReader(logs["images"] / "bag") as reader:
+        assert reader.topics["/camera_1/image_raw"] == "sensor_msgs/msg/CompressedImage"
+        assert reader.count("/camera_1/image_raw") == reader.count("/velodyne_points") == 15
+        sweeps = [rosio.stamp_ns(m.header) for _, _, m in reader.messages(["/velodyne_points"])]
+        images = [m for _, _, m in reader.messages(["/camera_1/image_raw"])]
+        assert [rosio.stamp_ns(m.header) for m in images] == sweeps and {m.format for m in images} == {"jpeg"}
+        assert max(len(m.data) for m in images) < 150_000  # small files
+    for name in ("detections.csv", "pedestrians.csv"):  # the images draw from their own generator
+        assert (logs["images"] / "truth" / name).read_text() == (logs["plain"] / "truth" / name).read_text()
+
+
+@needs_citr
+def test_a_classifier_with_an_image_branch_needs_the_image_topic(logs, tmp_path, capsys):
+    weights = tmp_path / "branch.pt"
+    save_classifier(ClusterNet(ClassifierConfig(image_branch=True)), GeometricRule(), weights, {"surface_offset": 0.2})
+    with pytest.raises(DataError, match=r"topic /camera_0/image_raw .*not in the bag.*branch\.pt has an image branch"):
+        label_bag(logs["plain"] / "bag", classifier=weights, progress=False)
+    assert main(["label", str(logs["plain"]), "--out", str(tmp_path / "out"), "--weights", str(weights)]) == 2
+    assert not (tmp_path / "out").exists()
+    capsys.readouterr()
+    assert main(["label", "train-classifier", str(logs["plain"]), "--image-branch", "--out", str(tmp_path / "c.pt")]) == 2
+    assert f"{logs['plain']}: the image branch needs camera images, but topic /camera_0/image_raw" in capsys.readouterr().err
+    assert not (tmp_path / "c.pt").exists()
+
+
+@needs_citr
+def test_train_classifier_with_the_image_branch_ships_a_model_that_reads_patches(logs, tmp_path):
+    weights = tmp_path / "image.pt"
+    assert main(["label", "train-classifier", str(logs["images"]), "--image-branch", "--epochs", "2",
+                 "--out", str(weights)]) == 0
+    model, _, blob = load_classifier(weights)
+    assert model.config.image_branch and model.image is not None and blob["training"]["image_branch"]
+    # the patches the labeller cuts line up with its detections, and the model turns them into probabilities
+    result = label_bag(logs["images"] / "bag", config=LabelConfig(classifier="none", surface_offset=0.0),
+                       keep_voxels=True, keep_patches=True, progress=False)
+    assert result.voxels is not None and result.patches is not None
+    assert result.patches.shape == (len(result.detections), 3, *PATCH) == (len(result.voxels), 3, 64, 32)
+    assert result.patches.std() > 10  # image content, not blank patches
+    probability, embeddings = pedestrian_probability(model, result.voxels.float(),
+                                                     torch.from_numpy(as_float(result.patches)))
+    assert probability.shape == (len(result.detections),) and ((probability >= 0) & (probability <= 1)).all()
+    assert embeddings.shape[1] == model.head.in_features == 64
+    labelled = label_bag(logs["images"] / "bag", classifier=weights, progress=False)  # the whole pipeline with it
+    assert len(labelled.detections) == len(result.detections)
+    assert labelled.counts.get("rejected_no_image", 0) == 0
+
+
+def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes():
+    """Camera_1 looks along +x from the vehicle at the origin: a pedestrian 6 m ahead on the left, a poster
+    facing the car on the right; exact (no jitter) detector boxes of both from the same rig."""
+    positions = np.array([[6.0, 1.0]])
+    posters = Boards(xy=np.array([[6.0, -1.5]]), yaw=np.array([np.pi]), width=np.array([1.0]), z0=np.array([0.3]),
+                     z1=np.array([2.3]), kind=np.array([POSTER]), index=np.array([0]))
+    walls = Boards(np.zeros((0, 2)), *(np.zeros(0) for _ in range(4)), np.full(0, WALL), np.zeros(0, int))
+    scene = Scene(ped_ids=np.array([1]), radius=np.array([0.25]), height=np.array([1.7]), poles=np.zeros((0, 2)),
+                  posters=posters, walls=walls, config=WorldConfig())
+    camera = CameraConfig()
+    rig = Rig(camera, DetectorConfig(p_max=1.0, clutter_rate=0.0, jitter_px=0.0, jitter_rel=0.0, size_jitter=0.0))
+    found = rig.detect(scene, positions, 0.0, 0.0, 0.0, *scene.objects(positions), np.random.default_rng(0))[1]
+    renderer = Renderer(camera, scene, np.random.default_rng(0))
+    shirt, print_shirt = (250, 10, 10), (10, 250, 10)
+    renderer.people[0, 0], renderer.prints[0, 0] = shirt, print_shirt
+    image = renderer.render(1, 0.0, 0.0, 0.0, positions)
+
+    def box_of(colour) -> np.ndarray:
+        rows, cols = np.nonzero((image == colour).all(-1))
+        assert len(rows) > 50, colour
+        return np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
+
+    def corners(source: int) -> np.ndarray:
+        cx, cy, w, h = found.boxes[found.source == source][0]
+        return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+
+    person, poster = corners(PERSON), corners(POSTER)  # the poster's box is its printed figure (0.5 m x 1.6 m)
+    torso, printed, frame, paper = box_of(shirt), box_of(print_shirt), box_of(FRAME), box_of(PAPER)
+    inside = lambda inner, outer: (inner[:2] >= outer[:2] - 1).all() and (inner[2:] <= outer[2:] + 1).all()  # noqa: E731
+    assert inside(torso, person) and inside(printed, poster)
+    assert (torso[2] - torso[0]) > 0.3 * (person[2] - person[0])  # the torso's lit side: 0.44 of the width
+    assert inside(poster, paper) and inside(paper, frame)  # the print on paper inside a frame around it
+    assert not inside(frame, paper)  # the frame shows around the paper
+    assert person[2] < printed[0] or printed[2] < person[0]  # left and right of the image centre, apart
+    background = renderer.backgrounds[1]
+    assert (image[:, : int(person[0]) - 2] == background[:, : int(person[0]) - 2]).all()  # nothing left of them
