@@ -12,7 +12,7 @@ ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 HEADING_ALPHAS = --alpha 0.25 0.5 1.0 --alpha-epochs 10
 SEED_MODELS = results/seed-models
 
-.PHONY: setup demo test lint table benchmark pretrained heading seeds on-vehicle on-vehicle-cross report labelling
+.PHONY: setup demo test lint table benchmark pretrained heading seeds on-vehicle on-vehicle-cross report labelling labelling-images
 
 # TrackEval (HOTA in experiment labelling) goes in without its declared dependencies: they ask for
 # opencv-python, which clashes with opencv-python-headless; its HOTA code needs numpy and scipy only
@@ -90,6 +90,12 @@ labelling: setup   ## simulated CITR logs → shipped pedestrian classifier → 
 		--out data/labelling/$$phase --force || exit 1; done
 	$(BIN)/agcnn label train-classifier data/labelling/train --out runs/labelling/classifier.pt --ship
 	$(BIN)/agcnn experiment labelling --data data/labelling --out runs/labelling --epochs 100 --json results/labelling.json
+
+labelling-images: setup   ## simulated CITR logs with camera images → 3D vs 3D + 2D classifier → results/labelling_image_branch.json
+	for phase in train test; do $(BIN)/agcnn simulate-log --citr $(CITR) --phase $$phase --seconds 6 --images \
+		--out data/labelling-images/$$phase --force || exit 1; done
+	OMP_NUM_THREADS=1 $(BIN)/agcnn label evaluate-image-branch data/labelling-images --out runs/labelling-images \
+		--epochs 10 --json results/labelling_image_branch.json --readme README.md
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

@@ -170,3 +170,23 @@ def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes()
     assert person[2] < printed[0] or printed[2] < person[0]  # left and right of the image centre, apart
     background = renderer.backgrounds[1]
     assert (image[:, : int(person[0]) - 2] == background[:, : int(person[0]) - 2]).all()  # nothing left of them
+
+
+def test_the_readme_block_is_filled_from_the_results(tmp_path):
+    from agcnn.labelling.image_branch import BEGIN, END, write_section
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"before\n{BEGIN}\nold numbers\n{END}\nafter\n")
+    model = {"person_count": 200, "poster_count": 50, "clutter_count": 4, "pedestrians_kept": 0.995,
+             "posters_rejected": 0.98, "clutter_rejected": 1.0}
+    results = {"train_logs": ["a", "b"], "test_logs": ["c"], "train_clusters": {"person_count": 70, "poster_count": 30,
+               "clutter_count": 0}, "epochs": 3, "seed": 1, "3d": model, "3d+2d": {**model, "posters_rejected": 1.0}}
+    write_section(readme, results)
+    text = readme.read_text()
+    assert text.startswith("before\n") and text.endswith("after\n") and "old numbers" not in text
+    assert "2 train logs (100 clusters), 1 held-out test logs (200 pedestrian, 50 poster, 4 clutter boxes)" in text
+    assert "| 3D CNN (occupancy grid only) | 98.0 % | 100.0 % | 99.5 % |" in text
+    assert "| 3D CNN + 2D CNN on the image patch | 100.0 % | 100.0 % | 99.5 % |" in text
+    (tmp_path / "other.md").write_text("no block here\n")
+    with pytest.raises(ValueError, match=r"other\.md: no <!-- BEGIN labelling-image-branch -->"):
+        write_section(tmp_path / "other.md", results)

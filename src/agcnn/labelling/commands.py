@@ -15,7 +15,8 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
                                           "followed by simulated log folders (or folders of them); or "
                                           "'evaluate-image-branch' and a folder holding train/ and test/ logs "
                                           "simulated with --images")
-    p.add_argument("--out", required=True, help="output folder (labels); with train-classifier the weights file")
+    p.add_argument("--out", required=True, help="output folder (labels); with train-classifier the weights file; "
+                                                "with evaluate-image-branch the folder of both classifiers")
     p.add_argument("--topics", help="TOML file of topic names (defaults: the simulated logs' topics)")
     p.add_argument("--classifier", choices=["cnn", "geometric", "none"], default="cnn",
                    help="pedestrian classifier: the 3D CNN, the PCA geometric rule, or keep every cluster")
@@ -84,7 +85,7 @@ def cmd_label(args: argparse.Namespace) -> None:
 
         if len(args.log) != 2:
             raise ValueError("evaluate-image-branch takes one folder holding train/ and test/ simulated logs")
-        results = evaluate(Path(args.log[1]), epochs=args.epochs, seed=args.seed)
+        results = evaluate(Path(args.log[1]), Path(args.out), epochs=args.epochs, seed=args.seed)
         write_results(results, Path(args.json))
         print(json.dumps({k: results[k] for k in ("3d", "3d+2d")}, indent=1))
         print(f"wrote {args.json}")

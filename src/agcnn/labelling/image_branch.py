@@ -122,21 +122,32 @@ def train_with_images(logs: list[Path], out: Path, config: LabelConfig, epochs: 
     train = np.random.default_rng(seed).permutation(np.nonzero(c.logs < first_held)[0])[:max_clusters]
     test = np.nonzero(c.logs >= first_held)[0]
     model = fit(data, train, True, epochs, seed, progress)
-    rule = fit_geometric_rule(c.shape[train], c.label[train])
-    along = c.along_error[train][c.label[train] == 1]
-    offset = float(np.median(along[np.isfinite(along)]))
     report: dict[str, object] = {"logs": len(logs), "train_clusters": len(train), "held_out_clusters": len(test),
-                                 "train_pedestrians": int(c.label[train].sum()), "surface_offset": offset,
-                                 "epochs": epochs, "seed": seed, "image_branch": True}
+                                 "train_pedestrians": int(c.label[train].sum()), "epochs": epochs, "seed": seed,
+                                 "image_branch": True}
     if len(test):
         report["held_out_cnn"] = scores(probabilities(model, data, test) >= 0.5, data.source[test])
-    save_classifier(model, rule, out, {"surface_offset": offset, "training": report})
+    report["surface_offset"] = save(model, data, train, out, report)
     return report
 
 
-def evaluate(root: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 6000, progress: bool = True) -> dict:
+def save(model: ClusterNet, data: PatchSet, rows: np.ndarray, out: Path, report: dict) -> float:
+    """Save ``model`` with the geometric rule and the surface offset fitted on the clusters ``rows``, as
+    ``load_classifier`` reads it; returns the offset."""
+    c = data.clusters
+    rule = fit_geometric_rule(c.shape[rows], c.label[rows])
+    along = c.along_error[rows][c.label[rows] == 1]
+    offset = float(np.median(along[np.isfinite(along)]))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_classifier(model, rule, out, {"surface_offset": offset, "training": {**report, "surface_offset": offset}})
+    return offset
+
+
+def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 6000,
+             progress: bool = True) -> dict:
     """Both classifiers trained on the clusters of ``root/train`` (the same ones, the same seed), scored on
-    ``root/test``: poster and clutter rejection and pedestrian retention at probability 0.5."""
+    ``root/test``: poster and clutter rejection and pedestrian retention at probability 0.5; each saved as
+    ``out/classifier-<name>.pt`` (``agcnn label --weights``)."""
     train_logs, test_logs = log_folders(root / "train"), log_folders(root / "test")
     check_images(train_logs + test_logs, Topics())
     config = LabelConfig()
@@ -149,6 +160,7 @@ def evaluate(root: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 60
     for name, branch in (("3d", False), ("3d+2d", True)):
         model = fit(train, rows, branch, epochs, seed, progress)
         results[name] = scores(probabilities(model, test, every) >= 0.5, test.source)
+        save(model, train, rows, out / f"classifier-{name}.pt", {"epochs": epochs, "seed": seed, "test": results[name]})
     return results
 
 
