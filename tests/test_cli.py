@@ -200,3 +200,23 @@ def test_models_lists_every_shipped_model_with_test_metrics(capsys):
     row = rows["zara1-probabilistic"]
     assert row[1:3] == ["probabilistic", "npa"] and f"{meta['test']['ade']:.2f}/{meta['test']['fde']:.2f}" in row
     assert f"{meta['test']['bon_ped_ade']:.2f}/{meta['test']['bon_ped_fde']:.2f}" in row and "0.4" in row
+
+
+def test_train_on_a_labelled_dataset_folder_keeps_its_frame_rate_and_lengths(tmp_path, capsys):
+    """What ``agcnn label`` writes (``DIR/labels/{train,val,test}``, 10 Hz) trains with ``agcnn train``: the
+    checkpoint records the data's time step and the on-vehicle lengths; without --time-step it is refused."""
+    data = tmp_path / "out"
+    for phase in ("train", "val", "test"):  # a lone walker at 1.2 m/s, 30 frames at 10 Hz
+        write_rows(data / "labels" / phase / "log.txt", [(f, 7, 0.12 * f, 1.0) for f in range(30)])
+    runs = tmp_path / "runs"
+    args = ["train", "--data", str(data), "--splits", "labels", "--obs-len", "4", "--pred-len", "12",
+            "--min-peds", "1", "--epochs", "1", "--out", str(runs)]
+    assert main(args) == 2
+    assert "--time-step is needed for the dataset 'labels'" in capsys.readouterr().err
+    assert main([*args, "--time-step", "0.1"]) == 0
+    meta = torch.load(runs / "labels-probabilistic" / "final.pt", weights_only=True)
+    assert meta["time_step"] == 0.1 and meta["train_config"]["min_peds"] == 1
+    assert (meta["model_config"]["obs_len"], meta["model_config"]["pred_len"]) == (4, 12)
+    with pytest.raises(SystemExit) as exit_:  # a path, not a folder name under --data
+        main(["train", "--data", str(data), "--splits", "../labels", "--time-step", "0.1"])
+    assert exit_.value.code == 2 and "folder names under --data" in capsys.readouterr().err

@@ -45,6 +45,16 @@ def _splits(value: str) -> list[str]:
     return names
 
 
+def _datasets(value: str) -> list[str]:
+    """``agcnn train --splits``: ETH/UCY names, 'all', or other dataset folders under --data (e.g. what
+    ``agcnn label`` wrote: ``labels``, ``labels-2.5hz``)."""
+    names = list(SPLITS) if value == "all" else value.split(",")
+    bad = [n for n in names if not n or n in (".", "..") or "/" in n or "\\" in n]
+    if bad:
+        raise argparse.ArgumentTypeError(f"dataset names are folder names under --data, got {bad}")
+    return names
+
+
 def _one_split(value: str) -> list[str]:
     names = _splits(value)
     if len(names) != 1:
@@ -180,9 +190,14 @@ def cmd_train(args: argparse.Namespace) -> None:
     data_loading.STRICT_FRAMES = args.strict_frames
     root = resolve_data_root(args.data)
     for split in args.splits:
+        if split not in SPLITS and args.time_step is None:
+            raise ValueError(f"--time-step is needed for the dataset {split!r}: the seconds per frame of its files "
+                             "(0.1 for agcnn label's 10 Hz labels, 0.4 for its -2.5hz ones)")
         train_and_ship(
             root,
             split,
+            time_step=args.time_step,
+            min_peds=args.min_peds,
             head=args.head,
             variant=args.variant,
             epochs=args.epochs,
@@ -199,7 +214,8 @@ def cmd_train(args: argparse.Namespace) -> None:
             fit_correlation=args.fit_step_correlation,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
                        "velocity_prior": args.velocity_prior, "width": args.width,
-                       "velocity_estimate": args.velocity_estimate},
+                       "velocity_estimate": args.velocity_estimate, "obs_len": args.obs_len,
+                       "pred_len": args.pred_len},
         )
 
 
@@ -400,7 +416,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train one model per split; keeps the best-on-validation checkpoint")
     _add_data(p)
-    p.add_argument("--splits", type=_splits, default="zara1", help="comma list or 'all'")
+    p.add_argument("--splits", type=_datasets, default="zara1",
+                   help="comma list or 'all': ETH/UCY splits, or any folder under --data with train/ val/ test/ of "
+                        "'frame ped_id x y' files (what 'agcnn label' writes: labels, labels-2.5hz)")
+    p.add_argument("--obs-len", type=POSITIVE_INT, default=8, help="observed frames per scene (on-vehicle: 4)")
+    p.add_argument("--pred-len", type=POSITIVE_INT, default=12, help="predicted frames per scene")
+    p.add_argument("--time-step", type=_number(float, 0.0, low_open=True), default=None, metavar="SECONDS",
+                   help="seconds per frame of the data, kept in the checkpoint for streaming (None: 0.4 for the "
+                        "ETH/UCY splits; needed for other datasets: 0.1 for agcnn label's 10 Hz labels)")
+    p.add_argument("--min-peds", type=POSITIVE_INT, default=2,
+                   help="scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader; on-vehicle: 1)")
     p.add_argument("--head", choices=["probabilistic", "deterministic"], default="probabilistic", help="output head")
     p.add_argument("--variant", choices=["agcnn", "equivariant", "stgcnn", "npa-literal", "heading", "heading-stgcnn",
                                          "heading-speed"],

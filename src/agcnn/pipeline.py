@@ -87,10 +87,13 @@ def train_and_ship(
     nll_on: str = "steps",
     fit_correlation: bool = True,
     overrides: dict | None = None,
+    time_step: float | None = None,
+    min_peds: int = 2,
 ) -> Path:
     """Train one model on ``split`` and write ``<out_dir>/<split>-<name>/final.pt`` with test metrics.
 
-    ``epochs`` None: the variant's recipe (``TRAINING``), else the paper's 150."""
+    ``epochs`` None: the variant's recipe (``TRAINING``), else the paper's 150. ``time_step``: seconds per frame
+    of the data (None: ETH/UCY's 0.4 s), kept in the checkpoint."""
     name = model_name(head, variant, nll_on)
     run_dir = out_dir / f"{split}-{name}"
     recipe: dict[str, Any] = {"epochs": 150, **TRAINING.get(variant, {}).get(head, {})}
@@ -98,7 +101,7 @@ def train_and_ship(
         recipe["epochs"] = epochs
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), seed=seed,
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on,
-                         **recipe)
+                         min_peds=min_peds, **recipe)
     search = None
     alphas = alphas or [config.alpha]
     if head == "deterministic":
@@ -115,13 +118,13 @@ def train_and_ship(
     train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
     correlation_fit = None
     if head == "probabilistic" and fit_correlation and model.config.uncertainty == "steps":
-        val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len)
+        val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len, min_peds)
         correlation, scores = fit_step_correlation(model, val_set)
         correlation_fit = {"chosen": correlation, "val_position_nll": scores}
         model = with_calibration(model, step_correlation=correlation)
         print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
               f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
-    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len)
+    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
         **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
@@ -129,7 +132,8 @@ def train_and_ship(
         "step_correlation_fit": correlation_fit,
         "model": blob["model"],
         "name": f"{split}-{name}",
-        "time_step": ETH_UCY_TIME_STEP,  # seconds per frame: what the streaming API resamples tracks onto
+        # seconds per frame: what the streaming API resamples tracks onto
+        "time_step": ETH_UCY_TIME_STEP if time_step is None else time_step,
         "seed": seed,
         "data_fingerprint": {**blob["data_fingerprint"], "test": test_set.fingerprint()},
         "alpha_search": search,
