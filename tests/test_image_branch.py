@@ -190,3 +190,34 @@ def test_the_readme_block_is_filled_from_the_results(tmp_path):
     (tmp_path / "other.md").write_text("no block here\n")
     with pytest.raises(ValueError, match=r"other\.md: no <!-- BEGIN labelling-image-branch -->"):
         write_section(tmp_path / "other.md", results)
+
+
+@needs_citr
+def test_with_the_detector_each_patch_is_cut_from_the_image_it_ran_on(logs, tmp_path):
+    """The plain log with its detections replaced by one PNG per sweep and camera: black, the best box drawn
+    white; a graph that boxes bright pixels finds it, and the labeller's patch of it is white."""
+    import cv2
+    from test_detector import rectangle_model
+
+    from agcnn.labelling.detector import OnnxDetector
+
+    bag = tmp_path / "bag"
+    with rosio.BagReader(logs["plain"] / "bag") as reader, rosio.BagWriter(bag) as writer:
+        sweeps = {rosio.stamp_ns(m.header) for _, _, m in reader.messages(["/velodyne_points"])}
+        for topic, time_ns, message in reader.messages(reader.topics):
+            if not topic.endswith("/detections"):
+                writer.write(topic, time_ns, message)
+            elif rosio.stamp_ns(message.header) in sweeps:
+                boxes, scores, _ = rosio.read_detections(message)
+                picture = np.zeros((1208, 1928, 3), np.uint8)
+                if len(boxes):
+                    cx, cy, w, h = boxes[np.argmax(scores)]
+                    picture[max(0, round(cy - h / 2)):round(cy + h / 2), max(0, round(cx - w / 2)):round(cx + w / 2)] = 255
+                writer.write(topic.replace("/detections", "/image_raw"), time_ns, rosio.msg(
+                    "sensor_msgs/msg/CompressedImage", header=message.header, format="png",
+                    data=cv2.imencode(".png", picture)[1].reshape(-1)))
+    detector = OnnxDetector(rectangle_model(tmp_path / "rect.onnx"))
+    result = label_bag(bag, config=LabelConfig(classifier="none", surface_offset=0.0), keep_patches=True,
+                       detector=detector, progress=False)
+    assert result.patches is not None and len(result.patches) == len(result.detections) >= 5
+    assert result.patches.mean(axis=(1, 2, 3)).min() > 200  # every patch is the white box of its own image
