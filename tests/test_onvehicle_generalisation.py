@@ -79,20 +79,23 @@ def test_cross_experiment_table_selection_and_shipped_models(two_datasets, tmp_p
     linear = next(r for r in results["rows"] if r["method"] == "linear")["tests"]
     assert linear["slow"]["ade"] < 1e-3  # noise-free straight walkers (4-decimal files): exact
     assert linear["fast"]["ade"] > 0.005
-    for head, selection in results["selection"].items():
-        scores = {s: c["score"] for s, c in selection["candidates"].items()}
-        assert selection["trained_on"] == ALL and selection["chosen"] == min(scores, key=scores.get)
-        assert set(selection["candidates"]["lsq-heading"]["per_dataset"]) == {"slow", "fast"}
-        rows = [r for r in results["rows"] if r["method"] == head]
-        assert {r["setting"] for r in rows} == {selection["chosen"]}
+    for head, by_source in results["selection"].items():
+        assert list(by_source) == ["slow", "fast", ALL]
+        for source, selection in by_source.items():  # each source chooses on its own validation split
+            scores = {s: c["score"] for s, c in selection["candidates"].items()}
+            assert selection["trained_on"] == source and selection["chosen"] == min(scores, key=scores.get)
+            seen = {"slow", "fast"} if source == ALL else {source}
+            assert set(selection["candidates"]["lsq-heading"]["per_dataset"]) == seen
+            row = next(r for r in results["rows"] if r["method"] == head and r["trained_on"] == source)
+            assert row["setting"] == selection["chosen"]
         model, blob = load_checkpoint(tmp_path / "shipped" / f"{SHIPPED[head]}.pt")
         assert blob["time_step"] == 0.1 and blob["datasets"] == ["slow", "fast"] and model.config.head == head
-        assert blob["train_config"]["split"] == ALL and blob["selection"]["chosen"] == selection["chosen"]
+        assert blob["train_config"]["split"] == ALL and blob["selection"]["chosen"] == by_source[ALL]["chosen"]
         assert (head == "probabilistic") == (model.config.position_scale is not None)  # rescaled on validation
     point, sampled, chosen = (block.splitlines()[2:] for block in format_cross(results).split("\n\n"))
     assert len(point) == 2 + 2 * 3 and point[0].startswith("| Linear | – | ") and point[0].count("(+0 %)") == 2
     assert len(sampled) == 3 * 3 and all(line.count("NLL") == 2 for line in sampled if "Ours" in line)
-    assert len(chosen) == 2 and sum(line.count("(chosen)") for line in chosen) == 2
+    assert len(chosen) == 2 and sum(line.count("(chosen)") for line in chosen) == 2 * 3  # per head and source
 
 
 @pytest.mark.parametrize("head", list(SHIPPED))

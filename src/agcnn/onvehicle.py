@@ -240,8 +240,9 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
 
 # --- generalisation: every on-vehicle dataset, and the cross-dataset table ----------------------------
 
-# Candidate settings of both heads, compared on validation only (the mean over the datasets of each one's
-# validation score, so the largest does not decide alone). "no-prior" is the CITR-only models' setting.
+# Candidate settings of both heads, compared on validation only (each training source's own; the all-data
+# models: the mean over the datasets of each one's score, so the largest does not decide alone). "no-prior" is
+# the CITR-only models' setting of `experiment on-vehicle`.
 CROSS_SETTINGS: dict[str, dict] = {
     "no-prior": {"velocity_prior": False},
     "lsq": {"velocity_estimate": "lsq"},
@@ -338,11 +339,11 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
                          limit_scenes: int | None = None, ship: Path | None = None) -> dict:
     """Train on each dataset alone and on all of them, test every model on every dataset's test split.
 
-    The setting of each head is chosen among ``settings`` on validation, trained on all the data; the single-
-    dataset models use the chosen one. Sampled baselines get their spread on the training source's validation.
-    ``epochs`` is the all-data models'; a single dataset's model takes as many optimiser steps (more epochs over
-    its fewer batches), so a small dataset is not also trained less. ``ship``: a folder to write the chosen
-    all-data models into (``SHIPPED`` names, time_step 0.1 s).
+    The setting of each head is chosen among ``settings`` for each training source on that source's own
+    validation split (the all-data models: the mean over every dataset's). Sampled baselines get their spread
+    on the training source's validation. ``epochs`` is the all-data models'; a single dataset's model takes as
+    many optimiser steps (more epochs over its fewer batches), so a small dataset is not also trained less.
+    ``ship``: a folder to write the chosen all-data models into (``SHIPPED`` names, time_step 0.1 s).
     """
     from .data import load_split
     from .evaluate import baseline_forecaster, evaluate, fit_baseline_scale, network_forecaster
@@ -368,37 +369,38 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
     batches = {s: math.ceil(min(len(load[s]("train")), limit_scenes or math.inf) / TrainConfig().batch_size)
                for s in sources}
     epochs_of = {s: max(1, round(epochs * batches[largest] / batches[s])) for s in sources}
-    selection, shipped = {}, {}
+    selection: dict[str, dict[str, dict]] = {}
+    shipped = {}
     for head in CROSS_HEADS:
-        trained = {s: _cross_model(sources[largest].parent, sources[largest].name, head, s, out_dir, epochs, seed,
-                                   limit_scenes) for s in settings}
-        scores = {s: {"fields": CROSS_SETTINGS[s], **_val_score(model, vals)} for s, (model, _) in trained.items()}
-        chosen = min(settings, key=lambda s: scores[s]["score"])
-        selection[head] = {"trained_on": largest, "candidates": scores, "chosen": chosen}
-        summary = ", ".join(f"{s} {v['score']:.3f}" for s, v in scores.items())
-        print(f"{head}: validation {summary} → {chosen}", flush=True)
-        models = {largest: trained[chosen]}
+        selection[head] = {}
         for source, folder in sources.items():
-            if source not in models:
-                models[source] = _cross_model(folder.parent, folder.name, head, chosen, out_dir,
-                                              epochs_of[source], seed, limit_scenes)
-        for source in sources:
-            model, blob = models[source]
+            # each source's setting is chosen on the validation data a user of that source has: its own (the
+            # all-data models: every dataset's), so no test dataset's validation split steers a cross-dataset row
+            own_val = {source: vals[source]} if source in vals else vals
+            trained = {s: _cross_model(folder.parent, folder.name, head, s, out_dir, epochs_of[source], seed,
+                                       limit_scenes) for s in settings}
+            scores = {s: {"fields": CROSS_SETTINGS[s], **_val_score(model, own_val)} for s, (model, _) in trained.items()}
+            chosen = min(settings, key=lambda s: scores[s]["score"])
+            selection[head][source] = {"trained_on": source, "candidates": scores, "chosen": chosen}
+            summary = ", ".join(f"{s} {v['score']:.3f}" for s, v in scores.items())
+            print(f"{head} on {source}: validation {summary} → {chosen}", flush=True)
+            model, blob = trained[chosen]
             rows.append({"method": head, "trained_on": source, "setting": chosen, "epochs": epochs_of[source],
                          "best_epoch": blob["epoch"],
                          "tests": {t: evaluate(network_forecaster(model), s, seeds=seeds) for t, s in tests.items()}})
-        shipped[head] = models[largest]
+            if source == largest:
+                shipped[head] = trained[chosen]
     results = {"datasets": list(folders), "sources": {s: list(folders) if s == ALL else [s] for s in sources},
                "obs_len": OBS_LEN, "pred_len": PRED_LEN, "rate_hz": int(SensorConfig().rate_hz), "epochs": epochs,
                "seed": seed, "test": {t: {"scenes": len(s), "pedestrians": s.num_peds} for t, s in tests.items()},
                "selection": selection, "rows": rows}
     if ship is not None:
         for head, (model, blob) in shipped.items():
-            ship_model(model, blob, ship / f"{SHIPPED[head]}.pt", results, load[largest]("test"))
+            ship_model(model, blob, ship / f"{SHIPPED[head]}.pt", results, load[largest]("test"), largest)
     return results
 
 
-def ship_model(model, blob: dict, path: Path, results: dict, test) -> None:
+def ship_model(model, blob: dict, path: Path, results: dict, test, source: str) -> None:
     """Write a chosen all-data model as a shipped checkpoint: its (calibrated) config, weights and digest,
     time_step 0.1 s, its test metrics on every dataset's test split together and the validation choice."""
     from .checkpoint import save_atomic
@@ -408,6 +410,6 @@ def ship_model(model, blob: dict, path: Path, results: dict, test) -> None:
     save_atomic({**{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val",
                                          "data_fingerprint", "model")},
                  "model_config": model.config.to_dict(), "name": path.stem, "time_step": 1.0 / SensorConfig().rate_hz,
-                 "datasets": results["datasets"], "selection": results["selection"][head],
+                 "datasets": results["datasets"], "selection": results["selection"][head][source],
                  "test": evaluate(network_forecaster(model), test, seeds=(0, 1, 2)),
                  "train_seconds": blob["train_seconds"]}, path)

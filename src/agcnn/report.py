@@ -629,16 +629,17 @@ def format_cross(results: dict) -> str:
         lines.append(f"| {label} | {_trained_on(results, r['trained_on'])} | "
                      + " | ".join(cells) + " |")
     heads = list(results["selection"])
-    lines += ["", "| validation (trained on " + _trained_on(results, results["selection"][heads[0]]["trained_on"])
-              + ", mean over the datasets' validation splits) | setting | "
-              + " | ".join(f"{h}: {'ADE + FDE' if h == 'deterministic' else 'position NLL'}" for h in heads) + " |",
-              "|---|---|" + "---|" * len(heads)]
-    for name in results["selection"][heads[0]]["candidates"]:
-        fields = results["selection"][heads[0]]["candidates"][name]["fields"]
+    sources = list(results["selection"][heads[0]])
+    columns = [(h, source) for h in heads for source in sources]
+    lines += ["", "| validation: each source's own split (all data: the mean over the datasets') | setting | "
+              + " | ".join(f"{h} on {_trained_on(results, source)}: {'ADE + FDE' if h == 'deterministic' else 'position NLL'}"
+                           for h, source in columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for name, candidate in results["selection"][heads[0]][sources[0]]["candidates"].items():
         cells = []
-        for h in heads:
-            score = f"{results['selection'][h]['candidates'][name]['score']:.3f}"
-            cells.append(f"**{score}** (chosen)" if results["selection"][h]["chosen"] == name else score)
-        setting = ", ".join(f"{k}={v}" for k, v in fields.items())
+        for h, source in columns:
+            chosen = results["selection"][h][source]
+            score = f"{chosen['candidates'][name]['score']:.3f}"
+            cells.append(f"**{score}** (chosen)" if chosen["chosen"] == name else score)
+        setting = ", ".join(f"{k}={v}" for k, v in candidate["fields"].items())
         lines.append(f"| {name} | {setting} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
