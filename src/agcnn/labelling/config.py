@@ -24,7 +24,8 @@ class Topics:
     cameras: tuple[str, ...] = ("camera_0", "camera_1", "camera_2")
     camera_info: str = "/{camera}/camera_info"  # sensor_msgs/msg/CameraInfo, equidistant model
     detections: str = "/{camera}/detections"  # vision_msgs/msg/Detection2DArray
-    image: str = "/{camera}/image_raw"  # sensor_msgs/msg/Image or CompressedImage, read only with --detector
+    image: str = "/{camera}/image_raw"  # sensor_msgs/msg/Image or CompressedImage, read with --detector or a classifier
+    # with an image branch (patches)
     odom: str = "/odom"  # nav_msgs/msg/Odometry, vehicle pose in the world frame
     tf_static: str = "/tf_static"  # tf2_msgs/msg/TFMessage, sensor extrinsics
     tracks: str = "/agcnn/tracks"  # visualization_msgs/msg/MarkerArray written by the labeller
