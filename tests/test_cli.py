@@ -220,3 +220,24 @@ def test_train_on_a_labelled_dataset_folder_keeps_its_frame_rate_and_lengths(tmp
     with pytest.raises(SystemExit) as exit_:  # a path, not a folder name under --data
         main(["train", "--data", str(data), "--splits", "../labels", "--time-step", "0.1"])
     assert exit_.value.code == 2 and "folder names under --data" in capsys.readouterr().err
+
+
+def test_evaluate_on_the_validation_split_scores_what_selection_sees(tmp_path, data_root):
+    """``--phase val``: the same numbers as evaluating the model on the validation scenes directly."""
+    from agcnn.checkpoint import load_checkpoint
+    from agcnn.data import load_split
+    from agcnn.evaluate import evaluate, network_forecaster
+
+    runs = tmp_path / "runs"
+    assert main(["train", "--data", str(data_root), "--splits", "zara1", "--head", "deterministic", "--epochs", "1",
+                 "--alpha", "0.5", "--limit-scenes", "32", "--out", str(runs)]) == 0
+    table = tmp_path / "val.json"
+    assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(runs), "--seeds", "0",
+                 "--no-baselines", "--phase", "val", "--json", str(table)]) == 0
+    results = json.loads(table.read_text())
+    model, _ = load_checkpoint(runs / "zara1-deterministic" / "final.pt")
+    direct = evaluate(network_forecaster(model), load_split(data_root, "zara1", "val"), seeds=(0,))
+    assert results["protocol"]["phase"] == "val"
+    assert results["splits"]["zara1"]["deterministic"]["ade"] == pytest.approx(direct["ade"], rel=1e-9)
+    assert results["splits"]["zara1"]["deterministic"]["ade"] != pytest.approx(
+        evaluate(network_forecaster(model), load_split(data_root, "zara1", "test"), seeds=(0,))["ade"], rel=1e-3)

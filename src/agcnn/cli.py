@@ -234,6 +234,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         sampler=args.sampler,
         num_samples=args.samples,
         baselines=args.baselines,
+        phase=args.phase,
     )
     print(format_table(results))
     if args.json:
@@ -488,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
                    help="also evaluate the physics baselines (--no-baselines: the models only, e.g. other seeds)")
+    p.add_argument("--phase", choices=["test", "val"], default="test",
+                   help="the split's part to score: val is what model selection sees (ablations); the sampled "
+                        "baselines' spreads are fit on val either way")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")

@@ -76,8 +76,10 @@ def evaluate_table(
     sampler: str | None = None,
     num_samples: int = 20,
     baselines: bool = True,
+    phase: str = "test",
 ) -> dict:
-    """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split.
+    """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split, on its
+    ``phase`` ("test", or "val": what model selection sees).
 
     ``sampler`` None: each model draws its own way (``ModelConfig.sampler``), and a model that does not draw
     Monte-Carlo samples gets a second row ``<name>-mc`` that does."""
@@ -86,7 +88,7 @@ def evaluate_table(
     loaded = {split: {name: load_checkpoint(path)[0] for name, path in _model_files(models, split).items()}
               for split in splits}
     for split in splits:
-        scenes = load_split(root, split, "test")
+        scenes = load_split(root, split, phase)
         rows: dict[str, dict] = {}
         for name in BASELINES if baselines else ():
             scale, fit = None, None
@@ -120,7 +122,8 @@ def evaluate_table(
             average[m]["perm_mean_shift_m"] = statistics.fmean(
                 per_split[s][m]["permutation"]["mean_shift_m"] for s in splits)
     return {
-        "protocol": {"obs_len": 8, "pred_len": 12, "samples": num_samples, "sampler": sampler, "seeds": list(seeds),
+        "protocol": {"phase": phase, "obs_len": 8, "pred_len": 12, "samples": num_samples, "sampler": sampler,
+                     "seeds": list(seeds),
                      "note": "bon_ped: min over samples per pedestrian (Social-STGCNN); bon_scene: per-scene "
                              "min of summed error (Social-GAN); nll: per step, displacement, nats"},
         "splits": per_split,
