@@ -241,3 +241,11 @@ def test_evaluate_on_the_validation_split_scores_what_selection_sees(tmp_path, d
     assert results["splits"]["zara1"]["deterministic"]["ade"] == pytest.approx(direct["ade"], rel=1e-9)
     assert results["splits"]["zara1"]["deterministic"]["ade"] != pytest.approx(
         evaluate(network_forecaster(model), load_split(data_root, "zara1", "test"), seeds=(0,))["ade"], rel=1e-3)
+
+
+def test_experiment_flags_that_do_not_apply_are_refused(tmp_path, capsys):
+    assert main(["experiment", "labelling", "--data", str(tmp_path), "--seed", "3"]) == 2
+    assert "--train-seeds" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path), "--splits", "zara", "--time-step", "0.4"]) == 2
+    err = capsys.readouterr().err
+    assert "no dataset folder" in err and "zara1" in err  # a typo of an ETH/UCY name, not a request for --time-step

@@ -77,3 +77,15 @@ def test_frames_with_only_tracks_or_only_truth_count_as_false_positives_and_miss
     assert m["num_false_positives"] == 1 and m["num_misses"] == 1 and m["num_objects"] == 9
     # DetA = TP / (TP + FN + FP) at every threshold: 8 / (8 + 1 + 1)
     assert m["deta"] == pytest.approx(0.8)
+
+
+def test_a_missing_trackeval_is_reported_before_any_labelling(tmp_path, monkeypatch):
+    import sys
+
+    from agcnn.labelling import experiment
+
+    monkeypatch.setitem(sys.modules, "trackeval", None)  # import trackeval now raises ImportError
+    monkeypatch.setitem(sys.modules, "trackeval.metrics", None)
+    monkeypatch.setattr(experiment, "log_folders", lambda root: pytest.fail("labelled before checking TrackEval"))
+    with pytest.raises(ImportError, match="pip install --no-deps trackeval"):
+        experiment.run_experiment(tmp_path, tmp_path / "out", part="tracking", progress=False)

@@ -190,6 +190,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     data_loading.STRICT_FRAMES = args.strict_frames
     root = resolve_data_root(args.data)
     for split in args.splits:
+        if split not in SPLITS and not (root / split).is_dir():
+            raise ValueError(f"no dataset folder {root / split} (the ETH/UCY splits are {', '.join(SPLITS)}; "
+                             "another dataset is a folder under --data with train/ val/ test/)")
         if split not in SPLITS and args.time_step is None:
             raise ValueError(f"--time-step is needed for the dataset {split!r}: the seconds per frame of its files "
                              "(0.1 for agcnn label's 10 Hz labels, 0.4 for its -2.5hz ones)")
@@ -349,8 +352,16 @@ def cmd_simulate_log(args: argparse.Namespace) -> None:
     print(f"wrote {out}: {len(summaries)} log(s), {sweeps} sweeps, {per_sweep * 1000:.0f} ms simulation per sweep")
 
 
+EXPERIMENT_EPOCHS = {"on-vehicle": 150, "on-vehicle-cross": 30, "labelling": 100}  # what the make targets ran
+
+
 def cmd_experiment(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
+    if args.name == "labelling" and args.seed is not None:
+        raise ValueError("experiment labelling trains its on-vehicle models once per --train-seeds seed; "
+                         "--seed does not apply")
+    args.epochs = args.epochs or EXPERIMENT_EPOCHS.get(args.name)
+    args.seed = 0 if args.seed is None else args.seed
     if args.name == "labelling":
         from .labelling.commands import experiment_labelling
 
@@ -576,10 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "under --data or paths holding train/ val/ test/ (e.g. what 'agcnn label' wrote)")
     p.add_argument("--ship", action="store_true", help="on-vehicle-cross: write the chosen models trained on all "
                                                         "datasets into the package's pretrained/ (onvehicle-<head>)")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=150,
-                   help="training epochs of every model (on-vehicle-cross: of the all-data models; a single "
-                        "dataset's take as many optimiser steps)")
-    p.add_argument("--seed", type=int, default=0, help="training seed of every model")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=None,
+                   help="training epochs of every model (None: on-vehicle 150, on-vehicle-cross 30, labelling 100; "
+                        "on-vehicle-cross: of the all-data models, a single dataset's take as many optimiser steps)")
+    p.add_argument("--seed", type=int, default=None, help="training seed of every model (None: 0; not labelling)")
     p.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2],
                    help="labelling: training seeds of the on-vehicle models (rows are means over them)")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
@@ -605,8 +616,10 @@ def _describe(error: BaseException) -> str:
     """One line for the user: the message, with the exception type where it is not self-explanatory."""
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
     message = " | ".join(lines) or type(error).__name__
-    if isinstance(error, ImportError):
+    if isinstance(error, ImportError) and "onnx" in message.lower():
         return f"{message} (the ONNX path needs onnx and onnxruntime, agcnn's dependencies: pip install onnx onnxruntime)"
+    if isinstance(error, ImportError):
+        return message
     if isinstance(error, (ValueError, OSError)):
         return message
     return f"{type(error).__name__}: {message}"

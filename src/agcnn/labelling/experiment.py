@@ -99,8 +99,8 @@ def hota_input(gt_ids: list[np.ndarray], hyp_ids: list[np.ndarray], similarities
     return data
 
 
-def hota(sequences: list[dict[str, Any]]) -> dict[str, float]:
-    """HOTA, DetA, AssA and LocA (means over the thresholds α) of all sequences together, by TrackEval."""
+def hota_metric() -> Any:
+    """TrackEval's HOTA metric, or an ImportError saying how to install TrackEval."""
     import contextlib
     import io
 
@@ -108,10 +108,15 @@ def hota(sequences: list[dict[str, Any]]) -> dict[str, float]:
         with contextlib.redirect_stdout(io.StringIO()):  # TrackEval prints about datasets it cannot load
             from trackeval.metrics import HOTA
     except ImportError as error:
-        raise RuntimeError("HOTA needs TrackEval: pip install --no-deps trackeval==1.3.0 (its metadata asks for "
-                           "opencv-python, which clashes with opencv-python-headless; HOTA uses numpy and scipy only)"
-                           ) from error
-    metric = HOTA()
+        raise ImportError("HOTA needs TrackEval: pip install --no-deps trackeval==1.3.0 (its metadata asks for "
+                          "opencv-python, which clashes with opencv-python-headless; HOTA uses numpy and scipy only)"
+                          ) from error
+    return HOTA()
+
+
+def hota(sequences: list[dict[str, Any]]) -> dict[str, float]:
+    """HOTA, DetA, AssA and LocA (means over the thresholds α) of all sequences together, by TrackEval."""
+    metric = hota_metric()
     combined = metric.combine_sequences({str(i): metric.eval_sequence(data) for i, data in enumerate(sequences)})
     return {name: float(np.mean(combined[name])) for name in ("HOTA", "DetA", "AssA", "LocA")}
 
@@ -287,6 +292,8 @@ def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: i
     from .pipeline import label_bag
     from .world import fill_gaps
 
+    if part != "on-vehicle":
+        hota_metric()  # TrackEval missing: say so now, not after labelling every test log
     _, rule, blob = load_classifier(weights)
     config = LabelConfig()
     results: dict[str, object] = {"classifier_training": blob.get("training"), "label_config": {
