@@ -22,7 +22,7 @@ from agcnn.labelling.classifier import (
     save_classifier,
 )
 from agcnn.labelling.patches import ImageBuffer, as_float, crop_patches
-from agcnn.labelling.pipeline import LabelConfig, label_bag
+from agcnn.labelling.pipeline import DETECTION_COLUMNS, LabelConfig, label_bag
 from agcnn.sensorsim.cameras import CameraConfig, DetectorConfig, Rig
 from agcnn.sensorsim.raycast import PERSON, POSTER, WALL, Boards
 from agcnn.sensorsim.render import FRAME, PAPER, Renderer
@@ -56,11 +56,16 @@ def test_image_buffer_finds_the_nearest_image_and_forgets_old_ones():
                          encoding="rgb8", is_bigendian=0, step=12, data=np.full(48, value, np.uint8))
 
     ms = 1_000_000
-    buffer = ImageBuffer(["/camera_0/image_raw"], 50 * ms)
+    buffer = ImageBuffer(["/camera_0/image_raw"], 50 * ms, 1000 * ms)
     for t in (0, 100, 200):
         buffer.add("/camera_0/image_raw", image(t * ms, t // 100))
     assert buffer.nearest(0, 40 * ms) == 0 and buffer.nearest(0, 60 * ms) == 1 and buffer.nearest(0, 260 * ms) == -1
     assert buffer.ready(140 * ms) and not buffer.ready(160 * ms)
+    buffer.seen(1210 * ms)  # a sweep 1.21 s in: the camera is 1 s behind 160 ms + 50 ms, missing there
+    assert buffer.ready(159 * ms) and not buffer.ready(161 * ms) and buffer.horizon(300 * ms) == 300 * ms
+    assert buffer.horizon(100 * ms) == 210 * ms and buffer.size() == 3
+    buffer.ended = True  # the bag is over: every sweep is ready
+    assert buffer.ready(10**12)
     patch = buffer.patches(0, 190 * ms, np.array([[2.0, 2.0, 4.0, 4.0]]), 4, 4)
     assert (patch == 2).all()  # the image at 200 ms
     buffer.forget(160 * ms)  # later times are nearest to 100 ms (kept) or 200 ms
@@ -83,6 +88,52 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     for name, images in (("plain", False), ("images", True)):
         simulate_log(source, root / name, SimConfig(images=images), seed=3, seconds=1.5, progress=False)
     return {"plain": root / "plain", "images": root / "images"}
+
+
+def rewrite(source: Path, target: Path, keep=lambda topic, stamp: True, delay=lambda topic: 0) -> Path:
+    """A copy of the bag ``source`` without the messages ``keep`` refuses, each logged ``delay(topic)`` ns late."""
+    with rosio.BagReader(source) as reader, rosio.BagWriter(target) as writer:
+        for topic, time_ns, message in reader.messages(reader.topics):
+            if not hasattr(message, "header") or keep(topic, rosio.stamp_ns(message.header)):
+                writer.write(topic, time_ns + delay(topic), message)
+    return target
+
+
+@needs_citr
+def test_a_camera_that_stops_leaves_memory_bounded_and_its_later_boxes_without_image(logs, tmp_path):
+    with rosio.BagReader(logs["images"] / "bag") as reader:
+        sweeps = [rosio.stamp_ns(m.header) for _, _, m in reader.messages(["/velodyne_points"])]
+    cut = sweeps[5]  # camera_1's images stop after the sixth sweep of 15
+    bag = rewrite(logs["images"] / "bag", tmp_path / "cut",
+                  keep=lambda topic, stamp: topic != "/camera_1/image_raw" or stamp <= cut)
+    config = LabelConfig(classifier="none", surface_offset=0.0, image_wait_ms=150.0)
+    full = label_bag(logs["images"] / "bag", config=config, keep_patches=True, progress=False)
+    result = label_bag(bag, config=config, keep_patches=True, progress=False)
+    assert result.counts["sweeps"] == 15  # labelled to the end
+    # a sweep waits until the bag is 50 ms + 150 ms past it: with the sweep that ends the wait, four 10 Hz
+    # sweeps held at most (before, camera_1's silence held all nine after the cut until the bag ended)
+    assert full.counts["most_sweeps_waiting"] <= 4 and result.counts["most_sweeps_waiting"] <= 4
+    assert result.counts["most_images_buffered"] <= 3 * 5
+    col = DETECTION_COLUMNS.index
+    after = lambda r: r.detections[:, col("sweep_offset_ns")] + r.first_ns > cut + 50_000_000  # noqa: E731
+    used = (full.detections[:, col("camera")] == 1) & after(full)
+    late = [r for r in result.rejected if r[1] == "camera_1" and r[0] > cut + 50_000_000]
+    assert used.sum() > 0 and len(late) >= used.sum()  # each box the full log used is now rejected,
+    assert {r[-1] for r in late} == {"no_image"}  # for want of its image
+    assert not ((result.detections[:, col("camera")] == 1) & after(result)).any()
+    before = result.detections[~after(result)]  # before the cut: the same labels
+    assert np.array_equal(before, full.detections[~after(full)], equal_nan=True)
+
+
+@needs_citr
+def test_images_logged_after_their_sweeps_give_the_same_labels(logs, tmp_path):
+    """Every image written 120 ms (more than a sweep) after its stamp: the sweeps come first in the bag and wait."""
+    bag = rewrite(logs["images"] / "bag", tmp_path / "late", delay=lambda topic: 120_000_000 * topic.endswith("image_raw"))
+    config = LabelConfig(classifier="none", surface_offset=0.0)
+    full = label_bag(logs["images"] / "bag", config=config, keep_patches=True, progress=False)
+    late = label_bag(bag, config=config, keep_patches=True, progress=False)
+    assert late.counts["most_sweeps_waiting"] >= 2 and late.counts.get("rejected_no_image", 0) == 0
+    assert np.array_equal(late.detections, full.detections, equal_nan=True) and np.array_equal(late.patches, full.patches)
 
 
 @needs_citr

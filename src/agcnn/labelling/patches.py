@@ -3,7 +3,9 @@
 ``crop_patches`` cuts boxes out of one RGB image and resizes them to ``PATCH`` (``cv2.resize``).
 ``ImageBuffer`` holds the recent images of every camera as they arrive in the bag's time order (raw
 messages, decoded only when a patch is cut), so the labeller streams the images beside the sweeps
-with flat memory: a sweep is labelled once every camera has an image later than the sweep's window.
+with flat memory: a sweep is labelled once every camera has an image later than the sweep's window, or
+once the bag has moved ``wait_ns`` past that window on any streamed topic (a camera whose stream stopped,
+or whose images come later in the bag than ``wait_ns``, counts as missing for that sweep: ``no_image``).
 """
 
 from __future__ import annotations
@@ -45,8 +47,9 @@ def as_float(patches: np.ndarray) -> np.ndarray:
 class ImageBuffer:
     """The latest images of each camera's image topic, fed in bag order; patches of the nearest image to a time."""
 
-    def __init__(self, topics: list[str], max_dt_ns: int) -> None:
-        self.topics, self.max_dt_ns = topics, max_dt_ns
+    def __init__(self, topics: list[str], max_dt_ns: int, wait_ns: int) -> None:
+        self.topics, self.max_dt_ns, self.wait_ns = topics, max_dt_ns, wait_ns
+        self.latest: int | None = None  # the latest stamp of any streamed message (images and sweeps)
         self.camera = {topic: i for i, topic in enumerate(topics)}
         self.stamps: list[deque[int]] = [deque() for _ in topics]
         self.messages: list[deque[Any]] = [deque() for _ in topics]
@@ -60,10 +63,27 @@ class ImageBuffer:
                            f"after t={self.stamps[camera][-1]} ns")
         self.stamps[camera].append(t)
         self.messages[camera].append(message)
+        self.seen(t)
+
+    def seen(self, t: int) -> None:
+        """The bag has reached stamp ``t`` (ns) on some streamed topic."""
+        self.latest = t if self.latest is None else max(self.latest, t)
 
     def ready(self, t: int) -> bool:
-        """Whether every camera's image nearest to any time within max_dt of ``t`` has arrived."""
-        return self.ended or all(s and s[-1] > t + self.max_dt_ns for s in self.stamps)
+        """Whether every camera's image nearest to any time within max_dt of ``t`` has arrived, or the bag is
+        ``wait_ns`` past that window (the cameras still short of it are missing for ``t``)."""
+        late = self.latest is not None and self.latest > t + self.max_dt_ns + self.wait_ns
+        return self.ended or late or all(s and s[-1] > t + self.max_dt_ns for s in self.stamps)
+
+    def horizon(self, last_sweep: int | None) -> int | None:
+        """A time no later sweep precedes: after ``last_sweep`` (sweeps increase) and, as in ``ready``, no more
+        than ``wait_ns`` before the latest stamp; None before anything arrived."""
+        times = [t for t in (last_sweep, None if self.latest is None else self.latest - self.wait_ns) if t is not None]
+        return max(times) if times else None
+
+    def size(self) -> int:
+        """Images held, all cameras together."""
+        return sum(len(s) for s in self.stamps)
 
     def forget(self, t: int) -> None:
         """Drop the images no time at or after ``t`` − max_dt can be nearest to (the last one before is kept)."""

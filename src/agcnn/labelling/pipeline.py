@@ -49,6 +49,8 @@ REJECTION_COLUMNS = ("time_ns", "camera", "cx", "cy", "w", "h", "score", "reason
 @dataclass(frozen=True)
 class LabelConfig:
     max_dt_ms: float = 50.0  # largest gap between a sweep and the camera frame used with it
+    image_wait_ms: float = 1000.0  # streamed images: how far past a sweep's window the bag may run before a
+    # camera without an image there counts as missing for that sweep (bounds memory when a camera stops)
     min_score: float = 0.3  # detector confidence below which a box is not used
     person_class: str = "person"
     ground_clearance: float = 0.2  # lidar points lower than this above the ground plane are ground (m)
@@ -111,7 +113,8 @@ class Labeller:
         self.detections: list[np.ndarray] = []
         self.voxels: list[torch.Tensor] = []
         self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "points": 0, "nan_points": 0,
-                       "camera_frames_missing": 0, "lidar_only_clusters": 0}
+                       "camera_frames_missing": 0, "lidar_only_clusters": 0, "most_sweeps_waiting": 0,
+                       "most_images_buffered": 0}
         self.first_ns: int | None = None
         self.last_ns: int | None = None
 
@@ -349,11 +352,12 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                     require_images(reader, topic)
                 except BagError as error:
                     raise BagError(f"{error}; {why}, which needs every camera's images") from None
-            images = ImageBuffer(image_topics, int(config.max_dt_ms * 1e6))
+            images = ImageBuffer(image_topics, int(config.max_dt_ms * 1e6), int(config.image_wait_ms * 1e6))
         inputs = read_inputs(reader, topics, detector, config.person_class, progress)
         labeller = Labeller(inputs, config, model, rule, offset, keep_voxels, images, keep_patches)
         bar = tqdm(total=inputs.sweeps, desc="sweeps", unit="sweep", disable=not progress)
         pending: deque[tuple[int, np.ndarray]] = deque()  # sweeps waiting for their images
+        counts = labeller.counts
         previous = None
         for topic, _, message in reader.messages([topics.lidar, *(images.topics if images else [])]):
             if images is not None and topic != topics.lidar:
@@ -364,15 +368,20 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                 if previous is not None and t <= previous:
                     raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={previous} ns")
                 previous = t
-                if not inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
-                    labeller.counts["sweeps_without_pose"] += 1
-                    continue
-                pending.append((t, read_pointcloud2(message, f"{topic} at t={t} ns")))
+                if images is not None:
+                    images.seen(t)
+                if inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
+                    pending.append((t, read_pointcloud2(message, f"{topic} at t={t} ns")))
+                else:
+                    counts["sweeps_without_pose"] += 1
+            counts["most_sweeps_waiting"] = max(counts["most_sweeps_waiting"], len(pending))
             while pending and (images is None or images.ready(pending[0][0])):
-                t, cloud = pending.popleft()
-                labeller.step(t, cloud)
-                if images is not None:  # later sweeps are later than the next pending one (or this one)
-                    images.forget(pending[0][0] if pending else t)
+                labeller.step(*pending.popleft())
+            if images is not None:  # no later sweep is earlier than the horizon: older images can go
+                counts["most_images_buffered"] = max(counts["most_images_buffered"], images.size())
+                horizon = pending[0][0] if pending else images.horizon(previous)
+                if horizon is not None:
+                    images.forget(horizon)
         if images is not None:
             images.ended = True
         while pending:
