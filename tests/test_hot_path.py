@@ -209,3 +209,21 @@ def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_sti
         predictor.predict(np.where(WALKERS > 2, np.nan, WALKERS))
     with pytest.raises(NonFiniteForecastError, match="of 3 is not finite"):
         predictor.predict(jump)
+
+
+def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
+    """Above ``SPARSE_ABOVE`` pedestrians the exported (dense) graph is not run: the forecast is the PyTorch
+    backend's sparse one for the same numpy normals, and ONNX Runtime is not called; small scenes stay on ORT."""
+    from agcnn.graph import SPARSE_ABOVE
+    from agcnn.scaling import crowd
+
+    model = _model()
+    onnx = Predictor(model, backend="onnx", time_step=0.4, seed=3)
+    torch_backend = Predictor(model, backend="torch", time_step=0.4, seed=3, noise="numpy")
+    runs = []
+    original = onnx._onnx.run_checked
+    onnx._onnx.run_checked = lambda *a: runs.append(len(a[0])) or original(*a)
+    large = crowd(SPARSE_ABOVE + 6)
+    got, want = onnx.predict(large), torch_backend.predict(large)
+    assert runs == [] and np.array_equal(got.point, want.point) and np.array_equal(got.samples, want.samples)
+    assert _torch_calls(lambda: onnx.predict(WALKERS)) == [] and runs == [len(WALKERS)]

@@ -59,10 +59,16 @@ class SparseAdjacency(NamedTuple):
     self_weight: torch.Tensor
 
 
+def sparse_applies(count: int, kernel: str) -> bool:
+    """Whether a scene of ``count`` pedestrians gets the sparse graph outside an ONNX export (plain Python:
+    the ONNX Runtime hot path asks it without calling PyTorch)."""
+    return _sparse_above is not None and kernel == "npa" and count > _sparse_above
+
+
 def graph_neighbours(count: int, kernel: str) -> int | None:
     """k of the sparse graph ``run_network`` builds for ``count`` pedestrians, or None for the dense graph
     (up to ``SPARSE_ABOVE`` pedestrians, for kernels other than NPA, and inside an ONNX export)."""
-    if torch.onnx.is_in_onnx_export() or _sparse_above is None or kernel != "npa" or count <= _sparse_above:
+    if not sparse_applies(count, kernel) or torch.onnx.is_in_onnx_export():
         return None
     return SPARSE_NEIGHBOURS
 

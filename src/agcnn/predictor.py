@@ -9,7 +9,9 @@ The ONNX Runtime path calls no PyTorch per call: its standard normals come from 
 given), the finiteness of the input and of the whole forecast is one number the graph computes
 (``EndToEnd``'s ``check``; each number is tested only when it is not finite), and per-track
 results are built only when read (``Forecasts``). The ``qmc`` sampler draws with PyTorch on
-either backend.
+either backend. Large crowds: where ``graph.sparse_applies`` picks the sparse graph (NPA models
+above ``graph.SPARSE_ABOVE`` pedestrians) the ONNX backend runs the PyTorch graph instead, since the
+exported file holds the dense graph, quadratic in N; the numpy normals stay the same.
 
 Guarantees: inputs must be real, finite numbers of the documented shape (``InputError``
 otherwise); a forecast that is not finite is never returned (``NonFiniteForecastError`` from
@@ -33,6 +35,7 @@ import torch
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import COVARIANCE_LIMIT, FLOAT64, EndToEnd, OnnxForecaster, export_onnx
 from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
+from .graph import sparse_applies
 from .model import AttentionalGCNN
 
 BACKENDS = ("torch", "onnx")
@@ -378,12 +381,20 @@ class Predictor:
                                 self._design)
         return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator)
 
+    def _onnx_for(self, count: int) -> OnnxForecaster | None:
+        """The ONNX session for a scene of ``count`` pedestrians, or None where PyTorch runs it (the torch
+        backend; a crowd large enough for the sparse graph, which the exported file lacks)."""
+        if self._onnx is None or sparse_applies(count, self.config.graph_kernel):
+            return None
+        return self._onnx
+
     def _forecast(self, histories: np.ndarray) -> tuple[Prediction, bool]:
         """The forecast of float64 histories (N, T_obs, 2), and whether the graph's ``check`` shows every number
         of them and of the forecast finite (False: not shown; the caller tests each number)."""
         normal = self._normal(len(histories)) if self.probabilistic else None
-        if self._onnx is not None:
-            outputs, check = self._onnx.run_checked(histories, None if normal is None else np.asarray(normal))
+        session = self._onnx_for(len(histories))
+        if session is not None:
+            outputs, check = session.run_checked(histories, None if normal is None else np.asarray(normal))
         else:
             positions = torch.from_numpy(histories if histories.flags.writeable else histories.copy())
             with torch.inference_mode():
@@ -407,7 +418,7 @@ class Predictor:
             raise InputError(f"histories must be (N, {self.config.obs_len}, 2), got {array.shape}")
         if array.shape[0] == 0:
             raise InputError("histories holds no pedestrian")
-        if self._onnx is None and not all_finite(array):  # before the PyTorch graph (large crowds: a k-d tree)
+        if self._onnx_for(len(array)) is None and not all_finite(array):  # before the PyTorch graph (a k-d tree)
             raise InputError("histories contain non-finite positions")
         prediction, shown_finite = self._forecast(array)
         if shown_finite:
