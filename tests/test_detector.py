@@ -134,6 +134,47 @@ def test_v5_layout_multiplies_objectness(tmp_path):
     np.testing.assert_allclose(found.scores, [0.9, 0.3], atol=1e-6)
 
 
+def test_end_to_end_nms_layout_is_named_and_decoded_and_its_shape_is_not_guessed(tmp_path, capsys):
+    """(1, N, 6) is an NMS export's x1, y1, x2, y2, score, class, or a one-class YOLOv5 output: auto refuses it."""
+    cx, cy, w, h = ANCHORS[:, :4].T
+    rows = np.column_stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2, ANCHORS[:, 4:].max(1),
+                            ANCHORS[:, 4:].argmax(1)])  # the car row keeps class 1, the empty rows score 0
+    path = constant_model(tmp_path / "e2e.onnx", rows[None])
+    with pytest.raises(DataError, match=r"e2e\.onnx: output shape \(1, 8, 6\) is either YOLOv5 with one class or an "
+                                        r"end-to-end .*pass --detector-layout v5 or nms"):
+        OnnxDetector(path)
+    found = OnnxDetector(path, DetectorConfig(layout="nms"))(image())
+    np.testing.assert_allclose(found.boxes, EXPECTED, atol=1e-3)
+    np.testing.assert_allclose(found.scores, [0.9, 0.6, 0.3], atol=1e-6)
+    cars = OnnxDetector(path, DetectorConfig(layout="nms", person_class=1))(image())
+    np.testing.assert_allclose(cars.boxes, [[250 * K, (250 - 119) * K, 20 * K, 20 * K]], atol=1e-3)
+    assert cars.classes.tolist() == [1]
+    one_class = np.column_stack([ANCHORS[:, :4], np.ones(8), ANCHORS[:, 4]])  # the same file read as YOLOv5
+    v5 = OnnxDetector(constant_model(tmp_path / "v5one.onnx", one_class[None]), DetectorConfig(layout="v5"))(image())
+    car = [250 * K, (250 - 119) * K, 20 * K, 20 * K]  # one class: the car row's 0.5 is now a person's score
+    np.testing.assert_allclose(v5.boxes, np.insert(EXPECTED, 2, car, axis=0), atol=1e-3)
+    np.testing.assert_allclose(v5.scores, [0.9, 0.6, 0.5, 0.3], atol=1e-6)
+    with pytest.raises(DataError, match=r"v8\.onnx: unknown YOLO output shape \(1, 6, 8\) for layout 'nms'"):
+        OnnxDetector(constant_model(tmp_path / "v8.onnx", ANCHORS.T[None]), DetectorConfig(layout="nms"))
+    # the command line: auto refuses the file before reading any bag, --detector-layout nms gets past it
+    out = tmp_path / "labels"
+    assert main(["label", str(tmp_path / "no_log"), "--out", str(out), "--detector", str(path)]) == 2
+    assert "pass --detector-layout v5 or nms" in capsys.readouterr().err
+    assert main(["label", str(tmp_path / "no_log"), "--out", str(out), "--detector", str(path),
+                 "--detector-layout", "nms"]) == 2
+    assert "--detector-layout" not in capsys.readouterr().err and not out.exists()
+
+
+def test_scores_outside_zero_one_are_refused(tmp_path):
+    logits = ANCHORS.copy()
+    logits[0, 4] = 3.5  # a raw logit: an export without the final sigmoid, or the wrong layout
+    with pytest.raises(DataError, match=r"logits\.onnx: v8 scores outside \[0, 1\] \(from 0 to 3\.5\)"):
+        OnnxDetector(constant_model(tmp_path / "logits.onnx", logits.T[None]))(image())
+    rows = np.column_stack([ANCHORS[:, :4], np.full(8, -0.5), ANCHORS[:, 4:]])
+    with pytest.raises(DataError, match=r"objectness\.onnx: v5 scores outside \[0, 1\] \(from -0\.5 to"):
+        OnnxDetector(constant_model(tmp_path / "objectness.onnx", rows[None]))(image())
+
+
 def test_a_detector_that_reads_the_image_finds_the_drawn_box(tmp_path):
     detector = OnnxDetector(rectangle_model(tmp_path / "rect.onnx"))
     picture = image()

@@ -25,11 +25,15 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-gap", type=int, default=3, help="longest gap (sweeps) filled by linear interpolation")
     p.add_argument("--min-score", type=float, default=0.3, help="detector confidence below which boxes are dropped")
     p.add_argument("--detector", metavar="MODEL.onnx",
-                   help="a YOLO ONNX export (Ultralytics YOLOv8/YOLO11 or YOLOv5 layout) run on each camera's images "
+                   help="a YOLO ONNX export (YOLOv8/YOLO11, YOLOv5 or end-to-end NMS layout) run on each camera's images "
                         "(the topics file's image topic) instead of reading the detections topics")
     p.add_argument("--detector-score", type=float, default=0.25, help="with --detector: score threshold")
     p.add_argument("--detector-iou", type=float, default=0.45, help="with --detector: non-maximum suppression IoU")
     p.add_argument("--person-class", type=int, default=0, help="with --detector: the model's person class index")
+    p.add_argument("--detector-layout", choices=["auto", "v8", "v5", "nms"], default="auto",
+                   help="with --detector: output layout: v8 (1, 4+C, A), v5 (1, A, 5+C), nms (1, N, 6) x1 y1 x2 y2 "
+                        "score class (YOLOv10, Ultralytics nms=True); auto tells v8/v5 apart by shape and refuses "
+                        "(1, N, 6)")
     p.add_argument("--bag", action="store_true", help="also write <out>/bag: a copy of the input with /agcnn/tracks")
     p.add_argument("--forecast-model", metavar="MODEL",
                    help="with --bag: also draw each track's forecast by this model (e.g. onvehicle-probabilistic)")
@@ -108,7 +112,8 @@ def cmd_label(args: argparse.Namespace) -> None:
         from .detector import DetectorConfig, OnnxDetector
 
         detector = OnnxDetector(args.detector, DetectorConfig(score=args.detector_score, iou=args.detector_iou,
-                                                              person_class=args.person_class))
+                                                              person_class=args.person_class,
+                                                              layout=args.detector_layout))
     with atomic_folder(out, [source], args.force) as folder:
         result = label_bag(bag, topics, config, args.weights, detector=detector)
         summary = write_result(folder, source.name, result, config.rate_hz, args.name)

@@ -1,13 +1,17 @@
 """A YOLO-family person detector on ONNX Runtime, for bags that carry camera images but no detections.
 
 ``OnnxDetector`` letterboxes an RGB image to the graph's input size, runs the model and decodes its
-output in either of the two layouts YOLO exports use, told apart by shape:
+output in one of the layouts YOLO exports use (``DetectorConfig.layout``; ``"auto"`` tells them apart by shape):
 
-* Ultralytics YOLOv8 / YOLO11: ``(1, 4 + C, A)``: per anchor cx, cy, w, h, then C class scores;
-* YOLOv5: ``(1, A, 5 + C)``: per anchor cx, cy, w, h, objectness, then C class scores (score = objectness × class).
+* ``"v8"``, Ultralytics YOLOv8 / YOLO11: ``(1, 4 + C, A)``: per anchor cx, cy, w, h, then C class scores;
+* ``"v5"``, YOLOv5: ``(1, A, 5 + C)``: per anchor cx, cy, w, h, objectness, then C class scores
+  (score = objectness × class);
+* ``"nms"``, end-to-end exports (YOLOv10, Ultralytics ``nms=True``): ``(1, N, 6)``: per box x1, y1, x2, y2,
+  score, class. Its shape is also a one-class YOLOv5 output's, so ``"auto"`` refuses ``(1, N, 6)``.
 
 An anchor whose best class is the person class and whose score passes the threshold becomes a box; the
-letterbox is undone, boxes are clipped to the image and overlapping ones suppressed (``cv2.dnn.NMSBoxes``).
+letterbox is undone, boxes are clipped to the image and overlapping ones suppressed (``cv2.dnn.NMSBoxes``,
+harmless after an end-to-end export's own). Scores outside [0, 1] are refused (a wrong layout or export).
 ``read_image`` turns ``sensor_msgs`` Image (rgb8, bgr8, mono8) and CompressedImage messages into RGB arrays.
 """
 
@@ -28,6 +32,7 @@ IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}  # raw Image encodings read, with their channels
 PAD = 114  # grey of the letterbox padding, as in Ultralytics
+LAYOUTS = ("auto", "v8", "v5", "nms")
 
 
 @dataclass(frozen=True)
@@ -37,8 +42,11 @@ class DetectorConfig:
     person_class: int = 0  # index of the person class in the model's classes (COCO: 0)
     input_size: int = 640  # the model's input height and width when the graph leaves them dynamic
     threads: int = 1  # ONNX Runtime intra-op threads
+    layout: str = "auto"  # output layout: one of LAYOUTS ("auto": by shape, refusing the ambiguous (1, N, 6))
 
     def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"detector layout must be one of {LAYOUTS}, got {self.layout!r}")
         if not 0.0 <= self.score < 1.0 or not 0.0 < self.iou <= 1.0:
             raise ValueError(f"detector score must be in [0, 1) and iou in (0, 1], got {self.score}, {self.iou}")
         if self.person_class < 0 or self.input_size <= 0 or self.threads <= 0:
@@ -74,28 +82,43 @@ def letterbox(image: np.ndarray, height: int, width: int) -> tuple[np.ndarray, L
     return (canvas.transpose(2, 0, 1)[None].astype(np.float32) / 255.0), Letterbox(scale, left, top)
 
 
-def output_layout(shape: tuple, where: str) -> str:
-    """``"v8"`` for (1, 4 + C, A), ``"v5"`` for (1, A, 5 + C); anything else is refused."""
+def output_layout(shape: tuple, where: str, layout: str = "auto") -> str:
+    """The layout of an output of ``shape``: ``layout`` if the shape fits it; with ``"auto"``, ``"v8"`` for
+    (1, 4 + C, A) and ``"v5"`` for (1, A, 5 + C) with C > 1 (a (1, N, 6) output is refused as ambiguous)."""
     if len(shape) == 3 and shape[0] == 1 and all(isinstance(n, int) for n in shape):
         rows, columns = shape[1], shape[2]
-        if 5 <= rows < columns:
-            return "v8"
-        if 6 <= columns < rows:
-            return "v5"
-    raise BagError(f"{where}: unknown YOLO output shape {tuple(shape)}; expected (1, 4 + classes, anchors) "
-                   "(Ultralytics YOLOv8/YOLO11) or (1, anchors, 5 + classes) (YOLOv5)")
+        fits = {"v8": 5 <= rows < columns, "v5": 6 <= columns < rows, "nms": columns == 6}
+        if layout != "auto" and fits[layout]:
+            return layout
+        if layout == "auto" and columns == 6 and not fits["v8"]:
+            raise BagError(f"{where}: output shape {tuple(shape)} is either YOLOv5 with one class or an end-to-end "
+                           "(NMS) export's x1, y1, x2, y2, score, class: pass --detector-layout v5 or nms")
+        if layout == "auto" and (fits["v8"] or fits["v5"]):
+            return "v8" if fits["v8"] else "v5"
+    expected = {"v8": "(1, 4 + classes, anchors)", "v5": "(1, anchors, 5 + classes)", "nms": "(1, boxes, 6)"}
+    wanted = "; ".join(f"{expected[k]} ({k})" for k in (expected if layout == "auto" else [layout]))
+    raise BagError(f"{where}: unknown YOLO output shape {tuple(shape)} for layout {layout!r}; expected {wanted}")
 
 
 def decode(output: np.ndarray, layout: str, config: DetectorConfig,
            where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Person anchors above the score threshold: boxes (n, 4) x1, y1, x2, y2 in model pixels, scores, classes."""
-    rows = output[0].T if layout == "v8" else output[0]  # (A, 4 + C) or (A, 5 + C)
-    scores = rows[:, 4:] if layout == "v8" else rows[:, 5:] * rows[:, 4:5]
-    if config.person_class >= scores.shape[1]:
-        raise BagError(f"{where}: person class {config.person_class} but the model has {scores.shape[1]} classes")
-    classes = scores.argmax(1)
-    best = scores[np.arange(len(rows)), classes]
+    rows = output[0].T if layout == "v8" else output[0]  # (A, 4 + C), (A, 5 + C) or (N, 6)
+    raw = {"v8": rows[:, 4:], "v5": rows[:, 4:], "nms": rows[:, 4:5]}[layout]
+    if not (np.isfinite(raw) & (raw >= 0) & (raw <= 1)).all():
+        raise BagError(f"{where}: {layout} scores outside [0, 1] (from {np.nanmin(raw):g} to {np.nanmax(raw):g}): "
+                       "not a YOLO output with sigmoid scores in this layout (see --detector-layout)")
+    if layout == "nms":
+        classes, best = np.round(rows[:, 5]).astype(np.int64), rows[:, 4]
+    else:
+        scores = rows[:, 4:] if layout == "v8" else rows[:, 5:] * rows[:, 4:5]
+        if config.person_class >= scores.shape[1]:
+            raise BagError(f"{where}: person class {config.person_class} but the model has {scores.shape[1]} classes")
+        classes = scores.argmax(1)
+        best = scores[np.arange(len(rows)), classes]
     keep = (classes == config.person_class) & (best > config.score)
+    if layout == "nms":
+        return rows[keep, :4].astype(np.float64), best[keep].astype(np.float64), classes[keep]
     cx, cy, w, h = rows[keep, :4].T.astype(np.float64)
     return np.column_stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]), best[keep].astype(np.float64), classes[keep]
 
@@ -120,13 +143,13 @@ class OnnxDetector:
         self.height, self.width = (int(n) if isinstance(n, int) else size for n in shape[2:])
         out_shape = self.session.get_outputs()[0].shape
         if all(isinstance(n, int) for n in out_shape):  # a static graph: refuse an unknown layout before any image
-            output_layout(tuple(out_shape), str(self.path))
+            output_layout(tuple(out_shape), str(self.path), self.config.layout)
 
     def __call__(self, image: np.ndarray) -> Detections:
         tensor, box = letterbox(image, self.height, self.width)
         output = np.asarray(self.session.run(None, {self.input: tensor})[0])
-        corners, scores, classes = decode(output, output_layout(output.shape, str(self.path)), self.config,
-                                          str(self.path))
+        layout = output_layout(output.shape, str(self.path), self.config.layout)
+        corners, scores, classes = decode(output, layout, self.config, str(self.path))
         h, w = image.shape[:2]
         corners = (corners - [box.left, box.top, box.left, box.top]) / box.scale
         corners = np.clip(corners, 0.0, [w, h, w, h])
