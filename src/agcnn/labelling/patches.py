@@ -19,6 +19,7 @@ import numpy as np
 from .classifier import PATCH
 from .detector import read_image
 from .rosio import BagError, stamp_ns
+from .sync import nearest
 
 
 def crop_patches(image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -95,12 +96,7 @@ class ImageBuffer:
     def nearest(self, camera: int, t: int) -> int:
         """Index into the buffered images of ``camera`` nearest to ``t`` (ns), -1 if none within max_dt."""
         stamps = np.fromiter(self.stamps[camera], dtype=np.int64, count=len(self.stamps[camera]))
-        if len(stamps) == 0:
-            return -1
-        i = int(np.clip(np.searchsorted(stamps, t), 1, len(stamps) - 1)) if len(stamps) > 1 else 0
-        if i > 0 and abs(stamps[i - 1] - t) <= abs(stamps[i] - t):
-            i -= 1
-        return i if abs(int(stamps[i]) - t) <= self.max_dt_ns else -1
+        return int(nearest(np.array([t]), stamps, self.max_dt_ns)[0])
 
     def has(self, camera: int, t: int) -> bool:
         return self.nearest(camera, t) >= 0
