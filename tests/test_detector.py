@@ -16,7 +16,7 @@ from agcnn.cli import main
 from agcnn.data import DataError
 from agcnn.labelling import rosio
 from agcnn.labelling.detector import DetectorConfig, OnnxDetector, letterbox, read_image
-from agcnn.labelling.pipeline import label_bag
+from agcnn.labelling.pipeline import DETECTION_COLUMNS, label_bag
 
 CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
 WIDTH, HEIGHT = 1928, 1208  # the paper's cameras; into 640 × 640: scale 640 / 1928, 401 rows, 119 rows of pad on top
@@ -311,3 +311,47 @@ def test_detector_needs_the_image_topic_and_readable_images(imaged_log, tmp_path
     first = stamps[0]
     with pytest.raises(DataError, match=rf"/camera_1/image_raw at t={first} ns: image encoding 'yuv422'"):
         label_bag(bad, detector=detector, progress=False)
+
+
+class CountingDetector(OnnxDetector):
+    """The rectangle detector, counting the images it runs on."""
+
+    runs = 0
+
+    def __call__(self, image: np.ndarray):
+        self.runs += 1
+        return super().__call__(image)
+
+
+def test_the_detector_runs_only_on_the_images_the_sweeps_use(imaged_log, tmp_path):
+    """The cameras publish at 30 Hz and the lidar at 10 Hz: each sweep uses one image per camera, the detector runs
+    on those alone (once each), and the labels are those of the images' boxes (the test above)."""
+    log, drawn = imaged_log
+    with rosio.BagReader(log / "bag") as reader:
+        images = sum(reader.count(f"/camera_{i}/image_raw") for i in range(3))
+        sweeps = reader.count("/velodyne_points")
+    detector = CountingDetector(rectangle_model(tmp_path / "rect.onnx"))
+    result = label_bag(log / "bag", detector=detector, progress=False)
+    used = 3 * (result.counts["sweeps"] - result.counts["sweeps_without_pose"]) - result.counts["camera_frames_missing"]
+    assert result.counts["sweeps"] == sweeps and images >= 2.5 * 3 * sweeps
+    assert result.counts["detector_runs"] == detector.runs == used >= 3 * sweeps - 3
+    cameras = ["camera_0", "camera_1", "camera_2"]
+    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
+    assert len(result.detections) >= 10
+    for row in result.detections:
+        stamp = int(row[col["image_offset_ns"]]) + result.first_ns
+        assert matches(drawn, stamp, cameras[int(row[col["camera"]])], row[[col[k] for k in ("cx", "cy", "w", "h")]])
+
+
+def test_one_score_threshold_governs_with_the_detector():
+    import argparse
+
+    from agcnn.labelling.commands import add_label_parser, label_config
+
+    parser = argparse.ArgumentParser()
+    add_label_parser(parser.add_subparsers())
+    parse = lambda *extra: label_config(parser.parse_args(["label", "log", "--out", "x", *extra]))  # noqa: E731
+    assert parse().min_score == 0.3  # recorded detections: LabelConfig's default
+    assert parse("--detector", "m.onnx").min_score == 0.25  # the detector's own threshold
+    assert parse("--detector", "m.onnx", "--detector-score", "0.6").min_score == 0.6
+    assert parse("--detector", "m.onnx", "--min-score", "0.5").min_score == 0.5  # asked for: kept

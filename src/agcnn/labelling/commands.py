@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .pipeline import LabelConfig
 
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +27,9 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", help="classifier file (default: the shipped one)")
     p.add_argument("--name", default="labels", help="dataset name: <out>/<name>{,-2.5hz}/{train,val,test}/<log>.txt")
     p.add_argument("--max-gap", type=int, default=3, help="longest gap (sweeps) filled by linear interpolation")
-    p.add_argument("--min-score", type=float, default=0.3, help="detector confidence below which boxes are dropped")
+    p.add_argument("--min-score", type=float,
+                   help="detector confidence below which boxes are dropped (default 0.3; with --detector the "
+                        "--detector-score, so one threshold governs)")
     p.add_argument("--detector", metavar="MODEL.onnx",
                    help="a YOLO ONNX export (YOLOv8/YOLO11, YOLOv5 or end-to-end NMS layout) run on each camera's images "
                         "(the topics file's image topic) instead of reading the detections topics")
@@ -53,16 +59,26 @@ def _bag_dir(path: Path) -> Path:
     return path / "bag" if (path / "bag" / "metadata.yaml").exists() else path
 
 
+def label_config(args: argparse.Namespace) -> LabelConfig:
+    """The labeller's settings from the command line; one score threshold: --min-score, which defaults to
+    --detector-score with --detector (the detector's own filter) and to LabelConfig's otherwise."""
+    from .pipeline import LabelConfig
+
+    score = args.min_score if args.min_score is not None else args.detector_score if args.detector else None
+    return LabelConfig(classifier=args.classifier, max_gap=args.max_gap,
+                       **({} if score is None else {"min_score": score}))
+
+
 def cmd_label(args: argparse.Namespace) -> None:
     import shutil
 
     import torch
 
     from .config import load_topics
-    from .pipeline import LabelConfig, label_bag
+    from .pipeline import label_bag
 
     torch.set_num_threads(1)
-    config = LabelConfig(classifier=args.classifier, max_gap=args.max_gap, min_score=args.min_score)
+    config = label_config(args)
     if args.log[0] == "train-classifier":
         from .classifier import SHIPPED
         from .experiment import log_folders, train_from_logs

@@ -1,6 +1,6 @@
 """A vehicle log's small topics in memory: calibrated cameras with their detections, the pose track and the
-lidar's mounting; the lidar sweeps themselves are streamed by the pipeline. With an ``OnnxDetector`` the
-detections come from running it on each camera's images instead of a Detection2DArray topic."""
+lidar's mounting; the lidar sweeps themselves are streamed by the pipeline. With ``from_images`` the
+detections are not read: the pipeline runs a detector on the camera images it streams beside the sweeps."""
 
 from __future__ import annotations
 
@@ -8,10 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from .config import Topics
-from .detector import COMPRESSED_IMAGE, IMAGE, OnnxDetector, read_image
+from .detector import COMPRESSED_IMAGE, IMAGE
 from .projection import Camera
 from .rosio import BagError, BagReader, read_camera_info, read_detections, read_tf, stamp_ns
 from .sync import check_increasing
@@ -26,7 +25,8 @@ TF = "tf2_msgs/msg/TFMessage"
 
 @dataclass
 class DetectionStream:
-    """One camera: its calibration and, per image, the detections (boxes (n, 4), scores (n,), class ids)."""
+    """One camera: its calibration and, per image, the detections (boxes (n, 4), scores (n,), class ids);
+    no images when they come from a detector on the streamed images (``topic`` is then the image topic)."""
 
     camera: Camera
     topic: str
@@ -64,31 +64,13 @@ def require_images(reader: BagReader, topic: str) -> None:
                        + (f"has type {found}" if found else f"not in the bag; it has {sorted(reader.topics)}"))
 
 
-def detect(reader: BagReader, topic: str, detector: OnnxDetector, width: int, height: int, person: str,
-           progress: bool) -> list[tuple[int, tuple[np.ndarray, np.ndarray, list[str]]]]:
-    """(image time, (boxes, scores, classes)) of the detector on every image of ``topic``, with a progress bar."""
-    frames = []
-    bar = tqdm(reader.messages([topic]), total=reader.count(topic), desc=f"detector {topic}", unit="image",
-               disable=not progress)
-    for _, _, message in bar:
-        t = stamp_ns(message.header)
-        image = read_image(message, f"{topic} at t={t} ns")
-        if image.shape[:2] != (height, width):
-            raise BagError(f"{topic} at t={t} ns: image is {image.shape[1]}x{image.shape[0]}, "
-                           f"its camera_info says {width}x{height}")
-        found = detector(image)
-        frames.append((t, (found.boxes, found.scores, [person] * len(found.scores))))
-    return frames
-
-
-def read_inputs(reader: BagReader, topics: Topics, detector: OnnxDetector | None = None, person: str = "person",
-                progress: bool = False) -> LogInputs:
+def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) -> LogInputs:
     """Everything but the lidar sweeps; raises a BagError naming the topic (and time) of what is missing or bad.
-    With ``detector`` each camera's boxes come from its image topic (class ``person``), not its detections."""
+    With ``from_images`` every camera needs its image topic and its detections topic is not read."""
     needed = {topics.lidar: CLOUD, topics.odom: ODOMETRY, topics.tf_static: TF}
     for camera in topics.cameras:
         needed[topics.camera_info_topic(camera)] = CAMERA_INFO
-        if detector is None:
+        if not from_images:
             needed[topics.detections_topic(camera)] = DETECTIONS
         else:
             require_images(reader, topics.image_topic(camera))
@@ -127,12 +109,11 @@ def read_inputs(reader: BagReader, topics: Topics, detector: OnnxDetector | None
         time_ns, info = infos[info_topic]
         model = read_camera_info(info, f"{info_topic} at t={time_ns} ns")
         pose = _chain(tf, model.frame_id, base, f"{topics.tf_static} (camera {camera})")
-        if detector is None:
+        if from_images:
+            det_topic, frames = topics.image_topic(camera), []
+        else:
             det_topic = topics.detections_topic(camera)
             frames = [(t, read_detections(m, f"{det_topic} at t={t} ns")) for t, m in detections[det_topic]]
-        else:
-            det_topic = topics.image_topic(camera)
-            frames = detect(reader, det_topic, detector, model.width, model.height, person, progress)
         frame_times = np.array([t for t, _ in frames], dtype=np.int64)
         check_increasing(frame_times, det_topic)
         parsed = [p for _, p in frames]

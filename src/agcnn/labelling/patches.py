@@ -55,7 +55,7 @@ class ImageBuffer:
         self.stamps: list[deque[int]] = [deque() for _ in topics]
         self.messages: list[deque[Any]] = [deque() for _ in topics]
         self.ended = False  # the bag has no more messages: every sweep can be labelled
-        self.decoded: tuple[int, int, np.ndarray] | None = None  # (camera, stamp, image) of the last decode
+        self.decoded: dict[int, tuple[int, np.ndarray]] = {}  # camera → (stamp, image) of its last decode
 
     def add(self, topic: str, message: Any) -> None:
         camera, t = self.camera[topic], stamp_ns(message.header)
@@ -101,15 +101,19 @@ class ImageBuffer:
     def has(self, camera: int, t: int) -> bool:
         return self.nearest(camera, t) >= 0
 
-    def patches(self, camera: int, t: int, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
-        """uint8 patches (K, 3, H, W) of ``boxes`` in the image of ``camera`` nearest to ``t``, which must exist
-        (``has``) and be ``width`` × ``height`` (its camera_info)."""
+    def image(self, camera: int, t: int, width: int, height: int) -> tuple[int, np.ndarray]:
+        """Stamp and (rows, columns, 3) RGB of the image of ``camera`` nearest to ``t``, which must exist (``has``)
+        and be ``width`` × ``height`` (its camera_info); each image is decoded once."""
         i = self.nearest(camera, t)
         stamp = self.stamps[camera][i]
         where = f"{self.topics[camera]} at t={stamp} ns"
-        if self.decoded is None or self.decoded[:2] != (camera, stamp):
-            self.decoded = (camera, stamp, read_image(self.messages[camera][i], where))
-        image = self.decoded[2]
+        if self.decoded.get(camera, (None,))[0] != stamp:
+            self.decoded[camera] = (stamp, read_image(self.messages[camera][i], where))
+        image = self.decoded[camera][1]
         if image.shape[:2] != (height, width):
             raise BagError(f"{where}: image is {image.shape[1]}x{image.shape[0]}, its camera_info says {width}x{height}")
-        return crop_patches(image, boxes)
+        return stamp, image
+
+    def patches(self, camera: int, t: int, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+        """uint8 patches (K, 3, H, W) of ``boxes`` in the image of ``camera`` nearest to ``t`` (see ``image``)."""
+        return crop_patches(self.image(camera, t, width, height)[1], boxes)

@@ -1,9 +1,10 @@
 """Bag → world-frame pedestrian tracks: per sweep, detections → frustum clusters → classifier → world → tracker.
 
 ``label_bag`` streams the lidar sweeps once (memory stays flat on long logs); every other topic is
-read first (``inputs.read_inputs``). A classifier with an image branch (or ``keep_patches``) streams the
-camera images beside the sweeps (``patches.ImageBuffer``) and gets each box's patch from the image
-nearest to its detection. Everything a stage rejects is kept with its reason.
+read first (``inputs.read_inputs``). A detector, a classifier with an image branch (or ``keep_patches``)
+streams the camera images beside the sweeps (``patches.ImageBuffer``): the detector runs only on the image
+of each camera nearest to a sweep (once per image), and each box's patch is cut from the image nearest to
+its detection. Everything a stage rejects is kept with its reason.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from .classifier import (
 )
 from .clustering import ClusterConfig, best_cluster, cluster_labels
 from .config import Topics
-from .detector import OnnxDetector
+from .detector import Detections, OnnxDetector
 from .inputs import DetectionStream, LogInputs, read_inputs, require_images
 from .patches import ImageBuffer, as_float
 from .projection import ground_points, in_boxes, project
@@ -101,8 +102,10 @@ class Labeller:
 
     def __init__(self, inputs: LogInputs, config: LabelConfig, model: ClusterNet | None, rule: GeometricRule | None,
                  surface_offset: float, keep_voxels: bool = False, images: ImageBuffer | None = None,
-                 keep_patches: bool = False) -> None:
+                 keep_patches: bool = False, detector: OnnxDetector | None = None) -> None:
         self.inputs, self.config, self.model, self.rule = inputs, config, model, rule
+        self.detector = detector  # run on the streamed images instead of reading recorded detections
+        self.detected: dict[int, tuple[int, Detections]] = {}  # camera → (image time, boxes) of its last run
         self.surface_offset = surface_offset
         self.keep_voxels, self.keep_patches = keep_voxels, keep_patches
         self.images = images  # the camera images, when patches are cut
@@ -113,7 +116,7 @@ class Labeller:
         self.detections: list[np.ndarray] = []
         self.voxels: list[torch.Tensor] = []
         self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "points": 0, "nan_points": 0,
-                       "camera_frames_missing": 0, "lidar_only_clusters": 0, "most_sweeps_waiting": 0,
+                       "camera_frames_missing": 0, "lidar_only_clusters": 0, "detector_runs": 0, "most_sweeps_waiting": 0,
                        "most_images_buffered": 0}
         self.first_ns: int | None = None
         self.last_ns: int | None = None
@@ -134,16 +137,32 @@ class Labeller:
         self.rejected.extend((t, self.inputs.cameras[camera].camera.name, *b, s, reason)
                              for b, s in zip(boxes.tolist(), scores.tolist()))
 
+    def frame(self, t: int, index: int, stream: DetectionStream) -> tuple[int, np.ndarray, np.ndarray, list[str]] | None:
+        """Time, boxes, scores and classes of the camera's frame nearest the sweep (None if none within max_dt):
+        recorded, or the detector's on that image (run once per image)."""
+        if self.detector is None:
+            i = int(nearest(np.array([t]), stream.times_ns, int(self.config.max_dt_ms * 1e6))[0])
+            return None if i < 0 else (int(stream.times_ns[i]), stream.boxes[i], stream.scores[i], stream.classes[i])
+        assert self.images is not None
+        if not self.images.has(index, t):
+            return None
+        stamp, image = self.images.image(index, t, stream.camera.width, stream.camera.height)
+        if index not in self.detected or self.detected[index][0] != stamp:
+            self.counts["detector_runs"] += 1
+            self.detected[index] = (stamp, self.detector(image))
+        found = self.detected[index][1]
+        return stamp, found.boxes, found.scores, [self.config.person_class] * len(found.scores)
+
     def boxes(self, t: int, index: int, stream: DetectionStream) -> tuple[np.ndarray, np.ndarray, int]:
         """The usable boxes and scores of the frame nearest the sweep and its time; the others are rejected."""
-        frame = nearest(np.array([t]), stream.times_ns, int(self.config.max_dt_ms * 1e6))[0]
-        if frame < 0:
+        frame = self.frame(t, index, stream)
+        if frame is None:
             self.counts["camera_frames_missing"] += 1
             return np.zeros((0, 4)), np.zeros(0), -1
-        boxes, scores, t = stream.boxes[frame], stream.scores[frame], int(stream.times_ns[frame])
+        t, boxes, scores, classes = frame
         cam = stream.camera
         checks = [  # (reason, mask of boxes that fail), in order
-            ("not_" + self.config.person_class, np.array([c != self.config.person_class for c in stream.classes[frame]],
+            ("not_" + self.config.person_class, np.array([c != self.config.person_class for c in classes],
                                                           dtype=bool).reshape(-1)),
             ("bad_box_size", (boxes[:, 2] <= 0) | (boxes[:, 3] <= 0)),
             ("outside_image", (boxes[:, 0] < 0) | (boxes[:, 0] >= cam.width) | (boxes[:, 1] < 0)
@@ -328,8 +347,9 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
               classifier: str | Path | None = None, keep_voxels: bool = False, progress: bool = True,
               detector: OnnxDetector | None = None, keep_patches: bool = False) -> LabelResult:
     """Run every stage over the bag directory ``bag``; nothing is written. With ``detector`` the boxes come from
-    running it on the camera images (``topics.image``) instead of the detections topics. A CNN with an image
-    branch, or ``keep_patches``, needs every camera's image topic (a BagError names the missing one)."""
+    running it on the camera images (``topics.image``) nearest to each sweep instead of the detections topics.
+    The detector, a CNN with an image branch, or ``keep_patches``, needs every camera's image topic (a BagError
+    names the missing one)."""
     start, start_cpu = time.perf_counter(), time.process_time()
     topics, config = topics or Topics(), config or LabelConfig()
     model, rule, offset = None, None, 0.0
@@ -343,8 +363,9 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
     branch = model is not None and model.image is not None
     with BagReader(bag) as reader:
         images = None
-        if branch or keep_patches:
-            why = (f"the classifier {classifier or SHIPPED} has an image branch" if branch
+        if branch or keep_patches or detector is not None:
+            why = ("the detector runs on them" if detector is not None
+                   else f"the classifier {classifier or SHIPPED} has an image branch" if branch
                    else "image patches were asked for (train-classifier --image-branch)")
             image_topics = [topics.image_topic(camera) for camera in topics.cameras]
             for topic in image_topics:
@@ -353,8 +374,8 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                 except BagError as error:
                     raise BagError(f"{error}; {why}, which needs every camera's images") from None
             images = ImageBuffer(image_topics, int(config.max_dt_ms * 1e6), int(config.image_wait_ms * 1e6))
-        inputs = read_inputs(reader, topics, detector, config.person_class, progress)
-        labeller = Labeller(inputs, config, model, rule, offset, keep_voxels, images, keep_patches)
+        inputs = read_inputs(reader, topics, from_images=detector is not None)
+        labeller = Labeller(inputs, config, model, rule, offset, keep_voxels, images, keep_patches, detector)
         bar = tqdm(total=inputs.sweeps, desc="sweeps", unit="sweep", disable=not progress)
         pending: deque[tuple[int, np.ndarray]] = deque()  # sweeps waiting for their images
         counts = labeller.counts
