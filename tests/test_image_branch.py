@@ -159,7 +159,8 @@ def test_a_classifier_with_an_image_branch_needs_the_image_topic(logs, tmp_path,
     assert not (tmp_path / "out").exists()
     capsys.readouterr()
     assert main(["label", "train-classifier", str(logs["plain"]), "--image-branch", "--out", str(tmp_path / "c.pt")]) == 2
-    assert f"{logs['plain']}: the image branch needs camera images, but topic /camera_0/image_raw" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{logs['plain']}: the image branch needs camera images: " in err and "topic /camera_0/image_raw" in err
     assert not (tmp_path / "c.pt").exists()
 
 
@@ -183,6 +184,33 @@ def test_train_classifier_with_the_image_branch_ships_a_model_that_reads_patches
     labelled = label_bag(logs["images"] / "bag", classifier=weights, progress=False)  # the whole pipeline with it
     assert len(labelled.detections) == len(result.detections)
     assert labelled.counts.get("rejected_no_image", 0) == 0
+
+
+@needs_citr
+def test_collect_without_patches_is_cluster_set_and_the_split_holds_out_the_last_logs(logs):
+    from agcnn.labelling.experiment import cluster_set
+    from agcnn.labelling.image_branch import collect, held_out_split, surface_offset
+
+    clips, config = [logs["images"], logs["images"]], LabelConfig()  # the same clip twice: two logs
+    plain, with_patches = collect(clips, config, False, progress=False), collect(clips, config, True, progress=False)
+    expected = cluster_set(clips, config, progress=False)
+    assert torch.equal(collect(clips[:1], config, False, progress=False).clusters.voxels,
+                       cluster_set([logs["plain"]], config, progress=False).voxels)  # images change nothing
+    assert plain.patches is None and with_patches.patches is not None
+    assert len(with_patches.patches) == len(with_patches.source) == len(expected.label) > 10
+    for got in (plain.clusters, with_patches.clusters):
+        assert torch.equal(got.voxels, expected.voxels)
+        for name in ("shape", "label", "along_error", "logs"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(expected, name))
+    assert ((plain.source == 0) == (expected.label == 1)).all()
+    train, test = held_out_split(expected.logs, 2, 0.2, 0, 10**6)  # ceil(2 x 0.8) = 2: nothing held out
+    assert len(test) == 0 and sorted(train) == list(range(len(expected.label)))
+    train, test = held_out_split(expected.logs, 2, 0.5, 0, 5)
+    assert len(train) == 5 and (expected.logs[train] == 0).all() and (expected.logs[test] == 1).all()
+    assert len(test) == (expected.logs == 1).sum()
+    rows = np.arange(len(expected.label))
+    person = expected.label == 1
+    assert surface_offset(expected, rows) == np.median(expected.along_error[person])
 
 
 def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes():

@@ -1,8 +1,9 @@
 """The classifier's 2D CNN branch on simulated logs with camera images (``agcnn simulate-log --images``).
 
-``patch_set`` collects the clusters ``experiment.cluster_set`` collects (the front end with no classifier,
-each cluster labelled by what caused its box in the simulator's truth) together with each box's image
-patch; ``fit`` trains a ``ClusterNet`` on them with or without the image branch;
+``collect`` runs the front end with no classifier over simulated logs and labels each cluster by what
+caused its box in the simulator's truth, optionally with each box's image patch (``patch_set``; without
+patches it gives ``experiment.cluster_set``'s clusters); ``held_out_split`` and ``surface_offset`` are the
+training recipe's split and offset; ``fit`` trains a ``ClusterNet`` on them with or without the image branch;
 ``agcnn label train-classifier LOGS --image-branch`` ships such a file, and
 ``agcnn label evaluate-image-branch DATA`` trains both kinds on ``DATA/train`` and scores them on the
 held-out ``DATA/test`` logs (poster rejection, pedestrian retention): results/labelling_image_branch.json.
@@ -28,10 +29,10 @@ from .classifier import (
     train_classifier,
 )
 from .config import Topics
-from .detector import COMPRESSED_IMAGE, IMAGE
 from .experiment import SOURCES, ClusterSet, detection_sources, log_folders, nearest_truth, read_truth
+from .inputs import require_images
 from .pipeline import DETECTION_COLUMNS, LabelConfig, label_bag
-from .rosio import BagReader
+from .rosio import BagError, BagReader
 
 BEGIN, END = "<!-- BEGIN labelling-image-branch -->", "<!-- END labelling-image-branch -->"
 MODELS = {"3d": "3D CNN (occupancy grid only)", "3d+2d": "3D CNN + 2D CNN on the image patch"}
@@ -42,7 +43,7 @@ class PatchSet:
     """Labelled clusters with their image patches (K, 3, H, W) uint8 and what caused each box (K,)."""
 
     clusters: ClusterSet
-    patches: torch.Tensor
+    patches: torch.Tensor | None  # None when collected without patches
     source: np.ndarray  # index into experiment.SOURCES: person, poster, clutter
 
 
@@ -51,21 +52,23 @@ def check_images(logs: list[Path], topics: Topics) -> None:
     for log in logs:
         with BagReader(log / "bag") as reader:
             for camera in topics.cameras:
-                topic = topics.image_topic(camera)
-                if reader.topics.get(topic) not in (IMAGE, COMPRESSED_IMAGE):
-                    raise ValueError(f"{log}: the image branch needs camera images, but topic {topic} "
-                                     f"({IMAGE} or {COMPRESSED_IMAGE}) is not in its bag "
-                                     "(simulate the log with agcnn simulate-log --images)")
+                try:
+                    require_images(reader, topics.image_topic(camera))
+                except BagError as error:
+                    raise ValueError(f"{log}: the image branch needs camera images: {error} "
+                                     "(simulate the log with agcnn simulate-log --images)") from None
 
 
-def patch_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> PatchSet:
-    """``experiment.cluster_set``'s clusters and labels, each with the patch of its box."""
+def collect(logs: list[Path], config: LabelConfig, patches: bool, progress: bool = True) -> PatchSet:
+    """The front end (no classifier, no surface offset) over simulated logs; every cluster whose box the truth
+    explains, labelled person 1 (poster or clutter 0), with the visible surface's distance to the body centre
+    along the ray for persons, and with its box's image patch if ``patches``."""
     config = replace(config, classifier="none", surface_offset=0.0)
     col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
-    parts = []
+    parts, images = [], []
     for index, log in enumerate(tqdm(logs, desc="logs", disable=not progress)):
-        result = label_bag(log / "bag", config=config, keep_voxels=True, keep_patches=True, progress=False)
-        if result.voxels is None or result.patches is None:
+        result = label_bag(log / "bag", config=config, keep_voxels=True, keep_patches=patches, progress=False)
+        if result.voxels is None or (patches and result.patches is None):
             continue
         truth = read_truth(log, result.first_ns)
         source = detection_sources(result, truth)
@@ -75,25 +78,49 @@ def patch_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> P
         ray = surface - result.detections[:, [col["sensor_x"], col["sensor_y"]]]
         along = np.einsum("kd,kd->k", xy - surface, ray / np.linalg.norm(ray, axis=1, keepdims=True))
         shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
-        parts.append((result.voxels[known].float(), torch.from_numpy(result.patches[known]), shape[known],
-                      (source[known] == 0).astype(np.int64), np.where(source[known] == 0, along[known], np.nan),
-                      np.full(known.sum(), index), source[known]))
+        if result.patches is not None:
+            images.append(torch.from_numpy(result.patches[known]))
+        parts.append((result.voxels[known].float(), shape[known], (source[known] == 0).astype(np.int64),
+                      np.where(source[known] == 0, along[known], np.nan), np.full(known.sum(), index), source[known]))
     if not parts:
-        raise ValueError("no clusters in the given logs")
-    clusters = ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in (2, 3, 4, 5)))
-    return PatchSet(clusters, torch.cat([p[1] for p in parts]), np.concatenate([p[6] for p in parts]))
+        raise ValueError(f"no clusters in the logs {[str(log) for log in logs]}")
+    clusters = ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in range(1, 5)))
+    return PatchSet(clusters, torch.cat(images) if patches else None, np.concatenate([p[5] for p in parts]))
+
+
+def patch_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> PatchSet:
+    """``collect`` with each cluster's image patch."""
+    return collect(logs, config, True, progress)
+
+
+def held_out_split(logs: np.ndarray, count: int, held_out: float, seed: int,
+                   max_clusters: int) -> tuple[np.ndarray, np.ndarray]:
+    """Training and held-out cluster indices of clusters from log indices ``logs`` (of ``count`` logs): the last
+    ``held_out`` share of the logs is held out (none with one log); at most ``max_clusters`` random others train."""
+    first_held = int(np.ceil(count * (1 - held_out))) if count > 1 else count
+    train = np.random.default_rng(seed).permutation(np.nonzero(logs < first_held)[0])[:max_clusters]
+    return train, np.nonzero(logs >= first_held)[0]
+
+
+def surface_offset(clusters: ClusterSet, rows: np.ndarray) -> float:
+    """Median distance from the visible surface to the body centre of the pedestrian clusters among ``rows``."""
+    along = clusters.along_error[rows][clusters.label[rows] == 1]
+    return float(np.median(along[np.isfinite(along)]))
 
 
 def fit(data: PatchSet, rows: np.ndarray, image_branch: bool, epochs: int, seed: int,
         progress: bool = True) -> ClusterNet:
     """A ClusterNet trained on the clusters ``rows`` of ``data``, with or without the image branch."""
     c = data.clusters
-    return train_classifier(c.voxels[rows], torch.from_numpy(c.label[rows]), data.patches[rows] if image_branch else None,
+    if image_branch and data.patches is None:
+        raise ValueError("an image branch needs clusters collected with their patches")
+    return train_classifier(c.voxels[rows], torch.from_numpy(c.label[rows]),
+                            data.patches[rows] if data.patches is not None and image_branch else None,
                             ClassifierConfig(image_branch=image_branch), epochs=epochs, seed=seed, progress=progress)
 
 
 def probabilities(model: ClusterNet, data: PatchSet, rows: np.ndarray) -> np.ndarray:
-    patches = data.patches[rows].float() / 255.0 if model.image is not None else None
+    patches = data.patches[rows].float() / 255.0 if model.image is not None and data.patches is not None else None
     return pedestrian_probability(model, data.clusters.voxels[rows], patches)[0]
 
 
@@ -118,9 +145,7 @@ def train_with_images(logs: list[Path], out: Path, config: LabelConfig, epochs: 
     check_images(logs, Topics())
     data = patch_set(logs, config, progress)
     c = data.clusters
-    first_held = int(np.ceil(len(logs) * (1 - held_out))) if len(logs) > 1 else len(logs)
-    train = np.random.default_rng(seed).permutation(np.nonzero(c.logs < first_held)[0])[:max_clusters]
-    test = np.nonzero(c.logs >= first_held)[0]
+    train, test = held_out_split(c.logs, len(logs), held_out, seed, max_clusters)
     model = fit(data, train, True, epochs, seed, progress)
     report: dict[str, object] = {"logs": len(logs), "train_clusters": len(train), "held_out_clusters": len(test),
                                  "train_pedestrians": int(c.label[train].sum()), "epochs": epochs, "seed": seed,
@@ -136,8 +161,7 @@ def save(model: ClusterNet, data: PatchSet, rows: np.ndarray, out: Path, report:
     ``load_classifier`` reads it; returns the offset."""
     c = data.clusters
     rule = fit_geometric_rule(c.shape[rows], c.label[rows])
-    along = c.along_error[rows][c.label[rows] == 1]
-    offset = float(np.median(along[np.isfinite(along)]))
+    offset = surface_offset(c, rows)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_classifier(model, rule, out, {"surface_offset": offset, "training": {**report, "surface_offset": offset}})
     return offset
