@@ -158,7 +158,8 @@ def test_a_classifier_with_an_image_branch_needs_the_image_topic(logs, tmp_path,
     assert main(["label", str(logs["plain"]), "--out", str(tmp_path / "out"), "--weights", str(weights)]) == 2
     assert not (tmp_path / "out").exists()
     capsys.readouterr()
-    assert main(["label", "train-classifier", str(logs["plain"]), "--image-branch", "--out", str(tmp_path / "c.pt")]) == 2
+    assert main(["label", "train-classifier", str(logs["plain"]), "--image-branch", "--out", str(tmp_path / "c.pt"),
+                 "--held-out", "0"]) == 2
     err = capsys.readouterr().err
     assert f"{logs['plain']}: the image branch needs camera images: " in err and "topic /camera_0/image_raw" in err
     assert not (tmp_path / "c.pt").exists()
@@ -168,7 +169,7 @@ def test_a_classifier_with_an_image_branch_needs_the_image_topic(logs, tmp_path,
 def test_train_classifier_with_the_image_branch_ships_a_model_that_reads_patches(logs, tmp_path):
     weights = tmp_path / "image.pt"
     assert main(["label", "train-classifier", str(logs["images"]), "--image-branch", "--epochs", "2",
-                 "--out", str(weights)]) == 0
+                 "--out", str(weights), "--held-out", "0"]) == 0
     model, _, blob = load_classifier(weights)
     assert model.config.image_branch and model.image is not None and blob["training"]["image_branch"]
     # the patches the labeller cuts line up with its detections, and the model turns them into probabilities
@@ -203,14 +204,32 @@ def test_collect_without_patches_is_cluster_set_and_the_split_holds_out_the_last
         for name in ("shape", "label", "along_error", "logs"):
             np.testing.assert_array_equal(getattr(got, name), getattr(expected, name))
     assert ((plain.source == 0) == (expected.label == 1)).all()
-    train, test = held_out_split(expected.logs, 2, 0.2, 0, 10**6)  # ceil(2 x 0.8) = 2: nothing held out
+    train, test = held_out_split(expected.logs, 2, 0, 10**6)  # --held-out 0: every cluster trains
     assert len(test) == 0 and sorted(train) == list(range(len(expected.label)))
-    train, test = held_out_split(expected.logs, 2, 0.5, 0, 5)
+    train, test = held_out_split(expected.logs, 1, 0, 5)
     assert len(train) == 5 and (expected.logs[train] == 0).all() and (expected.logs[test] == 1).all()
     assert len(test) == (expected.logs == 1).sum()
     rows = np.arange(len(expected.label))
     person = expected.label == 1
-    assert surface_offset(expected, rows) == np.median(expected.along_error[person])
+    assert surface_offset(expected, rows, "x") == np.median(expected.along_error[person])
+
+
+def test_empty_cases_are_refused_naming_the_logs(tmp_path, capsys):
+    from agcnn.labelling.experiment import ClusterSet
+    from agcnn.labelling.image_branch import first_held_out, surface_offset
+
+    posters = ClusterSet(torch.zeros(3, 1, 2, 2, 2), np.ones((3, 3)), np.zeros(3, np.int64), np.full(3, np.nan),
+                         np.zeros(3, np.int64))
+    with pytest.raises(ValueError, match=r"log_a, log_b: no pedestrian clusters to fit the surface offset on"):
+        surface_offset(posters, np.arange(3), "log_a, log_b")  # was NaN, saved with only a warning
+    logs = [tmp_path / "one", tmp_path / "two"]
+    with pytest.raises(ValueError, match=r"holding out 0.2 of 2 logs \(.*one, .*two\) leaves 0 to score"):
+        first_held_out(logs, 0.2)  # ceil(2 x 0.8) = 2: nothing would be scored
+    assert first_held_out(logs, 0.5) == 1 and first_held_out(logs[:1], 0.0) == 1
+    for folder in logs:
+        (folder / "bag").mkdir(parents=True)
+    assert main(["label", "train-classifier", str(logs[0]), "--out", str(tmp_path / "c.pt")]) == 2
+    assert "of 1 logs" in capsys.readouterr().err and not (tmp_path / "c.pt").exists()
 
 
 def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes():
@@ -266,6 +285,9 @@ def test_the_readme_block_is_filled_from_the_results(tmp_path):
     assert "2 train logs (100 clusters), 1 held-out test logs (200 pedestrian, 50 poster, 4 clutter boxes)" in text
     assert "| 3D CNN (occupancy grid only) | 98.0 % | 100.0 % | 99.5 % |" in text
     assert "| 3D CNN + 2D CNN on the image patch | 100.0 % | 100.0 % | 99.5 % |" in text
+    del results["3d"]["pedestrians_kept"]  # test logs without pedestrians: a dash, not a KeyError
+    write_section(readme, results)
+    assert "| 3D CNN (occupancy grid only) | 98.0 % | 100.0 % | – |" in readme.read_text()
     (tmp_path / "other.md").write_text("no block here\n")
     with pytest.raises(ValueError, match=r"other\.md: no <!-- BEGIN labelling-image-branch -->"):
         write_section(tmp_path / "other.md", results)

@@ -46,6 +46,9 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--epochs", type=int, default=10, help="train-classifier: epochs")
     p.add_argument("--seed", type=int, default=0, help="train-classifier: seed")
+    p.add_argument("--held-out", type=float, default=0.2,
+                   help="train-classifier: share of the logs (the last ones) kept out of training and scored; "
+                        "0: train on every log and score none")
     p.add_argument("--ship", action="store_true", help="train-classifier: also install the weights as the shipped ones")
     p.add_argument("--image-branch", action="store_true",
                    help="train-classifier: add the 2D CNN on each box's image patch (the logs need camera images: "
@@ -88,12 +91,11 @@ def cmd_label(args: argparse.Namespace) -> None:
             logs += [folder] if (folder / "bag").is_dir() else log_folders(folder)
         if not logs:
             raise ValueError("train-classifier needs simulated log folders (agcnn simulate-log)")
-        if args.image_branch:
-            from .image_branch import train_with_images
+        from .image_branch import first_held_out, train_with_images
 
-            report = train_with_images(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
-        else:
-            report = train_from_logs(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed)
+        first_held_out(logs, args.held_out)  # refuses a split that scores nothing, before any work
+        train = train_with_images if args.image_branch else train_from_logs
+        report = train(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed, held_out=args.held_out)
         print(json.dumps(report, indent=1))
         print(f"wrote {args.out}")
         if args.ship:

@@ -93,19 +93,32 @@ def patch_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> P
     return collect(logs, config, True, progress)
 
 
-def held_out_split(logs: np.ndarray, count: int, held_out: float, seed: int,
-                   max_clusters: int) -> tuple[np.ndarray, np.ndarray]:
-    """Training and held-out cluster indices of clusters from log indices ``logs`` (of ``count`` logs): the last
-    ``held_out`` share of the logs is held out (none with one log); at most ``max_clusters`` random others train."""
-    first_held = int(np.ceil(count * (1 - held_out))) if count > 1 else count
+def first_held_out(logs: list[Path], held_out: float) -> int:
+    """Index of the first of the last ``held_out`` share of ``logs`` (len(logs) with ``held_out`` 0); refuses a
+    share that holds out no log or every log."""
+    count = len(logs)
+    first = int(np.ceil(count * (1 - held_out)))
+    if held_out > 0 and not 0 < first < count:
+        raise ValueError(f"holding out {held_out:g} of {count} logs ({', '.join(str(p) for p in logs)}) leaves "
+                         f"{count - first} to score and {first} to train; give more logs or --held-out 0 (no scores)")
+    return first
+
+
+def held_out_split(logs: np.ndarray, first_held: int, seed: int, max_clusters: int) -> tuple[np.ndarray, np.ndarray]:
+    """Training and held-out cluster indices of clusters from log indices ``logs``: the logs from ``first_held`` on
+    are held out (``first_held_out``); at most ``max_clusters`` random others train."""
     train = np.random.default_rng(seed).permutation(np.nonzero(logs < first_held)[0])[:max_clusters]
     return train, np.nonzero(logs >= first_held)[0]
 
 
-def surface_offset(clusters: ClusterSet, rows: np.ndarray) -> float:
-    """Median distance from the visible surface to the body centre of the pedestrian clusters among ``rows``."""
+def surface_offset(clusters: ClusterSet, rows: np.ndarray, where: str) -> float:
+    """Median distance from the visible surface to the body centre of the pedestrian clusters among ``rows``
+    (of the logs ``where``); refuses rows without one."""
     along = clusters.along_error[rows][clusters.label[rows] == 1]
-    return float(np.median(along[np.isfinite(along)]))
+    along = along[np.isfinite(along)]
+    if len(along) == 0:
+        raise ValueError(f"{where}: no pedestrian clusters to fit the surface offset on (and train on)")
+    return float(np.median(along))
 
 
 def fit(data: PatchSet, rows: np.ndarray, image_branch: bool, epochs: int, seed: int,
@@ -143,28 +156,30 @@ def train_with_images(logs: list[Path], out: Path, config: LabelConfig, epochs: 
     """``experiment.train_from_logs`` with the image branch: the last ``held_out`` share of the logs is scored,
     at most ``max_clusters`` random clusters of the others train; saves the file ``out``."""
     check_images(logs, Topics())
+    first_held = first_held_out(logs, held_out)
     data = patch_set(logs, config, progress)
     c = data.clusters
-    train, test = held_out_split(c.logs, len(logs), held_out, seed, max_clusters)
+    train, test = held_out_split(c.logs, first_held, seed, max_clusters)
+    where = ", ".join(str(log) for log in logs[:first_held])
+    offset = surface_offset(c, train, where)  # before training: refuses logs without pedestrians
     model = fit(data, train, True, epochs, seed, progress)
     report: dict[str, object] = {"logs": len(logs), "train_clusters": len(train), "held_out_clusters": len(test),
                                  "train_pedestrians": int(c.label[train].sum()), "epochs": epochs, "seed": seed,
                                  "image_branch": True}
     if len(test):
         report["held_out_cnn"] = scores(probabilities(model, data, test) >= 0.5, data.source[test])
-    report["surface_offset"] = save(model, data, train, out, report)
+    report["surface_offset"] = offset
+    save(model, data, train, offset, out, report)
     return report
 
 
-def save(model: ClusterNet, data: PatchSet, rows: np.ndarray, out: Path, report: dict) -> float:
-    """Save ``model`` with the geometric rule and the surface offset fitted on the clusters ``rows``, as
-    ``load_classifier`` reads it; returns the offset."""
+def save(model: ClusterNet, data: PatchSet, rows: np.ndarray, offset: float, out: Path, report: dict) -> None:
+    """Save ``model`` with the geometric rule fitted on the clusters ``rows`` and the surface ``offset``, as
+    ``load_classifier`` reads it."""
     c = data.clusters
     rule = fit_geometric_rule(c.shape[rows], c.label[rows])
-    offset = surface_offset(c, rows)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_classifier(model, rule, out, {"surface_offset": offset, "training": {**report, "surface_offset": offset}})
-    return offset
 
 
 def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 6000,
@@ -177,6 +192,9 @@ def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_cluster
     config = LabelConfig()
     train, test = patch_set(train_logs, config, progress), patch_set(test_logs, config, progress)
     rows = np.random.default_rng(seed).permutation(len(train.source))[:max_clusters]
+    offset = surface_offset(train.clusters, rows, ", ".join(str(p) for p in train_logs))
+    if not (test.source == 0).any():
+        raise ValueError(f"{', '.join(str(p) for p in test_logs)}: no pedestrian clusters in the test logs to score")
     every = np.arange(len(test.source))
     results: dict[str, object] = {
         "data": str(root), "train_logs": [p.name for p in train_logs], "test_logs": [p.name for p in test_logs],
@@ -184,7 +202,8 @@ def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_cluster
     for name, branch in (("3d", False), ("3d+2d", True)):
         model = fit(train, rows, branch, epochs, seed, progress)
         results[name] = scores(probabilities(model, test, every) >= 0.5, test.source)
-        save(model, train, rows, out / f"classifier-{name}.pt", {"epochs": epochs, "seed": seed, "test": results[name]})
+        save(model, train, rows, offset, out / f"classifier-{name}.pt",
+             {"epochs": epochs, "seed": seed, "test": results[name]})
     return results
 
 
@@ -197,10 +216,13 @@ def format_section(results: dict) -> str:
              f"test logs ({test['person_count']} pedestrian, {test['poster_count']} poster, {test['clutter_count']} "
              f"clutter boxes), {results['epochs']} epochs, seed {results['seed']}._", "",
              "| classifier | posters rejected | clutter rejected | pedestrians kept |", "|---|---|---|---|"]
+    def share(r: dict, key: str) -> str:  # "–" where the test logs have no box of that kind
+        return f"{100 * r[key]:.1f} %" if key in r else "–"
+
     for key, label in MODELS.items():
         r = results[key]
-        lines.append(f"| {label} | {100 * r.get('posters_rejected', float('nan')):.1f} % | "
-                     f"{100 * r.get('clutter_rejected', float('nan')):.1f} % | {100 * r['pedestrians_kept']:.1f} % |")
+        lines.append(f"| {label} | {share(r, 'posters_rejected')} | {share(r, 'clutter_rejected')} | "
+                     f"{share(r, 'pedestrians_kept')} |")
     return "\n".join(lines)
 
 
