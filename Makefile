@@ -88,14 +88,14 @@ on-vehicle-cross: setup  ## on-vehicle models trained on CITR, ETH/UCY and both,
 labelling: setup   ## simulated CITR logs → shipped pedestrian classifier → results/labelling.json (README "Automatic labelling")
 	for phase in train val test; do $(BIN)/agcnn simulate-log --citr $(CITR) --phase $$phase \
 		--out data/labelling/$$phase --force || exit 1; done
-	$(BIN)/agcnn label train-classifier data/labelling/train --out runs/labelling/classifier.pt --ship
+	$(BIN)/agcnn label train-classifier data/labelling/train --out runs/labelling/classifier.pt --ship --force
 	$(BIN)/agcnn experiment labelling --data data/labelling --out runs/labelling --epochs 100 --json results/labelling.json
 
 labelling-images: setup   ## simulated CITR logs with camera images → 3D vs 3D + 2D classifier → results/labelling_image_branch.json
 	for phase in train test; do $(BIN)/agcnn simulate-log --citr $(CITR) --phase $$phase --seconds 6 --images \
 		--out data/labelling-images/$$phase --force || exit 1; done
 	OMP_NUM_THREADS=1 $(BIN)/agcnn label evaluate-image-branch data/labelling-images --out runs/labelling-images \
-		--epochs 10 --json results/labelling_image_branch.json --readme README.md
+		--epochs 10 --json results/labelling_image_branch.json --readme README.md --force
 
 report: setup      ## regenerate the README tables from results/*.json
 	$(BIN)/agcnn report

@@ -172,6 +172,11 @@ def test_train_classifier_with_the_image_branch_ships_a_model_that_reads_patches
                  "--out", str(weights), "--held-out", "0"]) == 0
     model, _, blob = load_classifier(weights)
     assert model.config.image_branch and model.image is not None and blob["training"]["image_branch"]
+    saved = weights.read_bytes()
+    again = ["label", "train-classifier", str(logs["images"]), "--image-branch", "--epochs", "1", "--out", str(weights),
+             "--held-out", "0"]
+    assert main(again) == 2 and weights.read_bytes() == saved  # an existing --out needs --force
+    assert [p.name for p in tmp_path.iterdir()] == ["image.pt"]  # no temporary file left beside it
     # the patches the labeller cuts line up with its detections, and the model turns them into probabilities
     result = label_bag(logs["images"] / "bag", config=LabelConfig(classifier="none", surface_offset=0.0),
                        keep_voxels=True, keep_patches=True, progress=False)
@@ -268,6 +273,36 @@ def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes()
     assert person[2] < printed[0] or printed[2] < person[0]  # left and right of the image centre, apart
     background = renderer.backgrounds[1]
     assert (image[:, : int(person[0]) - 2] == background[:, : int(person[0]) - 2]).all()  # nothing left of them
+
+
+@needs_citr
+def test_evaluate_image_branch_on_a_tiny_input_writes_everything_or_nothing(logs, tmp_path, capsys):
+    import json
+
+    from agcnn.labelling.image_branch import BEGIN, END, format_section
+
+    root = tmp_path / "data"
+    for part in ("train", "test"):  # the same clip trains and scores: a smoke run of the command
+        (root / part).mkdir(parents=True)
+        (root / part / "clip").symlink_to(logs["images"])
+    readme, out, path = tmp_path / "README.md", tmp_path / "runs", tmp_path / "results.json"
+    readme.write_text(f"a\n{BEGIN}\n{END}\nb\n")
+    command = ["label", "evaluate-image-branch", str(root), "--out", str(out), "--epochs", "1", "--json", str(path),
+               "--readme", str(readme)]
+    assert main(command) == 0
+    results = json.loads(path.read_text())
+    assert results["train_logs"] == results["test_logs"] == ["clip"] and results["epochs"] == 1
+    for name in ("3d", "3d+2d"):
+        model, _, blob = load_classifier(out / f"classifier-{name}.pt")
+        assert (model.image is not None) == (name == "3d+2d") and blob["training"]["test"] == results[name]
+        assert results[name]["person_count"] == results["train_clusters"]["person_count"] > 0
+        assert 0 <= results[name]["pedestrians_kept"] <= 1
+    assert readme.read_text() == f"a\n{BEGIN}\n{format_section(results)}\n{END}\nb\n"
+    written = {p: p.read_bytes() for p in [path, *out.iterdir()]}
+    assert main(command) == 2 and "exists; pass --force" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in [path, *out.iterdir()]} == written  # refused: nothing touched
+    assert main([*command, "--force"]) == 0 and json.loads(path.read_text()) == results  # seeded: the same numbers
+    assert sorted(p.name for p in out.iterdir()) == ["classifier-3d+2d.pt", "classifier-3d.pt"]
 
 
 def test_the_readme_block_is_filled_from_the_results(tmp_path):

@@ -43,7 +43,8 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bag", action="store_true", help="also write <out>/bag: a copy of the input with /agcnn/tracks")
     p.add_argument("--forecast-model", metavar="MODEL",
                    help="with --bag: also draw each track's forecast by this model (e.g. onvehicle-probabilistic)")
-    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--force", action="store_true", help="replace an existing --out (train-classifier: the weights; "
+                                                        "evaluate-image-branch: its classifiers and --json)")
     p.add_argument("--epochs", type=int, default=10, help="train-classifier: epochs")
     p.add_argument("--seed", type=int, default=0, help="train-classifier: seed")
     p.add_argument("--held-out", type=float, default=0.2,
@@ -77,6 +78,7 @@ def cmd_label(args: argparse.Namespace) -> None:
 
     import torch
 
+    from ..files import atomic_output, check_outputs
     from .config import load_topics
     from .pipeline import label_bag
 
@@ -94,8 +96,10 @@ def cmd_label(args: argparse.Namespace) -> None:
         from .image_branch import first_held_out, train_with_images
 
         first_held_out(logs, args.held_out)  # refuses a split that scores nothing, before any work
+        check_outputs([Path(args.out)], logs, args.force)
         train = train_with_images if args.image_branch else train_from_logs
-        report = train(logs, Path(args.out), config, epochs=args.epochs, seed=args.seed, held_out=args.held_out)
+        with atomic_output(Path(args.out)) as temporary:
+            report = train(logs, temporary, config, epochs=args.epochs, seed=args.seed, held_out=args.held_out)
         print(json.dumps(report, indent=1))
         print(f"wrote {args.out}")
         if args.ship:
@@ -103,12 +107,18 @@ def cmd_label(args: argparse.Namespace) -> None:
             print(f"installed as {SHIPPED}")
         return
     if args.log[0] == "evaluate-image-branch":
-        from .image_branch import evaluate, write_results, write_section
+        from contextlib import ExitStack
+
+        from .image_branch import MODELS, evaluate, write_results, write_section
 
         if len(args.log) != 2:
             raise ValueError("evaluate-image-branch takes one folder holding train/ and test/ simulated logs")
-        results = evaluate(Path(args.log[1]), Path(args.out), epochs=args.epochs, seed=args.seed)
-        write_results(results, Path(args.json))
+        weights = {name: Path(args.out) / f"classifier-{name}.pt" for name in MODELS}
+        check_outputs([*weights.values(), Path(args.json)], [Path(args.log[1])], args.force)
+        with ExitStack() as stack:  # every file replaced only once all of them are written
+            staged = {name: stack.enter_context(atomic_output(path)) for name, path in weights.items()}
+            results = evaluate(Path(args.log[1]), staged, epochs=args.epochs, seed=args.seed)
+            write_results(results, stack.enter_context(atomic_output(Path(args.json))))
         print(json.dumps({k: results[k] for k in ("3d", "3d+2d")}, indent=1))
         print(f"wrote {args.json}")
         if args.readme:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..files import write_text_atomic
 from .classifier import (
     ClassifierConfig,
     ClusterNet,
@@ -182,11 +183,11 @@ def save(model: ClusterNet, data: PatchSet, rows: np.ndarray, offset: float, out
     save_classifier(model, rule, out, {"surface_offset": offset, "training": {**report, "surface_offset": offset}})
 
 
-def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_clusters: int = 6000,
+def evaluate(root: Path, weights: dict[str, Path], epochs: int = 10, seed: int = 0, max_clusters: int = 6000,
              progress: bool = True) -> dict:
     """Both classifiers trained on the clusters of ``root/train`` (the same ones, the same seed), scored on
     ``root/test``: poster and clutter rejection and pedestrian retention at probability 0.5; each saved as
-    ``out/classifier-<name>.pt`` (``agcnn label --weights``)."""
+    ``weights[name]`` (a file ``agcnn label --weights`` reads) for the names of ``MODELS``."""
     train_logs, test_logs = log_folders(root / "train"), log_folders(root / "test")
     check_images(train_logs + test_logs, Topics())
     config = LabelConfig()
@@ -202,7 +203,7 @@ def evaluate(root: Path, out: Path, epochs: int = 10, seed: int = 0, max_cluster
     for name, branch in (("3d", False), ("3d+2d", True)):
         model = fit(train, rows, branch, epochs, seed, progress)
         results[name] = scores(probabilities(model, test, every) >= 0.5, test.source)
-        save(model, train, rows, offset, out / f"classifier-{name}.pt",
+        save(model, train, rows, offset, weights[name],
              {"epochs": epochs, "seed": seed, "test": results[name]})
     return results
 
@@ -232,7 +233,7 @@ def write_section(readme: Path, results: dict) -> None:
     pattern = re.compile(re.escape(BEGIN) + ".*?" + re.escape(END), re.S)
     if not pattern.search(text):
         raise ValueError(f"{readme}: no {BEGIN} ... {END} block to fill")
-    readme.write_text(pattern.sub(lambda _: f"{BEGIN}\n{format_section(results)}\n{END}", text))
+    write_text_atomic(readme, pattern.sub(lambda _: f"{BEGIN}\n{format_section(results)}\n{END}", text))
 
 
 def write_results(results: dict, path: Path) -> None:
