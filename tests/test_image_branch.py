@@ -183,9 +183,12 @@ def test_train_classifier_with_the_image_branch_ships_a_model_that_reads_patches
     assert result.voxels is not None and result.patches is not None
     assert result.patches.shape == (len(result.detections), 3, *PATCH) == (len(result.voxels), 3, 64, 32)
     assert result.patches.std() > 10  # image content, not blank patches
-    probability, embeddings = pedestrian_probability(model, result.voxels.float(),
-                                                     torch.from_numpy(as_float(result.patches)))
-    assert probability.shape == (len(result.detections),) and ((probability >= 0) & (probability <= 1)).all()
+    voxels, patches = result.voxels.float(), torch.from_numpy(as_float(result.patches))
+    probability, embeddings = pedestrian_probability(model, voxels, patches)
+    assert probability.shape == (len(result.detections),)
+    blank, _ = pedestrian_probability(model, voxels, torch.zeros_like(patches))
+    swapped, _ = pedestrian_probability(model, voxels, patches.flip(0))  # each cluster with another's patch
+    assert np.abs(probability - blank).max() > 1e-3 and np.abs(probability - swapped).max() > 1e-3  # it reads them
     assert embeddings.shape[1] == model.head.in_features == 64
     labelled = label_bag(logs["images"] / "bag", classifier=weights, progress=False)  # the whole pipeline with it
     assert len(labelled.detections) == len(result.detections)
