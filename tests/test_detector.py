@@ -15,7 +15,7 @@ from onnx import TensorProto, helper, numpy_helper
 from agcnn.cli import main
 from agcnn.data import DataError
 from agcnn.labelling import rosio
-from agcnn.labelling.detector import DetectorConfig, OnnxDetector, letterbox, read_image
+from agcnn.labelling.detector import DetectorConfig, OnnxDetector, PersonBoxes, letterbox, read_image
 from agcnn.labelling.pipeline import DETECTION_COLUMNS, label_bag
 
 CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
@@ -30,9 +30,9 @@ def save(graph: onnx.GraphProto, path: Path) -> Path:
     return path
 
 
-def constant_model(path: Path, output: np.ndarray, size: int = 640) -> Path:
-    """A graph whose output is ``output`` whatever the image (input ``images`` (1, 3, size, size))."""
-    images = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, size, size])
+def constant_model(path: Path, output: np.ndarray, size: int = 640, dtype: int = TensorProto.FLOAT) -> Path:
+    """A graph whose output is ``output`` whatever the image (input ``images`` (1, 3, size, size) of ``dtype``)."""
+    images = helper.make_tensor_value_info("images", dtype, [1, 3, size, size])
     out = helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(output.shape))
     node = helper.make_node("Constant", [], ["output0"], value=numpy_helper.from_array(output.astype(np.float32)))
     return save(helper.make_graph([node], "constant", [images], [out]), path)
@@ -195,6 +195,9 @@ def test_unknown_output_shape_and_bad_files_are_refused_naming_the_file(tmp_path
             OnnxDetector(path)
     with pytest.raises(DataError, match="person class 5 but the model has 2 classes"):
         OnnxDetector(constant_model(tmp_path / "v8.onnx", ANCHORS.T[None]), DetectorConfig(person_class=5))(image())
+    half = constant_model(tmp_path / "half.onnx", ANCHORS.T[None], dtype=TensorProto.FLOAT16)
+    with pytest.raises(DataError, match=r"half\.onnx: model input images is tensor\(float16\), expected tensor\(float\)"):
+        OnnxDetector(half)
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(DataError, match=r"junk\.onnx: not a readable ONNX model"):
         OnnxDetector(tmp_path / "junk.onnx")
@@ -318,7 +321,7 @@ class CountingDetector(OnnxDetector):
 
     runs = 0
 
-    def __call__(self, image: np.ndarray):
+    def __call__(self, image: np.ndarray) -> PersonBoxes:
         self.runs += 1
         return super().__call__(image)
 

@@ -54,7 +54,7 @@ class DetectorConfig:
 
 
 @dataclass
-class Detections:
+class PersonBoxes:
     """One image's boxes (n, 4) as centre x, centre y, width, height in image pixels, scores (n,), classes (n,)."""
 
     boxes: np.ndarray
@@ -138,6 +138,9 @@ class OnnxDetector:
         shape = graph_input.shape
         if len(shape) != 4 or shape[1] not in (3, "3"):
             raise BagError(f"{self.path}: model input {graph_input.name} has shape {shape}, expected (1, 3, H, W)")
+        if graph_input.type != "tensor(float)":
+            raise BagError(f"{self.path}: model input {graph_input.name} is {graph_input.type}, expected tensor(float) "
+                           "(float32; export without half precision)")
         self.input = graph_input.name
         size = self.config.input_size
         self.height, self.width = (int(n) if isinstance(n, int) else size for n in shape[2:])
@@ -145,7 +148,7 @@ class OnnxDetector:
         if all(isinstance(n, int) for n in out_shape):  # a static graph: refuse an unknown layout before any image
             output_layout(tuple(out_shape), str(self.path), self.config.layout)
 
-    def __call__(self, image: np.ndarray) -> Detections:
+    def __call__(self, image: np.ndarray) -> PersonBoxes:
         tensor, box = letterbox(image, self.height, self.width)
         output = np.asarray(self.session.run(None, {self.input: tensor})[0])
         layout = output_layout(output.shape, str(self.path), self.config.layout)
@@ -157,7 +160,7 @@ class OnnxDetector:
         keep = np.asarray(cv2.dnn.NMSBoxes(np.column_stack([corners[:, :2], sizes]).tolist(), scores.tolist(),
                                            self.config.score, self.config.iou), dtype=np.int64).reshape(-1)
         centres = (corners[keep, :2] + corners[keep, 2:]) / 2
-        return Detections(np.column_stack([centres, sizes[keep]]).reshape(-1, 4), scores[keep], classes[keep])
+        return PersonBoxes(np.column_stack([centres, sizes[keep]]).reshape(-1, 4), scores[keep], classes[keep])
 
 
 def read_image(message: Any, where: str) -> np.ndarray:

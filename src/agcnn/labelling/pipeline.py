@@ -30,7 +30,7 @@ from .classifier import (
 )
 from .clustering import ClusterConfig, best_cluster, cluster_labels
 from .config import Topics
-from .detector import Detections, OnnxDetector
+from .detector import OnnxDetector, PersonBoxes
 from .inputs import DetectionStream, LogInputs, read_inputs, require_images
 from .patches import ImageBuffer, as_float
 from .projection import ground_points, in_boxes, project
@@ -105,7 +105,7 @@ class Labeller:
                  keep_patches: bool = False, detector: OnnxDetector | None = None) -> None:
         self.inputs, self.config, self.model, self.rule = inputs, config, model, rule
         self.detector = detector  # run on the streamed images instead of reading recorded detections
-        self.detected: dict[int, tuple[int, Detections]] = {}  # camera → (image time, boxes) of its last run
+        self.detected: dict[int, tuple[int, PersonBoxes]] = {}  # camera → (image time, boxes) of its last run
         self.surface_offset = surface_offset
         self.keep_voxels, self.keep_patches = keep_voxels, keep_patches
         self.images = images  # the camera images, when patches are cut
