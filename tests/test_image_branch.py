@@ -25,7 +25,7 @@ from agcnn.labelling.patches import ImageBuffer, as_float, crop_patches
 from agcnn.labelling.pipeline import DETECTION_COLUMNS, LabelConfig, label_bag
 from agcnn.sensorsim.cameras import CameraConfig, DetectorConfig, Rig
 from agcnn.sensorsim.raycast import PERSON, POSTER, WALL, Boards
-from agcnn.sensorsim.render import FRAME, PAPER, Renderer
+from agcnn.sensorsim.render import FRAME, PAPER, Renderer, figures
 from agcnn.sensorsim.scene import Scene, WorldConfig
 
 CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
@@ -238,6 +238,25 @@ def test_empty_cases_are_refused_naming_the_logs(tmp_path, capsys):
         (folder / "bag").mkdir(parents=True)
     assert main(["label", "train-classifier", str(logs[0]), "--out", str(tmp_path / "c.pt")]) == 2
     assert "of 1 logs" in capsys.readouterr().err and not (tmp_path / "c.pt").exists()
+
+
+def test_figures_are_built_for_every_pedestrian_at_once():
+    base = np.array([[0.0, 0.0, 0.0], [5.0, 2.0, 0.0]])
+    lateral = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    colours = np.array([[[200, 100, 50], [10, 20, 31], [224, 172, 140]], [[1, 2, 3], [4, 5, 6], [7, 8, 9]]])
+    both = figures(base, lateral, np.array([0.5, 0.6]), np.array([1.7, 1.8]), colours)
+    assert [len(parts) for parts in both] == [8, 8]
+    torso, colour, ellipse = both[0][5]  # by hand: u ±0.36 × 0.5, z 0.46 … 0.82 × 1.7
+    np.testing.assert_allclose(torso, [[-0.18, 0, 0.782], [0.18, 0, 0.782], [0.18, 0, 1.394], [-0.18, 0, 1.394]])
+    assert colour == (200, 100, 50) and not ellipse
+    assert both[0][1][1] == (7, 14, 21)  # the left leg's shaded half: trousers × 0.7
+    head, skin, ellipse = both[0][7]
+    np.testing.assert_allclose(head, [[0, 0, 1.53], [0.065, 0, 1.53], [0, 0, 1.666]])
+    assert skin == (224, 172, 140) and ellipse
+    alone = figures(base[1:], lateral[1:], np.array([0.6]), np.array([1.8]), colours[1:])[0]
+    for (a, ca, ea), (b, cb, eb) in zip(both[1], alone):
+        assert np.array_equal(a, b) and ca == cb and ea == eb  # the second figure as if built alone
+    np.testing.assert_allclose(both[1][5][0][0], [5.0, 2.0 - 0.36 * 0.6, 0.46 * 1.8])
 
 
 def test_renderer_draws_the_poster_frame_and_the_pedestrian_inside_their_boxes():

@@ -61,26 +61,29 @@ def upright(base: np.ndarray, lateral: np.ndarray, u0: float, u1: float, z0: flo
     return base + u[:, None] * lateral + z[:, None] * np.array([0.0, 0.0, 1.0])
 
 
-def figure(base: np.ndarray, lateral: np.ndarray, width: float, height: float,
-           colours: np.ndarray) -> list[Part]:
-    """A person-like figure standing on ``base`` (3,) in the vertical plane spanned by ``lateral`` (3,) and up:
-    parts (corners (4, 3) or an ellipse's centre, side and top points (3, 3), colour, is-ellipse), drawn in order.
-    ``colours`` (3, 3): shirt, trousers, skin."""
-    def quad(u0: float, u1: float, z0: float, z1: float) -> np.ndarray:
-        return upright(base, lateral, u0 * width, u1 * width, z0 * height, z1 * height)
+# a figure's quads, drawn in order: (u0, u1, z0, z1) as shares of its width and height, and colour index
+# (0 trousers, 1 shaded trousers, 2 shirt, 3 shaded shirt): legs, each with its shaded half, arms, torso, its shade
+QUADS = np.array([[-0.04, -0.24, 0.0, 0.48], [-0.14, -0.24, 0.0, 0.48], [0.04, 0.24, 0.0, 0.48],
+                  [0.14, 0.24, 0.0, 0.48], [-0.5, 0.5, 0.46, 0.8], [-0.36, 0.36, 0.46, 0.82], [0.08, 0.36, 0.46, 0.82]])
+QUAD_COLOURS = (0, 1, 0, 1, 3, 2, 3)
+UP = np.array([0.0, 0.0, 1.0])
 
-    shirt, trousers, skin = (tuple(int(c) for c in colour) for colour in colours)
-    dark = [tuple(int(c * SHADE) for c in colour) for colour in (shirt, trousers)]
-    parts: list[Part] = []
-    for sign in (-1.0, 1.0):  # legs, then arms, each with its shaded half
-        parts.append((quad(sign * 0.04, sign * 0.24, 0.0, 0.48), trousers, False))
-        parts.append((quad(sign * 0.14, sign * 0.24, 0.0, 0.48), dark[1], False))
-    parts.append((quad(-0.5, 0.5, 0.46, 0.8), dark[0], False))  # arms
-    parts.append((quad(-0.36, 0.36, 0.46, 0.82), shirt, False))  # torso
-    parts.append((quad(0.08, 0.36, 0.46, 0.82), dark[0], False))
-    head = base + [0.0, 0.0, 0.9 * height]
-    parts.append((np.array([head, head + 0.13 * width * lateral, head + [0.0, 0.0, 0.08 * height]]), skin, True))
-    return parts
+
+def figures(base: np.ndarray, lateral: np.ndarray, width: np.ndarray, height: np.ndarray,
+            colours: np.ndarray) -> list[list[Part]]:
+    """Person-like figures standing on ``base`` (P, 3), each in the vertical plane spanned by its ``lateral`` (P, 3)
+    and up, ``width`` and ``height`` (P,): per figure its parts (corners (4, 3) or an ellipse's centre, side and
+    top points (3, 3), colour, is-ellipse), drawn in order. ``colours`` (P, 3, 3): shirt, trousers, skin."""
+    width, height = np.asarray(width, dtype=np.float64), np.asarray(height, dtype=np.float64)
+    u = QUADS[None, :, [0, 1, 1, 0]] * width[:, None, None]  # (P, Q, 4) corners along lateral, then up
+    z = QUADS[None, :, [2, 2, 3, 3]] * height[:, None, None]
+    corners = base[:, None, None] + u[..., None] * lateral[:, None, None] + z[..., None] * UP  # (P, Q, 4, 3)
+    head = base + (0.9 * height)[:, None] * UP
+    heads = np.stack([head, head + (0.13 * width)[:, None] * lateral, head + (0.08 * height)[:, None] * UP], 1)
+    shirt, trousers, skin = colours[:, 0], colours[:, 1], colours[:, 2]
+    palette = np.stack([trousers, (trousers * SHADE).astype(int), shirt, (shirt * SHADE).astype(int)], 1)
+    return [[(corners[i, q], tuple(int(c) for c in palette[i, k]), False) for q, k in enumerate(QUAD_COLOURS)]
+            + [(heads[i], tuple(int(c) for c in skin[i]), True)] for i in range(len(base))]
 
 
 class Renderer:
@@ -104,13 +107,13 @@ class Renderer:
     def _objects(self, eye: np.ndarray, positions: np.ndarray) -> list[tuple[float, list[Part]]]:
         """(distance from the eye, parts) of every pedestrian, poster and pole."""
         scene, frame = self.scene, self.config.frame
-        objects = []
-        for i in np.nonzero(~np.isnan(positions[:, 0]))[0]:
-            sight = positions[i] - eye[:2]
-            lateral = np.array([-sight[1], sight[0], 0.0]) / max(float(np.linalg.norm(sight)), 1e-9)
-            objects.append((float(np.linalg.norm(sight)),  # arm to arm the body's diameter: inside its box
-                            figure(np.array([*positions[i], 0.0]), lateral, 2.0 * scene.radius[i], scene.height[i],
-                                   self.people[i])))
+        here = np.nonzero(~np.isnan(positions[:, 0]))[0]
+        sight = positions[here] - eye[:2]
+        distance = np.linalg.norm(sight, axis=1)
+        lateral = np.column_stack([-sight[:, 1], sight[:, 0], np.zeros(len(here))]) / np.maximum(distance, 1e-9)[:, None]
+        people = figures(np.column_stack([positions[here], np.zeros(len(here))]), lateral,  # arm to arm the body's
+                         2.0 * scene.radius[here], scene.height[here], self.people[here])  # diameter: inside its box
+        objects = list(zip(distance.tolist(), people))
         boards = scene.posters
         for q in range(len(boards.xy)):
             normal = np.array([np.cos(boards.yaw[q]), np.sin(boards.yaw[q])])
@@ -123,7 +126,8 @@ class Renderer:
                 parts: list[Part] = [(board, FRAME, False), (paper, PAPER, False)]
                 cfg = scene.config
                 bottom = (z0 + z1) / 2 - cfg.figure_height / 2
-                parts += figure(centre + [0.0, 0.0, bottom], lateral, cfg.figure_width, cfg.figure_height, self.prints[q])
+                parts += figures((centre + [0.0, 0.0, bottom])[None], lateral[None], np.array([cfg.figure_width]),
+                                 np.array([cfg.figure_height]), self.prints[q][None])[0]
             else:
                 parts = [(board, BACK, False)]
             objects.append((float(np.linalg.norm(boards.xy[q] - eye[:2])), parts))
