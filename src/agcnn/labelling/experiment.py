@@ -183,32 +183,10 @@ class ClusterSet:
 
 def cluster_set(logs: list[Path], config: LabelConfig, progress: bool = True) -> ClusterSet:
     """Run the front end (no classifier, no surface offset) over simulated logs and label every cluster
-    by what caused its detection (person 1; poster or clutter 0)."""
-    from dataclasses import replace
+    by what caused its detection (person 1; poster or clutter 0): ``image_branch.collect`` without patches."""
+    from .image_branch import collect
 
-    from .pipeline import label_bag
-
-    config = replace(config, classifier="none", surface_offset=0.0)
-    col = {c: i for i, c in enumerate(DETECTION_COLUMNS)}
-    parts = []
-    for index, log in enumerate(tqdm(logs, desc="logs", disable=not progress)):
-        result = label_bag(log / "bag", config=config, keep_voxels=True, progress=False)
-        if result.voxels is None:
-            continue
-        truth = read_truth(log, result.first_ns)
-        source = detection_sources(result, truth)
-        known = source >= 0
-        xy, _ = nearest_truth(result, truth)
-        surface = result.detections[:, [col["x"], col["y"]]]
-        sensor = result.detections[:, [col["sensor_x"], col["sensor_y"]]]
-        ray = surface - sensor
-        along = np.einsum("kd,kd->k", xy - surface, ray / np.linalg.norm(ray, axis=1, keepdims=True))
-        shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
-        parts.append((result.voxels[known].float(), shape[known], (source[known] == 0).astype(np.int64),
-                      np.where(source[known] == 0, along[known], np.nan), np.full(known.sum(), index)))
-    if not parts:
-        raise ValueError("no clusters in the given logs")
-    return ClusterSet(torch.cat([p[0] for p in parts]), *(np.concatenate([p[i] for p in parts]) for i in range(1, 5)))
+    return collect(logs, config, patches=False, progress=progress).clusters
 
 
 def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: int = 10, seed: int = 0,
