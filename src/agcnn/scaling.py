@@ -9,6 +9,7 @@ the sparse graph moves each split's shipped forecast from the dense one.
 
 from __future__ import annotations
 
+import os
 import resource
 import statistics
 import tempfile
@@ -62,6 +63,7 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
     """End-to-end latency per (graph, backend, N); sparse first, so each row's peak memory (the process's
     peak resident set after it) grows only with N."""
     torch.set_num_threads(1)
+    load = {"start": os.getloadavg()[0]}  # 1-minute: other jobs on the machine
     onnx_path = export_onnx(model, Path(tempfile.mkdtemp(prefix="agcnn-scaling-")) / "model.onnx", num_samples)
     rows = []
     runs = [("sparse", "torch"), ("dense", "torch"), ("dense", "onnx")]
@@ -75,7 +77,7 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
             rows.append({"graph": graph, "backend": backend, "pedestrians": count, **timing,
                          "peak_rss_mib": _peak_mib()})
     return {"threads": 1, "samples": num_samples, "density_per_m2": DENSITY, "neighbours": SPARSE_NEIGHBOURS,
-            "sparse_above": SPARSE_ABOVE, "rows": rows}
+            "sparse_above": SPARSE_ABOVE, "rows": rows, "load_average": {**load, "end": os.getloadavg()[0]}}
 
 
 def plot_latency(results: dict, path: Path) -> None:
@@ -144,6 +146,8 @@ def format_scaling(scaling: dict, change: dict) -> str:
                   f"({cell[graph, backend, n]['peak_rss_mib']:.0f})"
                   if (graph, backend, n) in cell else "–" for n in sizes]
         lines.append(f"| {graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} | " + " | ".join(values) + " |")
+    load = scaling["load_average"]
+    lines += ["", f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end."]
     ks = change["neighbours"]
     lines += ["", f"| μ-path change, sparse vs dense, m (`{change['model']}`) | "
               + " | ".join(f"k={k} mean / max" for k in ks) + " |", "|---|" + "---|" * len(ks)]
