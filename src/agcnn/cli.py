@@ -468,7 +468,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nll-on", choices=["steps", "positions"], default="steps",
                    help="probabilistic head: NLL of the step displacements (the paper) or of the positions")
     p.add_argument("--epochs", type=POSITIVE_INT, default=None,
-                   help="training epochs (None: the variant's recipe, 150 as the paper; heading: 60 with cosine decay)")
+                   help="training epochs (None: the variant's recipe, 150 as the paper; heading: 120 probabilistic, "
+                        "60 deterministic, with cosine decay)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation")
     p.add_argument("--alpha", type=PROBABILITY_CLOSED, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
                    help="L_cde α; several values are searched on validation (deterministic head)")

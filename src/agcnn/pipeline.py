@@ -30,10 +30,14 @@ VARIANTS["heading-stgcnn"] = {**VARIANTS["heading"], "graph_kernel": "stgcnn"}  
 VARIANTS["heading-speed"] = {**VARIANTS["heading"], "speed_floor": 0.2}  # motion in units of the walker's own pace
 # training recipe of a variant where it is not the paper's (150 epochs, SGD 0.01 / Adam 0.0015, constant), per head
 TRAINING: dict[str, dict[str, dict[str, Any]]] = {
-    "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine", "epochs": 60},
+    # probabilistic: 120 epochs, chosen on validation over 60 (position NLL 0.264 against 0.293, five-split average,
+    # results/ablation_heading_120_epochs_val.json)
+    "heading": {"probabilistic": {"optimizer": "adam", "lr": 0.003, "schedule": "cosine", "epochs": 120},
                 "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine", "epochs": 60}},
 }
-TRAINING["heading-stgcnn"] = TRAINING["heading-speed"] = TRAINING["heading"]
+TRAINING["heading-stgcnn"] = TRAINING["heading"]  # NPA against the kernel under one recipe
+# the speed-unit ablation as validation compared it with the heading frame: both at 60 epochs
+TRAINING["heading-speed"] = {**TRAINING["heading"], "probabilistic": {**TRAINING["heading"]["probabilistic"], "epochs": 60}}
 
 
 def model_name(head: str, variant: str = "agcnn", nll_on: str = "steps") -> str:
