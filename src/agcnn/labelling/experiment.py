@@ -79,11 +79,11 @@ def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> TrackedLog:
             on_hidden = r[(d[r, c] <= MATCH_RADIUS) & (c >= len(both) - len(hidden))]
             hyp = np.delete(hyp, on_hidden, axis=0)
         gt = gt[gt[:, 4] == 1]
-        distances = mm.distances.norm2squared_matrix(gt[:, 2:4], hyp[:, 2:4], max_d2=MATCH_RADIUS**2)
+        gap = np.linalg.norm(gt[:, None, 2:4] - hyp[None, :, 2:4], axis=-1)  # (G, H) even when one side is empty
+        distances = np.where(gap <= MATCH_RADIUS, gap**2, np.nan)  # motmetrics: squared, NaN = no match
         acc.update(gt[:, 1].astype(int).tolist(), hyp[:, 1].astype(int).tolist(), distances, frameid=int(frame))
         gt_ids.append(gt[:, 1].astype(np.int64))
         hyp_ids.append(hyp[:, 1].astype(np.int64))
-        gap = np.linalg.norm(gt[:, None, 2:4] - hyp[None, :, 2:4], axis=-1)  # (G, H) even when one side is empty
         similarities.append(np.clip(1.0 - gap / MATCH_RADIUS, 0.0, 1.0))
     return TrackedLog(acc, hota_input(gt_ids, hyp_ids, similarities))
 
