@@ -56,6 +56,27 @@ def test_windows_walk_unique_frames_not_frame_ids():
     assert positions.shape == (2, 4, 2)
 
 
+def test_frame_stride_steps_over_every_other_frame(tmp_path):
+    # frames 0..6 (ids step 10); obs 2 + pred 1 at stride 2 span 5 frames: windows start at frame indices 0, 1, 2.
+    # ped 1 everywhere (x = frame index), ped 2 only on even frame indices, ped 3 on frame indices 1..5
+    rows = [(f * 10, 1, float(f), 0.0) for f in range(7)]
+    rows += [(f * 10, 2, float(f), 1.0) for f in range(0, 7, 2)]
+    rows += [(f * 10, 3, float(f), 2.0) for f in range(1, 6)]
+    scenes = load_files([write_rows(tmp_path / "stride.txt", rows)], obs_len=2, pred_len=1, min_peds=2, strict=False,
+                        stride=2)
+    # window at 0 (frames 0, 2, 4): peds 1, 2; at 1 (1, 3, 5): peds 1, 3; at 2 (2, 4, 6): peds 1, 2
+    assert scenes.first_frames.tolist() == [0.0, 10.0, 20.0]
+    assert scenes.ped_ids.tolist() == [1.0, 2.0, 1.0, 3.0, 1.0, 2.0]
+    assert scenes.scene(1)[:, :, 0].tolist() == [[1.0, 3.0, 5.0], [1.0, 3.0, 5.0]]
+    assert scenes.scene(2)[1, :, 1].tolist() == [1.0, 1.0, 1.0]
+    # stride 1: ped 2 is never in 3 consecutive frames; ped 3 joins ped 1 in the windows starting at 1, 2, 3
+    assert load_files([tmp_path / "stride.txt"], 2, 1, stride=1).first_frames.tolist() == [10.0, 20.0, 30.0]
+    with pytest.raises(ValueError, match="frame stride"):
+        load_files([tmp_path / "stride.txt"], 2, 1, stride=0)
+    with pytest.raises(DataError, match="at stride 9"):
+        load_split(write_rows(tmp_path / "root" / "s" / "val" / "a.txt", rows).parents[2], "s", "val", 2, 1, stride=9)
+
+
 def test_standard_counts_match_reference_loader(data_root):
     expected = {"eth": (70, 181), "hotel": (301, 1053), "univ": (947, 24334), "zara1": (602, 2253),
                 "zara2": (921, 5833)}

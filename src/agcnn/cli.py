@@ -238,6 +238,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         num_samples=args.samples,
         baselines=args.baselines,
         phase=args.phase,
+        stride=args.frame_stride,
     )
     print(format_table(results))
     if args.json:
@@ -504,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase", choices=["test", "val"], default="test",
                    help="the split's part to score: val is what model selection sees (ablations); the sampled "
                         "baselines' spreads are fit on val either way")
+    p.add_argument("--frame-stride", type=POSITIVE_INT, default=1,
+                   help="each step spans this many annotated frames (2: a pace shift, 0.8 s steps at 2.5 Hz; "
+                        "the models still forecast 12 steps); 1: the standard benchmark")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("predict", help="forecast a scene (a 4-column file or the built-in demo), write CSV/JSON/PNG")

@@ -248,11 +248,34 @@ def cut_scenes(
     return positions, per_window[windows], peds[ped_of], frames[windows]
 
 
+def cut_strided(data: np.ndarray, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2, strict: bool = False,
+                stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``cut_scenes`` over every ``stride``-th unique frame: windows whose steps span ``stride`` annotated frames
+    (stride 2 at 2.5 Hz: 0.8 s steps, the same people walking twice as far per step). The windows starting at
+    frame index w are those of the sub-sequence of frame indices congruent to w modulo ``stride``; they come
+    ordered by first frame."""
+    if stride == 1:
+        return cut_scenes(data, obs_len, pred_len, min_peds, strict)
+    frame_idx = np.unique(data[:, 0], return_inverse=True)[1]
+    parts = [cut_scenes(data[frame_idx % stride == r], obs_len, pred_len, min_peds, strict) for r in range(stride)]
+    sizes = np.concatenate([p[1] for p in parts])
+    firsts = np.concatenate([p[3] for p in parts])
+    order = np.argsort(firsts, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(sizes)])[:-1]
+    within = np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes[order]) - sizes[order], sizes[order])
+    rows = np.repeat(starts[order], sizes[order]) + within  # each scene's pedestrian rows, scenes in frame order
+    return (np.concatenate([p[0] for p in parts])[rows], sizes[order], np.concatenate([p[2] for p in parts])[rows],
+            firsts[order])
+
+
 def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds: int = 2,
-               strict: bool | None = None) -> SceneSet:
+               strict: bool | None = None, stride: int = 1) -> SceneSet:
     """Read and cut several trajectory files into one ``SceneSet``; warns (``FrameWarning``) about uneven
-    frame ids. ``strict`` (default ``STRICT_FRAMES``): windows are cut at them (see ``cut_scenes``)."""
+    frame ids. ``strict`` (default ``STRICT_FRAMES``): windows are cut at them (see ``cut_scenes``).
+    ``stride``: each step spans that many annotated frames (``cut_strided``; 1: the standard windows)."""
     strict = STRICT_FRAMES if strict is None else strict
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"frame stride must be a positive integer, got {stride!r}")
     chunks, sizes, ids, firsts, files = [], [], [], [], []
     for path in paths:
         data = read_trajectory_file(path)
@@ -260,7 +283,7 @@ def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds
         if notes:
             policy = "windows are cut there (strict)" if strict else "standard windows span them (--strict-frames cuts)"
             warnings.warn(f"{path}: uneven frame ids: {'; '.join(notes)}; {policy}", FrameWarning, stacklevel=2)
-        positions, scene_sizes, ped_ids, first_frames = cut_scenes(data, obs_len, pred_len, min_peds, strict)
+        positions, scene_sizes, ped_ids, first_frames = cut_strided(data, obs_len, pred_len, min_peds, strict, stride)
         chunks.append(positions)
         sizes.append(scene_sizes)
         ids.append(ped_ids)
@@ -294,15 +317,14 @@ def split_files(root: str | os.PathLike, split: str, phase: str) -> list[Path]:
 
 def load_split(
     root: str | os.PathLike, split: str, phase: str, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2,
-    strict: bool | None = None,
+    strict: bool | None = None, stride: int = 1,
 ) -> SceneSet:
-    """Load ``<root>/<split>/<phase>`` as scenes; an empty result is an error."""
+    """Load ``<root>/<split>/<phase>`` as scenes (steps of ``stride`` annotated frames); an empty result is an error."""
     files = split_files(root, split, phase)
-    scenes = load_files(files, obs_len, pred_len, min_peds, strict)
+    scenes = load_files(files, obs_len, pred_len, min_peds, strict, stride)
     if len(scenes) == 0:
-        raise DataError(
-            f"{Path(root) / split / phase}: no scene with {min_peds}+ pedestrians over {obs_len + pred_len} frames"
-        )
+        span = f"{obs_len + pred_len} frames" + (f" at stride {stride}" if stride > 1 else "")
+        raise DataError(f"{Path(root) / split / phase}: no scene with {min_peds}+ pedestrians over {span}")
     return scenes
 
 

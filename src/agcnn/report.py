@@ -77,9 +77,11 @@ def evaluate_table(
     num_samples: int = 20,
     baselines: bool = True,
     phase: str = "test",
+    stride: int = 1,
 ) -> dict:
     """Evaluate baselines, the official Social-STGCNN weights (if ``anchors``) and every model per split, on its
-    ``phase`` ("test", or "val": what model selection sees).
+    ``phase`` ("test", or "val": what model selection sees), with steps of ``stride`` annotated frames (2: a pace
+    shift, the same people walking twice as far per step).
 
     ``sampler`` None: each model draws its own way (``ModelConfig.sampler``), and a model that does not draw
     Monte-Carlo samples gets a second row ``<name>-mc`` that does."""
@@ -88,12 +90,12 @@ def evaluate_table(
     loaded = {split: {name: load_checkpoint(path)[0] for name, path in _model_files(models, split).items()}
               for split in splits}
     for split in splits:
-        scenes = load_split(root, split, phase)
+        scenes = load_split(root, split, phase, stride=stride)
         rows: dict[str, dict] = {}
         for name in BASELINES if baselines else ():
             scale, fit = None, None
             if name in SAMPLED_BASELINES:  # the spread is chosen on validation, as a model's hyper-parameters
-                scale, fit = fit_baseline_scale(name, load_split(root, split, "val"), num_samples)
+                scale, fit = fit_baseline_scale(name, load_split(root, split, "val", stride=stride), num_samples)
             rows[name] = evaluate(baseline_forecaster(name, scenes.pred_len, num_samples, scale=scale), scenes, seeds)
             if fit is not None:
                 rows[name]["scale_fit"] = {"chosen": scale, "val_bon_ped_ade_plus_fde": fit}
@@ -122,8 +124,8 @@ def evaluate_table(
             average[m]["perm_mean_shift_m"] = statistics.fmean(
                 per_split[s][m]["permutation"]["mean_shift_m"] for s in splits)
     return {
-        "protocol": {"phase": phase, "obs_len": 8, "pred_len": 12, "samples": num_samples, "sampler": sampler,
-                     "seeds": list(seeds),
+        "protocol": {"phase": phase, "frame_stride": stride, "obs_len": 8, "pred_len": 12, "samples": num_samples,
+                     "sampler": sampler, "seeds": list(seeds),
                      "note": "bon_ped: min over samples per pedestrian (Social-STGCNN); bon_scene: per-scene "
                              "min of summed error (Social-GAN); nll: per step, displacement, nats"},
         "splits": per_split,
