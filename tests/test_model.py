@@ -5,6 +5,7 @@ from agcnn.anchors import load_social_stgcnn
 from agcnn.data import load_split, make_batch
 from agcnn.evaluate import evaluate, network_forecaster, with_calibration
 from agcnn.forecast import run_network
+from agcnn.graph import aggregate, build_graph, build_sparse_graph
 from agcnn.model import AttentionalGCNN, ModelConfig, count_parameters
 
 
@@ -141,3 +142,25 @@ def test_calibrated_checkpoint_round_trip(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
     with pytest.raises(ValueError, match="only step_correlation and position_scale"):
         with_calibration(model, head="deterministic")
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_graph_convolution_aggregates_inputs_then_maps_them(sparse):
+    # Â (X W + b) = (Â X) W + (Â 1) b: the layer aggregates the 2 input channels; the result must equal the
+    # textbook order (1×1 convolution first, then the graph), on a padded batch, dense and sparse graphs alike
+    generator = torch.Generator().manual_seed(3)
+    positions = (torch.randn(2, 6, 8, 2, generator=generator) * 0.4).cumsum(2) + torch.rand(2, 6, 1, 2) * 5
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[1, 4:] = False
+    build = (lambda p, m: build_sparse_graph(p, m, 3)) if sparse else (lambda p, m: build_graph(p, m))
+    nodes, adjacency = build(positions, mask)
+    layer = AttentionalGCNN(ModelConfig(width=8)).stgcnn
+    with torch.no_grad():
+        layer.graph_conv.bias.copy_(torch.randn(8, generator=generator))  # a bias that matters
+    seen = []  # what the layer hands its first batch norm: the graph convolution's output
+    layer.bn_in.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    with torch.no_grad():
+        layer(nodes, adjacency, mask[:, None, None, :].float())
+        textbook = aggregate(layer.graph_conv(nodes), adjacency)
+    assert torch.allclose(seen[0], textbook, atol=1e-6)
+    assert textbook.abs().max() > 0.1

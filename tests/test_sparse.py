@@ -45,10 +45,10 @@ def test_sparse_keeps_the_k_nearest_with_npa_weights_among_them():
     positions = torch.tensor([0.0, 1.0, 10.0])[None, :, None, None].expand(1, 3, 8, 1)
     positions = torch.cat([positions, torch.zeros_like(positions)], dim=-1)
     _, sparse = build_sparse_graph(positions, None, 1, "npa", "symmetric")
-    assert sparse.neighbour[0, 0, :, 0].tolist() == [1, 0, 1]
+    assert sparse.neighbour[0, :, 0].tolist() == [1, 0, 1]  # the same neighbours at every step
     # one neighbour: NPA weight 1, degree 2 for all, so Â = (A + I) / 2
-    assert torch.allclose(sparse.weight[0, 0, :, 0], torch.full((3,), 0.5))
-    assert torch.allclose(sparse.self_weight[0, 0], torch.full((3,), 0.5))
+    assert torch.allclose(sparse.weight[0, :, 0], torch.full((3, 8), 0.5))  # (N, T) of the one slot
+    assert torch.allclose(sparse.self_weight[0], torch.full((3, 8), 0.5))
     # the dense graph gives pedestrian 0 the far one too: weight e^-10 / (e^-1 + e^-10) of its row
     dense = build_graph(positions, None, "npa", "symmetric")[1][0, 0]
     assert dense[0, 2] == pytest.approx(0.5 * math.exp(-10) / (math.exp(-1) + math.exp(-10)), rel=1e-4)

@@ -51,8 +51,9 @@ _sparse_above: int | None = SPARSE_ABOVE  # what ``graph_neighbours`` applies (`
 
 
 class SparseAdjacency(NamedTuple):
-    """Normalised adjacency as edges: Â_vv = ``self_weight`` (B, T, N) and Â_v,neighbour[v, j] = weight[v, j]
-    for the (B, T, N, K) neighbour slots ``neighbour`` (weight 0 where a slot holds no edge)."""
+    """Normalised adjacency as edges, node-major: Â_vv = ``self_weight`` (B, N, T) and Â_v,neighbour[v, j] =
+    weight[v, j] for the (B, N, K) neighbour slots ``neighbour``, the same at every step (weights (B, N, K, T),
+    0 where a slot holds no edge)."""
 
     neighbour: torch.Tensor
     weight: torch.Tensor
@@ -162,28 +163,39 @@ def nearest_candidates(positions: torch.Tensor, mask: torch.Tensor | None, count
     return torch.from_numpy(index).to(positions.device), torch.from_numpy(valid).to(positions.device)
 
 
+def neighbour_rows(values: torch.Tensor, neighbour: torch.Tensor) -> torch.Tensor:
+    """(B, N, *S) values → (B, N, K, *S): each node's neighbours' rows, for ``neighbour`` (B, N, K) indices
+    (one contiguous copy of whole rows: node-major keeps the gather a memory copy)."""
+    batch, count, slots = neighbour.shape
+    if batch > 1:  # index the (B·N) rows of every scene at once
+        neighbour = neighbour + torch.arange(batch, device=neighbour.device)[:, None, None] * count
+    rows = values.reshape(batch * count, -1).index_select(0, neighbour.reshape(-1))  # 2-D rows: a fast copy
+    return rows.view(batch, count, slots, *values.shape[2:])
+
+
 def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours: int,
                  normalisation: str = "symmetric") -> SparseAdjacency:
     """NPA over the ``neighbours`` nearest pedestrians of each one (at the last observed step), normalised
     as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1. ``positions`` (B, N, T, 2)."""
-    batch, count, steps, _ = positions.shape
+    count = positions.shape[1]
     candidates, edge = nearest_candidates(positions, mask, min(neighbours, max(count - 1, 1)))
-    pos = positions.transpose(1, 2)  # (B, T, N, 2)
-    flat = candidates[:, None].expand(batch, steps, count, -1)  # (B, T, N, K)
-    near = torch.gather(pos, 2, flat.reshape(batch, steps, -1, 1).expand(-1, -1, -1, 2)).view(*flat.shape, 2)
-    dist = (near - pos[:, :, :, None]).norm(dim=-1)
-    edge = edge[:, None].expand_as(dist)
-    weight = torch.softmax((-dist).masked_fill(~edge, _NO_EDGE), dim=-1).masked_fill(~edge, 0.0)
-    real = torch.ones(batch, count, dtype=pos.dtype, device=pos.device) if mask is None else mask.to(pos.dtype)
-    degree = 1.0 + weight.sum(dim=-1)  # the self-loop and the NPA row
-    inv_sqrt = degree.rsqrt() * real[:, None]  # (B, T, N), zero on padding
-    inv_near = torch.gather(inv_sqrt, 2, flat.reshape(batch, steps, -1)).view(flat.shape)
-    edge_weight = inv_sqrt[..., None] * weight * inv_near
+    x, y = positions[..., 0].contiguous(), positions[..., 1].contiguous()  # (B, N, T) each: contiguous gathers
+    dx, dy = neighbour_rows(x, candidates) - x[:, :, None], neighbour_rows(y, candidates) - y[:, :, None]
+    dist = (dx * dx + dy * dy).sqrt()  # (B, N, K, T)
+    if bool(edge.all()):  # every slot an edge (more pedestrians than slots, no padding): no masking
+        weight = torch.softmax(-dist, dim=2)
+    else:
+        edge = edge[..., None]
+        weight = torch.softmax((-dist).masked_fill(~edge, _NO_EDGE), dim=2).masked_fill(~edge, 0.0)
+    degree = 1.0 + weight.sum(dim=2)  # the self-loop and the NPA row, (B, N, T)
+    real = torch.ones_like(degree[..., :1]) if mask is None else mask[..., None].to(degree.dtype)  # (B, N, 1)
+    inv_sqrt = degree.rsqrt() * real  # zero on padding
+    edge_weight = inv_sqrt[:, :, None] * weight * neighbour_rows(inv_sqrt, candidates)
     self_weight = inv_sqrt**2
     if normalisation == "symmetric":
-        return SparseAdjacency(flat, edge_weight, self_weight)
+        return SparseAdjacency(candidates, edge_weight, self_weight)
     if normalisation == "laplacian":
-        return SparseAdjacency(flat, -edge_weight, real[:, None] - self_weight)
+        return SparseAdjacency(candidates, -edge_weight, real - self_weight)
     raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
 
 
@@ -191,10 +203,17 @@ def aggregate(features: torch.Tensor, adjacency: torch.Tensor | SparseAdjacency)
     """h_v = Σ_w Â_vw h_w for features (B, C, T, N): a dense (B, T, N, N) Â or gathered neighbours."""
     if isinstance(adjacency, torch.Tensor):
         return torch.einsum("bctw,btvw->bctv", features, adjacency)
-    batch, channels, steps, count = features.shape
-    slots = adjacency.neighbour.reshape(batch, 1, steps, -1).expand(-1, channels, -1, -1)
-    near = torch.gather(features, 3, slots).view(batch, channels, steps, count, -1)  # (B, C, T, N, K)
-    return features * adjacency.self_weight[:, None] + (near * adjacency.weight[:, None]).sum(dim=-1)
+    rows = features.permute(0, 3, 1, 2)  # (B, N, C, T)
+    near = neighbour_rows(rows, adjacency.neighbour)  # (B, N, K, C, T)
+    out = rows * adjacency.self_weight[:, :, None] + (near * adjacency.weight[:, :, :, None]).sum(dim=2)
+    return out.permute(0, 2, 3, 1)
+
+
+def row_sums(adjacency: torch.Tensor | SparseAdjacency) -> torch.Tensor:
+    """Σ_w Â_vw (B, T, N): what ``aggregate`` makes of a feature that is 1 at every node."""
+    if isinstance(adjacency, torch.Tensor):
+        return adjacency.sum(dim=-1)
+    return (adjacency.self_weight + adjacency.weight.sum(dim=2)).transpose(1, 2)
 
 
 def build_graph(

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from .gaussian import SAMPLERS
-from .graph import SparseAdjacency, aggregate
+from .graph import SparseAdjacency, aggregate, row_sums
 
 Adjacency = torch.Tensor | SparseAdjacency  # dense (B, T, N, N) or sparse neighbour edges (graph.py)
 
@@ -163,7 +163,11 @@ class STGCNN(nn.Module):
 
     def forward(self, x: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None) -> torch.Tensor:
         residual = self.residual_bn(self.residual_conv(x), mask)
-        h = aggregate(self.graph_conv(x), adjacency)  # h_v = Σ_w Â_vw h_w, dense or over gathered neighbours
+        # Â (X W + b) = (Â X) W + (Â 1) b: the graph aggregates the 2 input channels, not the C outputs of the
+        # 1×1 graph convolution (C/2 times less gathering on a sparse graph, and fewer multiply-adds on a dense one)
+        weight, bias = self.graph_conv.weight, self.graph_conv.bias
+        assert bias is not None  # built with one
+        h = nn.functional.conv2d(aggregate(x, adjacency), weight) + bias[:, None, None] * row_sums(adjacency)[:, None]
         h = self.act_in(self.bn_in(h, mask))
         h = self.dropout(self.bn_out(self.temporal_conv(h), mask))
         out = _masked(self.act_out(h + residual), mask)
