@@ -69,7 +69,7 @@ def sparse_applies(count: int, kernel: str) -> bool:
 def graph_neighbours(count: int, kernel: str) -> int | None:
     """k of the sparse graph ``run_network`` builds for ``count`` pedestrians, or None for the dense graph
     (up to ``SPARSE_ABOVE`` pedestrians, for kernels other than NPA, and inside an ONNX export)."""
-    if not sparse_applies(count, kernel) or torch.onnx.is_in_onnx_export():
+    if torch.onnx.is_in_onnx_export() or not sparse_applies(count, kernel):  # export first: N is traced there
         return None
     return SPARSE_NEIGHBOURS
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import load_checkpoint
+from .checkpoint import DEFAULT_KIND, load_checkpoint
 from .data import SPLITS, batch_order, load_split, make_batch
 from .export import export_onnx
 from .forecast import point_forecast
@@ -103,7 +103,7 @@ def plot_latency(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_name: str = "equivariant-probabilistic",
+def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_name: str = DEFAULT_KIND,
                   batch_size: int = 256) -> dict:
     """Per test split and k: mean and max over pedestrians of the mean distance (m) between the μ path
     of ``<split>-<model_name>`` with the sparse and with the dense graph, and the share of pedestrians
