@@ -141,6 +141,8 @@ def test_one_name_for_one_thing():
 @pytest.mark.parametrize("argv, fragment", [
     (["predict", "--samples", "-3"], "argument --samples: must lie in [1, ∞), got -3"),
     (["evaluate", "--samples", "0"], "argument --samples: must lie in [1, ∞)"),
+    (["evaluate", "--frame-stride", "0"], "argument --frame-stride: must lie in [1, ∞)"),
+    (["evaluate", "--frame-stride", "2.5"], "argument --frame-stride: not an integer: '2.5'"),
     (["train", "--epochs", "two"], "argument --epochs: not an integer: 'two'"),
     (["vehicle-view", "--dropout", "1.5"], "argument --dropout: must lie in [0, 1)"),
     (["benchmark", "--splits", "zara1,eth"], "this command takes one split"),

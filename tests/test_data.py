@@ -10,6 +10,7 @@ from agcnn.data import (
     DataError,
     batch_order,
     cut_scenes,
+    cut_strided,
     load_files,
     load_split,
     make_batch,
@@ -71,8 +72,12 @@ def test_frame_stride_steps_over_every_other_frame(tmp_path):
     assert scenes.scene(2)[1, :, 1].tolist() == [1.0, 1.0, 1.0]
     # stride 1: ped 2 is never in 3 consecutive frames; ped 3 joins ped 1 in the windows starting at 1, 2, 3
     assert load_files([tmp_path / "stride.txt"], 2, 1, stride=1).first_frames.tolist() == [10.0, 20.0, 30.0]
+    assert len(load_files([tmp_path / "stride.txt"], 2, 1, stride=np.int64(2))) == 3  # any integer type
+    for bad in (0, -1, True, 2.0):
+        with pytest.raises(ValueError, match="frame stride"):
+            load_files([tmp_path / "stride.txt"], 2, 1, stride=bad)
     with pytest.raises(ValueError, match="frame stride"):
-        load_files([tmp_path / "stride.txt"], 2, 1, stride=0)
+        cut_strided(np.array(rows, dtype=float), 2, 1, stride=0)
     with pytest.raises(DataError, match="at stride 9"):
         load_split(write_rows(tmp_path / "root" / "s" / "val" / "a.txt", rows).parents[2], "s", "val", 2, 1, stride=9)
 

@@ -149,7 +149,8 @@ def test_graph_convolution_aggregates_inputs_then_maps_them(sparse):
     # Â (X W + b) = (Â X) W + (Â 1) b: the layer aggregates the 2 input channels; the result must equal the
     # textbook order (1×1 convolution first, then the graph), on a padded batch, dense and sparse graphs alike
     generator = torch.Generator().manual_seed(3)
-    positions = (torch.randn(2, 6, 8, 2, generator=generator) * 0.4).cumsum(2) + torch.rand(2, 6, 1, 2) * 5
+    positions = (torch.randn(2, 6, 8, 2, generator=generator) * 0.4).cumsum(2) + \
+        torch.rand(2, 6, 1, 2, generator=generator) * 5
     mask = torch.ones(2, 6, dtype=torch.bool)
     mask[1, 4:] = False
     build = (lambda p, m: build_sparse_graph(p, m, 3)) if sparse else (lambda p, m: build_graph(p, m))

@@ -153,9 +153,9 @@ def test_absurd_jumps_and_broken_weights_never_give_non_finite_forecasts(backend
         Predictor(broken, backend=backend).predict(np.stack([walk, walk + 1.0]))
 
 
-def test_default_predictor_is_the_shipped_heading_model_and_ignores_track_order(scenes):
+def test_default_predictor_is_the_shipped_equivariant_model(scenes):
     predictor = Predictor.from_checkpoint(num_samples=20)
-    assert predictor.config.equivariant and predictor.config.frame == "heading" and predictor.probabilistic
+    assert predictor.config.equivariant and predictor.probabilistic
     assert predictor.metadata["data_fingerprint"]["test"] == scenes.fingerprint()  # trained for zara1, tested on it
     histories = scenes.scene(5)[:, :8].numpy()
     order = np.random.default_rng(0).permutation(len(histories))

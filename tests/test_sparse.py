@@ -85,3 +85,14 @@ def test_sparse_cost_grows_linearly():
     seconds(500)  # warm-up
     small, large = seconds(2000), seconds(8000)
     assert large / small < 8  # 4× the pedestrians: linear 4×, the dense graph's quadratic cost 16×
+
+
+def test_sparse_graph_has_finite_gradients_where_pedestrians_coincide():
+    # two pedestrians on one spot, and a lone one padded: distance 0 on real and on unused slots
+    positions = torch.zeros(2, 3, 8, 2)
+    positions[0, 2] = 1.0
+    positions.requires_grad_(True)
+    mask = torch.tensor([[True, True, True], [True, False, False]])
+    _, sparse = build_sparse_graph(positions, mask, 2, "npa", "symmetric")
+    (sparse.weight.sum() + sparse.self_weight.sum()).backward()
+    assert positions.grad is not None and torch.isfinite(positions.grad).all()

@@ -25,11 +25,11 @@ from .files import atomic_output
 from .model import AttentionalGCNN, ModelConfig
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-# the deployment default (``Predictor``, ``agcnn predict``, ``agcnn export``): the heading-frame model, chosen on
-# validation over the world-frame equivariant one (zara1 position NLL 0.239 against 0.424, best of 20 per
-# pedestrian and per scene lower, μ path no worse: results/ablation_pace_shift_stride1_val.json). Both are
-# permutation-equivariant, so a forecast does not depend on the order a tracker lists pedestrians (README)
-DEFAULT_KIND = "heading-probabilistic"
+# the deployment default (``Predictor``, ``agcnn predict``, ``agcnn export``): the permutation-equivariant
+# probabilistic model, so a forecast does not depend on the order a tracker lists pedestrians. The heading-frame
+# model does not replace it under the rule fixed before the pace-shifted validation: averaged over frame strides
+# 1 and 2 its position NLL is higher (1.641 against 1.541, results/ablation_pace_shift_stride{1,2}_val.json)
+DEFAULT_KIND = "equivariant-probabilistic"
 DEFAULT_MODEL = f"zara1-{DEFAULT_KIND}"
 ETH_UCY_TIME_STEP = 0.4  # seconds between the frames of the ETH/UCY splits (2.5 Hz)
 DIGEST_KEY = "weights_sha256"

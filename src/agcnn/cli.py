@@ -16,7 +16,7 @@ import torch
 
 from . import __version__
 from . import data as data_loading
-from .checkpoint import DEFAULT_MODEL
+from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
 from .files import write_text_atomic
 
@@ -537,10 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--splits", type=_one_split, default="zara1", help="the split whose shipped models and test "
                                                                      "scenes are timed")
     p.add_argument("--split", dest="splits", type=_one_split, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p.add_argument("--models", nargs="+", default=["deterministic", "probabilistic", "equivariant-probabilistic",
-                                                  "heading-probabilistic"],
-                   help="shipped models <split>-<name> to time (both heads of the paper, the equivariant model and "
-                        "the deployment default)")
+    p.add_argument("--models", nargs="+", default=["deterministic", "probabilistic", DEFAULT_KIND, "heading-probabilistic"],
+                   help="shipped models <split>-<name> to time (both heads of the paper, the deployment default and "
+                        "the selected heading-frame variant)")
     p.add_argument("--throughput-split", default="univ", choices=SPLITS, help="test split for batched throughput")
     p.add_argument("--repeats", type=POSITIVE_INT, default=500, help="timed calls per measurement")
     p.add_argument("--json", help="write the results here")

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import math
+import operator
 import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import SupportsIndex
 
 import numpy as np
 import torch
@@ -248,12 +250,24 @@ def cut_scenes(
     return positions, per_window[windows], peds[ped_of], frames[windows]
 
 
+def frame_stride(stride: SupportsIndex) -> int:
+    """``stride`` as a positive int (any integer type; not a bool), or a ValueError naming it."""
+    try:
+        value = operator.index(stride)
+    except TypeError:
+        value = 0
+    if isinstance(stride, bool) or value < 1:
+        raise ValueError(f"frame stride must be a positive integer, got {stride!r}")
+    return value
+
+
 def cut_strided(data: np.ndarray, obs_len: int = 8, pred_len: int = 12, min_peds: int = 2, strict: bool = False,
                 stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``cut_scenes`` over every ``stride``-th unique frame: windows whose steps span ``stride`` annotated frames
     (stride 2 at 2.5 Hz: 0.8 s steps, the same people walking twice as far per step). The windows starting at
     frame index w are those of the sub-sequence of frame indices congruent to w modulo ``stride``; they come
     ordered by first frame."""
+    stride = frame_stride(stride)
     if stride == 1:
         return cut_scenes(data, obs_len, pred_len, min_peds, strict)
     frame_idx = np.unique(data[:, 0], return_inverse=True)[1]
@@ -274,8 +288,7 @@ def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds
     frame ids. ``strict`` (default ``STRICT_FRAMES``): windows are cut at them (see ``cut_scenes``).
     ``stride``: each step spans that many annotated frames (``cut_strided``; 1: the standard windows)."""
     strict = STRICT_FRAMES if strict is None else strict
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"frame stride must be a positive integer, got {stride!r}")
+    stride = frame_stride(stride)  # checked before any file is read
     chunks, sizes, ids, firsts, files = [], [], [], [], []
     for path in paths:
         data = read_trajectory_file(path)

@@ -22,8 +22,8 @@ Sparse graph (``build_sparse_graph``, NPA only): each pedestrian keeps its k nea
 the last observed step, found in linear time by a k-d tree (SciPy's ``cKDTree``), and attends to
 them at every observed step with NPA over their distances at that step. NPA weights fall as
 exp(−d), so the dropped far neighbours weigh little (``results/sparse_graph.json``). The
-adjacency is then (neighbour, weight) per edge, (B, T, N, k), and the graph convolution gathers
-neighbour features: memory and time linear in N. ``run_network``
+adjacency is then one neighbour list (B, N, k) for every step, with weights (B, N, k, T) and self weights
+(B, N, T), and the graph convolution gathers neighbour rows: memory and time linear in N. ``run_network``
 uses it by default above ``SPARSE_ABOVE`` pedestrians (``graph_neighbours``); with k ≥ N − 1 it is
 the dense graph exactly. The ONNX export keeps the dense graph (the k-d tree has no ONNX form).
 
@@ -181,7 +181,9 @@ def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours:
     candidates, edge = nearest_candidates(positions, mask, min(neighbours, max(count - 1, 1)))
     x, y = positions[..., 0].contiguous(), positions[..., 1].contiguous()  # (B, N, T) each: contiguous gathers
     dx, dy = neighbour_rows(x, candidates) - x[:, :, None], neighbour_rows(y, candidates) - y[:, :, None]
-    dist = (dx * dx + dy * dy).sqrt()  # (B, N, K, T)
+    # (B, N, K, T); the floor (1e-15 m) keeps the gradient finite where two pedestrians, or an unused slot and
+    # its pedestrian, coincide
+    dist = (dx * dx + dy * dy).clamp(min=1e-30).sqrt()
     if bool(edge.all()):  # every slot an edge (more pedestrians than slots, no padding): no masking
         weight = torch.softmax(-dist, dim=2)
     else:

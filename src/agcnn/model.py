@@ -163,8 +163,8 @@ class STGCNN(nn.Module):
 
     def forward(self, x: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None) -> torch.Tensor:
         residual = self.residual_bn(self.residual_conv(x), mask)
-        # Â (X W + b) = (Â X) W + (Â 1) b: the graph aggregates the 2 input channels, not the C outputs of the
-        # 1×1 graph convolution (C/2 times less gathering on a sparse graph, and fewer multiply-adds on a dense one)
+        # Â (X W + b) = (Â X) W + (Â 1) b: the graph aggregates the input channels (2: the displacements), not the
+        # C outputs of the 1×1 graph convolution (C/2 times less gathering on a sparse graph, fewer multiply-adds)
         weight, bias = self.graph_conv.weight, self.graph_conv.bias
         assert bias is not None  # built with one
         h = nn.functional.conv2d(aggregate(x, adjacency), weight) + bias[:, None, None] * row_sums(adjacency)[:, None]

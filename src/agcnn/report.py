@@ -229,8 +229,8 @@ def _worst_coverage_gap(metrics: dict, pred_len: int) -> float:
     return max(abs(100 * metrics[f"coverage_2sigma@{t}"] - nominal) for t in range(1, pred_len + 1))
 
 
-# shipped models trained once, shown beside the seeded rows: the paper-style deployment default and the
-# speed-unit ablation (validation preferred the plain heading frame)
+# shipped models trained once, shown beside the seeded rows: the deployment default (equivariant), its
+# deterministic head and the speed-unit ablation (validation preferred the plain heading frame)
 SINGLE_SEED_ROWS = ("equivariant-probabilistic", "equivariant-deterministic", "heading-speed-probabilistic")
 SEED_COLUMNS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
                 ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"),
