@@ -12,7 +12,7 @@ ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 HEADING_ALPHAS = --alpha 0.25 0.5 1.0 --alpha-epochs 10
 SEED_MODELS = results/seed-models
 
-.PHONY: setup demo test lint table benchmark pretrained heading seeds on-vehicle on-vehicle-cross report labelling labelling-images
+.PHONY: setup demo test lint table benchmark pretrained heading seeds designs on-vehicle on-vehicle-cross report labelling labelling-images
 
 # TrackEval (HOTA in experiment labelling) goes in without its declared dependencies: they ask for
 # opencv-python, which clashes with opencv-python-headless; its HOTA code needs numpy and scipy only
@@ -61,6 +61,12 @@ seeds: setup       ## the heading-frame variants with training seeds 1 and 2 →
 		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
 	done
+
+designs: setup     ## refit the heading models' sampling designs on their training splits (network frozen), in place
+	$(BIN)/agcnn fit-design --data $(DATA) --in-place --json results/sample_design.json \
+		src/agcnn/pretrained/*-heading-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-probabilistic.pt
+	$(BIN)/agcnn fit-design --data $(DATA) --in-place --json results/sample_design_stgcnn.json \
+		src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json

@@ -251,3 +251,30 @@ def test_experiment_flags_that_do_not_apply_are_refused(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--splits", "zara", "--time-step", "0.4"]) == 2
     err = capsys.readouterr().err
     assert "no dataset folder" in err and "zara1" in err  # a typo of an ETH/UCY name, not a request for --time-step
+
+
+def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, capsys):
+    import torch
+    from conftest import write_rows
+
+    from agcnn.checkpoint import load_checkpoint, save_atomic
+    from agcnn.model import AttentionalGCNN, ModelConfig
+
+    rows = [(f * 10, p, 0.4 * f * (1 + 0.1 * p), 0.5 * p + 0.02 * (f % 3)) for f in range(30) for p in range(4)]
+    for phase in ("train", "val", "test"):
+        write_rows(tmp_path / "data" / "s" / phase / "a.txt", rows)
+    model = AttentionalGCNN(ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized",
+                                        width=8)).eval()
+    source = tmp_path / "s-heading-probabilistic.pt"
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict(),
+                 "train_config": {"split": "s", "min_peds": 2}}, source)
+    argv = ["fit-design", str(source), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+            "--json", str(tmp_path / "fit.json")]
+    assert main(argv) == 0
+    fitted, blob = load_checkpoint(tmp_path / "out" / source.name)
+    assert fitted.config.sampler == "design" and len(fitted.config.sample_design) == 20
+    assert blob["design_fit"]["fit"]["train_bon_ped_ade_after"] <= blob["design_fit"]["fit"]["train_bon_ped_ade_before"]
+    assert torch.equal(fitted.state_dict()["txpcnn.output.weight"], model.state_dict()["txpcnn.output.weight"])
+    capsys.readouterr()
+    assert main(argv) == 2 and "exists; pass --force" in _one_error_line(capsys, "fit-design")
+    assert main([*argv[:-2], "--in-place"]) == 2 and "--in-place" in _one_error_line(capsys, "fit-design")

@@ -189,3 +189,89 @@ def test_speed_units_make_a_lone_walker_scale_equivariant(head):
         if head == "probabilistic":
             same = same and torch.allclose(cov2, 4 * cov, rtol=1e-3, atol=1e-6)
         assert same == equivariant, floor
+
+
+def _raw_with_heading_covariance(angles: list[float], along: float, cross: float) -> torch.Tensor:
+    """World-frame raw Gaussians (1, T=2, N, 5) with zero means whose covariance is diag(along², cross²) in a
+    frame turned by each pedestrian's angle."""
+    rows = []
+    for angle in angles:
+        rotation = _rotation(angle)
+        cov = rotation @ torch.diag(torch.tensor([along**2, cross**2])) @ rotation.T
+        sx, sy = cov[0, 0].sqrt(), cov[1, 1].sqrt()
+        rho = (cov[0, 1] / (sx * sy)).clamp(-0.999999, 0.999999)
+        rows.append(torch.stack([torch.tensor(0.0), torch.tensor(0.0), sx.log(), sy.log(), torch.atanh(rho)]))
+    return torch.stack(rows)[None, None].expand(1, 2, len(angles), 5).contiguous()
+
+
+def test_heading_frame_offsets_read_the_design_along_and_across_each_heading():
+    from agcnn.forecast import heading_frame_offsets
+
+    angles = [0.0, math.pi / 2, 2.0]
+    raw = _raw_with_heading_covariance(angles, along=2.0, cross=0.5)
+    cos, sin = torch.tensor([[math.cos(a) for a in angles]]), torch.tensor([[math.sin(a) for a in angles]])
+    design = torch.tensor([[1.0, 0.0], [0.0, 1.0]]).view(2, 1, 1, 1, 2).expand(2, 1, 2, 3, 2)
+    offsets = heading_frame_offsets(raw, cos[:, None], sin[:, None], design)  # (2, 1, T, N, 2)
+    for n, angle in enumerate(angles):  # z = (1, 0): 2 m along the heading; z = (0, 1): 0.5 m to its left
+        assert torch.allclose(offsets[0, 0, 1, n], 2.0 * torch.tensor([math.cos(angle), math.sin(angle)]), atol=1e-4)
+        assert torch.allclose(offsets[1, 0, 1, n], 0.5 * torch.tensor([-math.sin(angle), math.cos(angle)]), atol=1e-4)
+    draws = torch.randn(200_000, 1, 1, 3, 2, generator=torch.Generator().manual_seed(0)).expand(-1, 1, 2, 3, 2)
+    samples = heading_frame_offsets(raw, cos[:, None], sin[:, None], draws)[:, 0, 0]  # (K, N, 2)
+    for n, angle in enumerate(angles):  # random draws: exactly the Gaussian, whatever frame reads them
+        rotation = _rotation(angle)
+        expected = rotation @ torch.diag(torch.tensor([4.0, 0.25])) @ rotation.T
+        assert torch.allclose(torch.cov(samples[:, n].T), expected, atol=0.03)
+
+
+def test_design_config_is_validated_and_survives_a_checkpoint(tmp_path):
+    from dataclasses import replace
+
+    from agcnn.checkpoint import load_checkpoint, save_atomic
+
+    design = tuple((float(k), -float(k)) for k in range(20))
+    with pytest.raises(ValueError, match="needs a fitted sample_design"):
+        replace(HEADING, sampler="design")
+    with pytest.raises(ValueError, match="frame 'heading'"):
+        ModelConfig(sample_design=design)
+    with pytest.raises(ValueError, match="finite"):
+        replace(HEADING, sample_design=((0.0, float("nan")),))
+    with pytest.raises(ValueError, match="list of"):
+        replace(HEADING, sample_design=(1.0, 2.0))
+    model = AttentionalGCNN(replace(HEADING, sampler="design", sample_design=design))
+    save_atomic({"model_config": {**model.config.to_dict(), "sample_design": [list(p) for p in design]},
+                 "model": model.state_dict()}, tmp_path / "d.pt")
+    assert load_checkpoint(tmp_path / "d.pt")[0].config.sample_design == design
+
+
+def test_fitted_design_lowers_the_training_objective_reproducibly(data_root):
+    from agcnn.data import load_split
+    from agcnn.evaluate import fit_sample_design
+
+    model = _trained_like(HEADING)
+    scenes = load_split(data_root, "zara1", "val")
+    design, fit = fit_sample_design(model, scenes, steps=40, pedestrians=600)
+    assert len(design) == 20 and fit["pedestrians"] == 600
+    assert fit["train_bon_ped_ade_after"] < fit["train_bon_ped_ade_before"] - 1e-4
+    assert fit_sample_design(model, scenes, steps=40, pedestrians=600)[0] == design
+    with pytest.raises(ValueError, match="heading-frame"):
+        fit_sample_design(AttentionalGCNN(ModelConfig()).eval(), scenes)
+
+
+def test_design_samples_agree_across_backends_and_need_their_count():
+    from dataclasses import replace
+
+    from agcnn.predictor import Predictor
+
+    design = tuple((0.3 * math.cos(k), 0.2 * k - 2.0) for k in range(20))
+    model = _trained_like(HEADING)
+    fitted = AttentionalGCNN(replace(HEADING, sampler="design", sample_design=design))
+    fitted.load_state_dict(model.state_dict())
+    fitted.eval()
+    history = (_scene(4)[0].double() + 500.0).numpy()
+    torch_out = Predictor(fitted, num_samples=20, backend="torch").predict(history)
+    onnx_out = Predictor(fitted, num_samples=20, backend="onnx").predict(history)
+    assert np.allclose(torch_out.samples, onnx_out.samples, atol=1e-4)  # the design is no draw: same numbers
+    again = Predictor(fitted, num_samples=20, backend="onnx", seed=7).predict(history)
+    assert np.allclose(again.samples, onnx_out.samples)  # nor does the seed change them
+    with pytest.raises(ValueError, match="fitted design"):
+        Predictor(fitted, num_samples=10)

@@ -7,7 +7,7 @@ from conftest import REPO
 from agcnn.report import format_table, update_readme
 
 SECTIONS = ("table1", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy",
-            "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds", "scaling", "labelling")
+            "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds", "scaling", "labelling", "design")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
@@ -69,3 +69,18 @@ def test_velocity_window_study_selects_on_validation_and_agrees_with_the_evaluat
     rows = format_velocity_window(study).splitlines()
     assert rows[-1] == f"| best k on each test split (oracle) | {hotel['test']['7']['ade']:.2f}/{hotel['test']['7']['fde']:.2f}" \
                        f" (k = 7) | {hotel['test']['7']['ade']:.2f}/{hotel['test']['7']['fde']:.2f} |"
+
+
+def test_design_table_averages_splits_per_seed_and_gives_the_change():
+    from agcnn.report import format_design
+
+    def record(before: float, after: float) -> dict:
+        keys = ("bon_ped_ade", "bon_ped_fde", "bon_scene_ade", "bon_scene_fde")
+        return {"val_quantized": dict.fromkeys(keys, before), "val_design": dict.fromkeys(keys, after)}
+
+    fit = {"models": {"p/eth-heading-probabilistic.pt": record(0.2, 0.1), "p/zara1-heading-probabilistic.pt":
+                      record(0.4, 0.3), "r/seed1/eth-heading-probabilistic.pt": record(1.0, 1.1)}}
+    rows = format_design(fit).splitlines()[2:]
+    assert rows[0].startswith("| `heading-probabilistic`, training seed0 (2 splits) |")
+    assert "0.300/0.300 → 0.200/0.200 (-33.3 %)" in rows[0]  # means over the splits, then ADE + FDE's change
+    assert "1.000/1.000 → 1.100/1.100 (+10.0 %)" in rows[1] and "seed1 (1 splits)" in rows[1]

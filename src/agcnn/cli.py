@@ -19,6 +19,7 @@ from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
 from .files import write_text_atomic
+from .gaussian import SAMPLERS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -171,6 +172,48 @@ def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
     for path in args.paths:
         blob = upgrade_checkpoint(Path(path), **extra)
         print(f"{path}: {DIGEST_KEY} {blob[DIGEST_KEY][:16]}…, time_step {_cell(blob.get('time_step'))}")
+
+
+def cmd_fit_design(args: argparse.Namespace) -> None:
+    from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_calibrated
+    from .evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
+    from .files import check_outputs
+
+    torch.set_num_threads(args.threads)
+    if args.in_place == (args.out is not None):
+        raise ValueError("give --out DIR (new files) or --in-place (rewrite the checkpoints you trust)")
+    root = resolve_data_root(args.data)
+    sources = [resolve_checkpoint(name) for name in args.models]
+    outs = sources if args.in_place else [Path(args.out) / source.name for source in sources]
+    if not args.in_place:
+        check_outputs(outs, sources, force=args.force)
+    loaded = [load_checkpoint(source) for source in sources]  # every file checked before any fit
+    for source, (model, _) in zip(sources, loaded, strict=True):
+        config = model.config
+        if config.head != "probabilistic" or config.frame != "heading" or config.uncertainty != "positions":
+            raise CheckpointError(f"{source}: a sampling design needs a probabilistic heading-frame model of "
+                                  "position Gaussians (--variant heading, heading-stgcnn or heading-speed)")
+    results = {}
+    for source, out, (model, blob) in zip(sources, outs, loaded, strict=True):
+        config, recipe = model.config, blob["train_config"]
+        split = recipe["split"]
+
+        def load(phase: str, config=config, recipe=recipe):  # the model's own split, windows and scene filter
+            return load_split(root, recipe["split"], phase, config.obs_len, config.pred_len, recipe.get("min_peds", 2))
+
+        base = with_calibration(model, sampler="quantized", sample_design=None)  # refits never build on a fit
+        design, fit = fit_sample_design(base, load("train"), seed=args.seed)
+        fitted = with_calibration(base, sampler="design", sample_design=design)
+        val, keys = load("val"), ("bon_ped_ade", "bon_ped_fde", "bon_scene_ade", "bon_scene_fde")
+        before, after = (evaluate(network_forecaster(m), val, seeds=(0, 1, 2)) for m in (base, fitted))
+        record = {"fit": fit, "val_quantized": {k: before[k] for k in keys}, "val_design": {k: after[k] for k in keys}}
+        save_calibrated(fitted, source, out, design_fit=record, test=evaluate(network_forecaster(fitted), load("test")))
+        results[str(out)] = {"split": split, **record}
+        print(f"{out}: validation best of 20 per pedestrian {before['bon_ped_ade']:.3f}/{before['bon_ped_fde']:.3f} "
+              f"→ {after['bon_ped_ade']:.3f}/{after['bon_ped_fde']:.3f}, per scene {before['bon_scene_ade']:.3f}/"
+              f"{before['bon_scene_fde']:.3f} → {after['bon_scene_ade']:.3f}/{after['bon_scene_fde']:.3f}", flush=True)
+    if args.json:
+        _write_json({"models": results}, Path(args.json))
 
 
 def cmd_download(args: argparse.Namespace) -> None:
@@ -421,6 +464,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-step", type=POSITIVE, help="seconds between the model's frames (0.4 for ETH/UCY)")
     p.set_defaults(func=cmd_upgrade_checkpoint)
 
+    p = sub.add_parser("fit-design", help="fit a heading-frame model's sampling design on its training split "
+                                          "(network frozen); reports validation before and after")
+    _add_data(p)
+    p.add_argument("models", nargs="+", metavar="MODEL", help="checkpoint files or shipped model names")
+    p.add_argument("--out", help="write the fitted checkpoints into this folder (same file names)")
+    p.add_argument("--in-place", action="store_true", help="rewrite the given checkpoints instead (files you trust)")
+    p.add_argument("--force", action="store_true", help="with --out: overwrite existing files")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
+    p.add_argument("--json", help="write every fit and its validation numbers here")
+    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
+    p.set_defaults(func=cmd_fit_design)
+
     p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")
     p.add_argument("--out", default="data/eth_ucy", help="folder for <split>/{train,val,test}/*.txt")
     p.add_argument("--archive", help="extract this already downloaded Social-STGCNN zip instead of downloading")
@@ -445,7 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
                    default="agcnn",
                    help="agcnn: the paper's model; equivariant: TXP without pedestrian mixing; "
                         "stgcnn: Social-STGCNN kernel; npa-literal: Eq. 2 as printed (ablation); "
-                        "heading: own-frame pedestrians, position Gaussians, quantized joint samples (README); "
+                        "heading: own-frame pedestrians, position Gaussians, a joint sampling design fitted after "
+                        "training (README); "
                         "heading-stgcnn: the same with the Social-STGCNN kernel; heading-speed: motion in units "
                         "of each walker's own speed")
     p.add_argument("--width", type=_number(int, 5), default=None,
@@ -494,8 +550,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth (None: skip them)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sampling seeds, metrics averaged")
     p.add_argument("--samples", type=POSITIVE_INT, default=20, help="samples per pedestrian (best-of-N)")
-    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
-                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own)")
+    p.add_argument("--sampler", choices=SAMPLERS, default=None,
+                   help="Monte Carlo, scrambled Sobol, the quantized joint design or a model's fitted design "
+                        "(None: each model's own)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="PyTorch CPU threads")
     p.add_argument("--strict-frames", action="store_true",
@@ -517,8 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="observe the T_obs frames from this one (and score against the following ones); "
                         "None: the file's last T_obs frames")
     p.add_argument("--samples", type=POSITIVE_INT, default=20, help="sampled futures per pedestrian")
-    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
-                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own)")
+    p.add_argument("--sampler", choices=SAMPLERS, default=None,
+                   help="Monte Carlo, scrambled Sobol, the quantized joint design or a model's fitted design "
+                        "(None: each model's own)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--out", default="prediction", help="output prefix: writes PREFIX.csv, PREFIX.json, PREFIX.png")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs (never an input)")

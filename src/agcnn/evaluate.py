@@ -17,13 +17,22 @@ import torch
 
 from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
-from .forecast import point_forecast, position_moments, run_network, sample_forecast
+from .forecast import (
+    heading_frame_offsets,
+    heading_of,
+    point_forecast,
+    position_gaussians,
+    position_moments,
+    run_network,
+    sample_forecast,
+)
 from .gaussian import (
     StepGaussians,
     gaussian_nll,
     mahalanobis_squared,
     position_covariance,
     position_nll,
+    quantizer,
     region_probability,
 )
 from .metrics import MetricSums, ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
@@ -248,14 +257,66 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
             for t in range(hits.shape[1]) for i, k in enumerate((1, 2))}
 
 
+CALIBRATION = ("step_correlation", "position_scale", "sampler", "sample_design")
+
+
 def with_calibration(model: AttentionalGCNN, **changes) -> AttentionalGCNN:
-    """The same trained network with other ``step_correlation`` / ``position_scale`` (eval mode): how its
-    Gaussians combine into positions and how wide they are drawn, not its weights."""
-    if not set(changes) <= {"step_correlation", "position_scale"}:
-        raise ValueError(f"only step_correlation and position_scale are calibration, got {sorted(changes)}")
+    """The same trained network with other ``step_correlation`` / ``position_scale`` / ``sampler`` and
+    ``sample_design`` (eval mode): how its Gaussians combine into positions and how they are drawn, not its
+    weights."""
+    if not set(changes) <= set(CALIBRATION):
+        raise ValueError(f"only {', '.join(CALIBRATION)} are calibration, got {sorted(changes)}")
     copy = AttentionalGCNN(replace(model.config, **changes))
     copy.load_state_dict(model.state_dict())
     return copy.eval()
+
+
+def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20, steps: int = 300,
+                      lr: float = 0.02, pedestrians: int = 12000, seed: int = 0, batch_size: int = 512
+                      ) -> tuple[tuple[tuple[float, float], ...], dict]:
+    """``count`` design points fitted to ``scenes`` (the training split), for a head of position Gaussians in the
+    heading frame: the points z_k that minimise the mean over pedestrians of min_k ADE(μ + R Lₕ z_k, truth),
+    full-batch Adam from the k-medians design of N(0, I₂) (``gaussian.quantizer``) over a seeded sample of
+    ``pedestrians`` of them. The network is frozen; reproducible. Returns the points and the fit's objective
+    before and after (meters)."""
+    config = model.config
+    if config.frame != "heading" or config.uncertainty != "positions" or config.head != "probabilistic":
+        raise ValueError("a sampling design is fitted for probabilistic heading-frame models of position Gaussians")
+    model.eval()
+    means, factors, truths = [], [], []
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        with torch.inference_mode():
+            raw = run_network(model, batch.obs, batch.mask)
+            cos, sin = heading_of(batch.obs, config)
+            mean = position_gaussians(raw).mean  # (B, T, N, 2) offsets from the last observation
+            basis = torch.eye(2).view(2, 1, 1, 1, 2)  # z = (1, 0) and (0, 1): the columns of R Lₕ
+            columns = heading_frame_offsets(raw, cos[:, None], sin[:, None], basis.expand(2, *raw.shape[:-1], 2)) - mean
+        mask = batch.mask
+        means.append(mean.transpose(1, 2)[mask])  # (P, T, 2)
+        factors.append(columns.permute(1, 3, 2, 4, 0)[mask])  # (P, T, 2, 2): world offset = factor @ z
+        truths.append((batch.future - batch.obs[:, :, -1:])[mask])  # (P, T, 2) offsets from the last observation
+    mean, factor, truth = torch.cat(means), torch.cat(factors), torch.cat(truths)
+    chosen = torch.randperm(len(mean), generator=torch.Generator().manual_seed(seed))[:pedestrians]
+    mean, factor, truth = mean[chosen], factor[chosen], truth[chosen]
+
+    def objective(points: torch.Tensor) -> torch.Tensor:
+        offsets = mean + torch.einsum("ptij,kj->kpti", factor, points)  # (K, P, T, 2)
+        return (offsets - truth).norm(dim=-1).mean(dim=-1).min(dim=0).values.mean()
+
+    points = quantizer(count).clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([points], lr=lr)
+    with torch.no_grad():
+        before = float(objective(points))
+    for _ in range(steps):
+        optimizer.zero_grad()
+        objective(points).backward()
+        optimizer.step()
+    with torch.no_grad():
+        after = float(objective(points))
+    design = tuple((float(x), float(y)) for x, y in points.detach().tolist())
+    return design, {"train_bon_ped_ade_before": before, "train_bon_ped_ade_after": after, "steps": steps,
+                    "pedestrians": len(mean), "seed": seed}
 
 
 CORRELATION_GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .forecast import position_gaussians, run_network
+from .forecast import heading_frame_offsets, heading_of, position_gaussians, run_network
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
@@ -65,7 +65,10 @@ class EndToEnd(nn.Module):
             path = path.double() + origin
             return (path, self._check(positions, path)) if self.checked else path
         # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
-        if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
+        if self.model.config.sampler == "design":  # the fitted design, read in each pedestrian's heading frame
+            cos, sin = heading_of(local[None], self.model.config)
+            offsets = heading_frame_offsets(raw, cos, sin, normal[:, :1])  # (K, T, N, 2)
+        elif self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
             offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
         else:
             if self.noise_factor is not None:  # the mixing over steps needs every step's draw

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
-from .graph import build_graph, build_sparse_graph, graph_neighbours
-from .model import AttentionalGCNN, ModelConfig
+from .graph import build_graph, build_sparse_graph, displacements, graph_neighbours
+from .model import AttentionalGCNN, ModelConfig, heading, observed_velocity
 
 
 def run_network(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -50,12 +50,46 @@ def position_moments(raw: torch.Tensor, config: ModelConfig) -> tuple[torch.Tens
     return mean, cov
 
 
-def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor) -> torch.Tensor:
+def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cosine and sine (B, N) of each pedestrian's heading frame, as the model computes it from its
+    observed positions (B, N, T_obs, 2)."""
+    nodes = displacements(obs).permute(0, 3, 2, 1)  # (B, 2, T_obs, N)
+    return heading(observed_velocity(nodes, config.velocity_estimate))
+
+
+def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    """Position offsets μ + R Lₕ z (K, ..., T, N, 2) of a head of position Gaussians ``raw`` (..., T, N, 5): the
+    draws ``normal`` (K, ..., T, N, 2) read in each pedestrian's heading frame (Lₕ: the Cholesky factor of the
+    covariance in that frame, R: its rotation to the world; ``cos``/``sin`` broadcast against raw[..., 0]).
+    The same Gaussian as μ + L z for isotropic draws; for a fixed design, z = (1, 0) is a move along the heading."""
+    gaussians = position_gaussians(raw)
+    cov = gaussians.covariance()
+    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    along = cos * cos * a + 2 * cos * sin * b + sin * sin * d  # Rᵀ Σ R
+    cross = (cos * cos - sin * sin) * b + cos * sin * (d - a)
+    side = sin * sin * a - 2 * cos * sin * b + cos * cos * d
+    l11 = along.clamp(min=1e-30).sqrt()
+    l21 = cross / l11
+    l22 = (side - l21 * l21).clamp(min=0.0).sqrt()
+    z1, z2 = normal.unbind(-1)
+    u, v = l11 * z1, l21 * z1 + l22 * z2  # the heading frame's offset
+    return gaussians.mean + torch.stack([cos * u - sin * v, sin * u + cos * v], dim=-1)
+
+
+def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
+                   obs: torch.Tensor | None = None) -> torch.Tensor:
     """Sampled position offsets (K, ..., T, N, 2) from the last observation, from standard normals (K, ..., T, N, 2):
     each step's own draw for ``uncertainty="steps"`` (AR(1)-mixed over steps by ``step_correlation``, see
-    ``gaussian.correlate_steps``), the first step's draw for all steps for ``"positions"``; a recalibrated
+    ``gaussian.correlate_steps``), the first step's draw for all steps for ``"positions"`` (read in each
+    pedestrian's heading frame, from ``obs`` (B, N, T_obs, 2), for ``sampler="design"``); a recalibrated
     model's samples spread √``position_scale`` around the mean path, as its covariances are scaled."""
-    if config.uncertainty == "positions":
+    if config.uncertainty == "positions" and config.sampler == "design":
+        if obs is None:
+            raise ValueError("a model with a fitted design reads its draws in the heading frame: pass obs")
+        cos, sin = heading_of(obs, config)
+        mean = position_gaussians(raw).mean
+        offsets = heading_frame_offsets(raw, cos[:, None], sin[:, None], normal[..., :1, :, :].expand_as(normal))
+    elif config.uncertainty == "positions":
         gaussians = position_gaussians(raw)
         mean, offsets = gaussians.mean, gaussians.transform(normal[..., :1, :, :].expand_as(normal))
     else:
@@ -71,5 +105,6 @@ def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor)
 def sample_forecast(raw: torch.Tensor, obs: torch.Tensor, num_samples: int, config: ModelConfig,
                     sampler: str = "mc", generator: torch.Generator | None = None) -> torch.Tensor:
     """K sampled futures (K, B, T_pred, N, 2) of the probabilistic head ``raw`` (B, T_pred, N, 5)."""
-    normal = standard_normal(num_samples, tuple(raw.shape[:-1]) + (2,), sampler, generator)
-    return obs[:, :, -1][:, None] + sample_offsets(raw, config, normal)
+    design = None if config.sample_design is None else torch.tensor(config.sample_design)
+    normal = standard_normal(num_samples, tuple(raw.shape[:-1]) + (2,), sampler, generator, design)
+    return obs[:, :, -1][:, None] + sample_offsets(raw, config, normal, obs)

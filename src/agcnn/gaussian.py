@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.nn.functional import softplus
 
-SAMPLERS = ("mc", "qmc", "quantized")
+SAMPLERS = ("mc", "qmc", "quantized", "design")
 _LOG_2PI = math.log(2 * math.pi)
 
 
@@ -174,7 +174,8 @@ def position_nll(gaussians: StepGaussians, offsets: torch.Tensor, cov: torch.Ten
 
 
 def standard_normal(
-    num_samples: int, shape: tuple[int, ...], sampler: str = "mc", generator: torch.Generator | None = None
+    num_samples: int, shape: tuple[int, ...], sampler: str = "mc", generator: torch.Generator | None = None,
+    design: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(num_samples, *shape) standard normal draws for ``shape`` (..., T, N, 2), Monte-Carlo or
     randomised quasi-Monte-Carlo.
@@ -189,6 +190,10 @@ def standard_normal(
     by every step and pedestrian of that scene: a joint design for models whose samples move along one
     latent per pedestrian (``ModelConfig.uncertainty="positions"``), where it covers the Gaussian with
     K points far more evenly than K random draws do.
+
+    For ``design`` the K draws are the (K, 2) points of a model's fitted ``design``
+    (``ModelConfig.sample_design``), as they are, shared by every step and pedestrian of a scene;
+    the model reads them in each pedestrian's heading frame (``forecast.heading_frame_offsets``).
     """
     if sampler == "mc":
         return torch.randn((num_samples, *shape), generator=generator)
@@ -208,6 +213,12 @@ def standard_normal(
         x, y = (axis.view(num_samples, *([1] * len(lead))) for axis in quantizer(num_samples).double().unbind(-1))
         turned = torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)  # (K, *lead, 2)
         return turned.float()[..., None, None, :].expand(num_samples, *lead, steps, peds, two)
+    if sampler == "design":
+        if design is None or tuple(design.shape) != (num_samples, 2):
+            raise ValueError(f"the design sampler needs ({num_samples}, 2) design points, got "
+                             f"{None if design is None else tuple(design.shape)}: a fitted design has a fixed count")
+        *lead, steps, peds, two = shape
+        return design.float().view(num_samples, *([1] * len(lead)), 1, 1, 2).expand(num_samples, *shape)
     raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
 
 

@@ -70,6 +70,10 @@ class ModelConfig:
     # probabilistic head: per-step factors (T_pred,) of the position covariances, fit on validation
     # (evaluate.coverage_scales: post-hoc recalibration); samples spread by their square root. None: 1
     position_scale: tuple[float, ...] | None = None
+    # with sampler "design": the K (x, y) points of a sampling design fitted after training on the training split
+    # (evaluate.fit_sample_design), read in each pedestrian's own heading frame (frame "heading", uncertainty
+    # "positions" only); sample k is the same manoeuvre for every pedestrian of a scene. Not a weight
+    sample_design: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self):
         for name, choices in (("head", HEADS), ("layout", LAYOUTS), ("frame", FRAMES),
@@ -93,6 +97,18 @@ class ModelConfig:
             if len(scale) != self.pred_len or not all(0 < s < math.inf for s in scale):
                 raise ValueError(f"position_scale needs {self.pred_len} positive finite factors, got {self.position_scale}")
             object.__setattr__(self, "position_scale", scale)
+        if self.sample_design is not None:
+            try:  # a checkpoint's dict holds lists
+                design = tuple((float(x), float(y)) for x, y in self.sample_design)
+            except (TypeError, ValueError):
+                raise ValueError(f"sample_design must be a list of (x, y) points, got {self.sample_design!r}") from None
+            if not design or not all(math.isfinite(v) for point in design for v in point):
+                raise ValueError(f"sample_design needs one or more finite (x, y) points, got {self.sample_design!r}")
+            if self.frame != "heading" or self.uncertainty != "positions":
+                raise ValueError("sample_design needs frame 'heading' and uncertainty 'positions'")
+            object.__setattr__(self, "sample_design", design)
+        if self.sampler == "design" and self.sample_design is None:
+            raise ValueError("sampler 'design' needs a fitted sample_design (agcnn fit-design)")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -11,7 +11,7 @@ from typing import Any
 from . import distributed
 from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
 from .data import load_split
-from .evaluate import evaluate, fit_step_correlation, network_forecaster, with_calibration
+from .evaluate import evaluate, fit_sample_design, fit_step_correlation, network_forecaster, with_calibration
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -22,7 +22,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "stgcnn": {"graph_kernel": "stgcnn", "normalisation": "laplacian", "velocity_prior": False},
     "npa-literal": {"graph_kernel": "npa-literal"},
     # beyond the paper (README, "A forecaster worth learning"): each pedestrian in its own heading frame,
-    # Gaussians of the positions moved by one latent per pedestrian, quantized joint samples, wider ST-GCNN
+    # Gaussians of the positions moved by one latent per pedestrian, joint samples (a fitted design), wider ST-GCNN
     "heading": {"equivariant": True, "frame": "heading", "uncertainty": "positions", "sampler": "quantized",
                 "width": 16},
 }
@@ -36,6 +36,9 @@ TRAINING: dict[str, dict[str, dict[str, Any]]] = {
                 "deterministic": {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine", "epochs": 60}},
 }
 TRAINING["heading-stgcnn"] = TRAINING["heading"]  # NPA against the kernel under one recipe
+# heading-frame variants whose samples come from a design fitted on the training split after training (network
+# frozen: evaluate.fit_sample_design), chosen on validation over the quantized design (results/sample_design.json)
+DESIGN_VARIANTS = ("heading", "heading-stgcnn")
 # the speed-unit ablation as validation compared it with the heading frame: both at 60 epochs
 TRAINING["heading-speed"] = {**TRAINING["heading"], "probabilistic": {**TRAINING["heading"]["probabilistic"], "epochs": 60}}
 
@@ -128,12 +131,20 @@ def train_and_ship(
         model = with_calibration(model, step_correlation=correlation)
         print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
               f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
+    design_fit = None
+    if head == "probabilistic" and variant in DESIGN_VARIANTS:
+        train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
+        design, design_fit = fit_sample_design(model, train_set)
+        model = with_calibration(model, sampler="design", sample_design=design)
+        print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE "
+              f"{design_fit['train_bon_ped_ade_before']:.3f} → {design_fit['train_bon_ped_ade_after']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
         **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
         "model_config": model.config.to_dict(),
         "step_correlation_fit": correlation_fit,
+        "design_fit": design_fit,
         "model": blob["model"],
         "name": f"{split}-{name}",
         # seconds per frame: what the streaming API resamples tracks onto

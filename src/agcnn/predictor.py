@@ -101,7 +101,8 @@ def numpy_normal(rng: np.random.Generator, num_samples: int, shape: tuple[int, .
 
     ``mc``: (K, T, N, 2) independent draws, ``rng.standard_normal(..., dtype=float32)``;
     ``quantized``: (K, 1, 1, 2), the (K, 2) ``design`` (``gaussian.quantizer(K)``, float64) turned by one
-    angle 2π·``rng.random()`` in float64: (cos·x − sin·y, sin·x + cos·y), one design for the whole scene.
+    angle 2π·``rng.random()`` in float64: (cos·x − sin·y, sin·x + cos·y), one design for the whole scene;
+    ``design``: (K, 1, 1, 2), the model's fitted (K, 2) ``design`` as it is (no draw at all).
     """
     if sampler == "mc":
         return rng.standard_normal((num_samples, *shape), dtype=np.float32)
@@ -112,7 +113,11 @@ def numpy_normal(rng: np.random.Generator, num_samples: int, shape: tuple[int, .
         cos, sin = math.cos(angle), math.sin(angle)
         turned = design @ np.array([[cos, sin], [-sin, cos]])
         return turned.astype(np.float32).reshape(num_samples, *([1] * (len(shape) - 1)), 2)
-    raise ValueError(f"numpy draws exist for the mc and quantized samplers, not {sampler!r}")
+    if sampler == "design":
+        if design is None or design.shape != (num_samples, 2):
+            raise ValueError(f"the design sampler needs its ({num_samples}, 2) design")
+        return design.astype(np.float32).reshape(num_samples, *([1] * (len(shape) - 1)), 2)
+    raise ValueError(f"numpy draws exist for the mc, quantized and design samplers, not {sampler!r}")
 
 
 @dataclass
@@ -338,6 +343,13 @@ class Predictor:
         self._normal_steps = 1 if self.config.uncertainty == "positions" else self.config.pred_len
         self._design = (quantizer(num_samples).double().numpy()
                         if noise == "numpy" and sampler == "quantized" and self.probabilistic else None)
+        if sampler == "design" and self.probabilistic:  # the model's fitted points: their count is fixed
+            fitted = self.config.sample_design
+            if fitted is None or len(fitted) != num_samples:
+                raise ValueError(f"sampler 'design' draws the model's fitted design "
+                                 f"({0 if fitted is None else len(fitted)} points), not {num_samples} samples: "
+                                 "ask for that many or choose sampler 'mc'")
+            self._design = np.asarray(fitted, dtype=np.float64)
         self._time_step = time_step if time_step is not None else self.metadata.get("time_step")
         for name, value in (("time_step", self._time_step), ("max_gap", max_gap)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
@@ -379,7 +391,8 @@ class Predictor:
         if isinstance(self.generator, NumpyGenerator):
             return numpy_normal(self.generator.rng, self.num_samples, (self._normal_steps, count, 2), self.sampler,
                                 self._design)
-        return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator)
+        design = None if self._design is None else torch.from_numpy(self._design)
+        return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator, design)
 
     def _onnx_for(self, count: int) -> OnnxForecaster | None:
         """The ONNX session for a scene of ``count`` pedestrians, or None where PyTorch runs it (the torch

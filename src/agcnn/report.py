@@ -42,12 +42,12 @@ LABELS = {
     "equivariant-deterministic": "Ours, deterministic, equivariant TXP",
     "equivariant-probabilistic-position-nll": "Ours, probabilistic, equivariant TXP, trained on position NLL",
     "npa-literal-probabilistic": "Ours, probabilistic, NPA as printed (ablation)",
-    "heading-probabilistic": "Ours, heading frame, position Gaussians, quantized joint samples",
+    "heading-probabilistic": "Ours, heading frame, position Gaussians, fitted joint design",
     "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians, random samples",
     "heading-deterministic": "Ours, deterministic, heading frame",
     "heading-speed-probabilistic": "Ours, heading frame in units of the walker's speed, quantized joint samples",
     "heading-speed-probabilistic" + "-mc": "Ours, heading frame in units of the walker's speed, random samples",
-    "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians, quantized samples",
+    "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians, fitted design",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
@@ -417,6 +417,33 @@ def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) 
     return "\n".join(lines)
 
 
+DESIGN_METRICS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
+                  ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"))
+
+
+def format_design(*fits: dict) -> str:
+    """Validation, five-split average per model kind and training seed: the quantized design against the design
+    fitted on the training split (``agcnn fit-design`` files), ADE/FDE and the change of ADE + FDE."""
+    header = "| validation, five-split average | " + " | ".join(
+        f"{title}: quantized → fitted" for title, _, _ in DESIGN_METRICS) + " |"
+    lines = [header, "|---|" + "---|" * len(DESIGN_METRICS)]
+    for fit in fits:
+        groups: dict[tuple[str, str], list[dict]] = {}
+        for path, record in fit["models"].items():
+            name = Path(path).stem.split("-", 1)[1]
+            seed = Path(path).parent.name if Path(path).parent.name.startswith("seed") else "seed0"
+            groups.setdefault((name, seed), []).append(record)
+        for (name, seed), records in sorted(groups.items()):
+            cells = []
+            for _, ade, fde in DESIGN_METRICS:
+                before = [statistics.fmean(r["val_quantized"][k] for r in records) for k in (ade, fde)]
+                after = [statistics.fmean(r["val_design"][k] for r in records) for k in (ade, fde)]
+                change = 100 * (sum(after) / sum(before) - 1)
+                cells.append(f"{before[0]:.3f}/{before[1]:.3f} → {after[0]:.3f}/{after[1]:.3f} ({change:+.1f} %)")
+            lines.append(f"| `{name}`, training {seed} ({len(records)} splits) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
@@ -426,6 +453,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("table1", ["eth_ucy.json"], format_table),
         ("seeds", ["eth_ucy.json", "eth_ucy_seed1.json", "eth_ucy_seed2.json"], format_seed_table),
         ("validation", ["velocity_window.json"], format_validation),
+        ("design", ["sample_design.json", "sample_design_stgcnn.json"], format_design),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
