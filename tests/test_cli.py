@@ -278,3 +278,18 @@ def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, cap
     capsys.readouterr()
     assert main(argv) == 2 and "exists; pass --force" in _one_error_line(capsys, "fit-design")
     assert main([*argv[:-2], "--in-place"]) == 2 and "--in-place" in _one_error_line(capsys, "fit-design")
+    twin = tmp_path / "seed1" / source.name  # a seed copy of the same name: one --out would hold both
+    twin.parent.mkdir()
+    twin.write_bytes(source.read_bytes())
+    assert main(["fit-design", str(source), str(twin), "--data", str(tmp_path / "data"), "--out",
+                 str(tmp_path / "out2")]) == 2
+    assert "same file" in _one_error_line(capsys, "fit-design")
+    bare = tmp_path / "bare.pt"  # no train_config: refused before any fit, naming the file
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict()}, bare)
+    assert main(["fit-design", str(source), str(bare), "--data", str(tmp_path / "data"), "--in-place"]) == 2
+    assert f"{bare}: no train_config.split" in _one_error_line(capsys, "fit-design")
+    assert load_checkpoint(source)[0].config.sampler == "quantized"  # the first file was not rewritten either
+    link = tmp_path / "link.pt"
+    link.symlink_to(source)
+    assert main(["fit-design", str(link), "--data", str(tmp_path / "data"), "--in-place"]) == 2
+    assert "symbolic link" in _one_error_line(capsys, "fit-design")

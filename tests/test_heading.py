@@ -244,11 +244,20 @@ def test_design_config_is_validated_and_survives_a_checkpoint(tmp_path):
 
 
 def test_fitted_design_lowers_the_training_objective_reproducibly(data_root):
+    from dataclasses import replace
+
     from agcnn.data import load_split
-    from agcnn.evaluate import fit_sample_design
+    from agcnn.evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
 
     model = _trained_like(HEADING)
     scenes = load_split(data_root, "zara1", "val")
+    # the fit's objective is the evaluator's best of 20 per pedestrian, for the design it starts from
+    start = tuple(map(tuple, quantizer(20).tolist()))
+    _, whole = fit_sample_design(model, scenes, steps=0, pedestrians=10**6)
+    scored = evaluate(network_forecaster(with_calibration(model, sampler="design", sample_design=start)), scenes, (0,))
+    assert whole["train_bon_ped_ade_before"] == pytest.approx(scored["bon_ped_ade"], rel=1e-5)
+    with pytest.raises(ValueError, match="position_scale"):
+        fit_sample_design(AttentionalGCNN(replace(HEADING, position_scale=(2.0,) * 12)).eval(), scenes)
     design, fit = fit_sample_design(model, scenes, steps=40, pedestrians=600)
     assert len(design) == 20 and fit["pedestrians"] == 600
     assert fit["train_bon_ped_ade_after"] < fit["train_bon_ped_ade_before"] - 1e-4
@@ -273,5 +282,16 @@ def test_design_samples_agree_across_backends_and_need_their_count():
     assert np.allclose(torch_out.samples, onnx_out.samples, atol=1e-4)  # the design is no draw: same numbers
     again = Predictor(fitted, num_samples=20, backend="onnx", seed=7).predict(history)
     assert np.allclose(again.samples, onnx_out.samples)  # nor does the seed change them
-    with pytest.raises(ValueError, match="fitted design"):
-        Predictor(fitted, num_samples=10)
+    # the evaluator's batched path (padded, several scenes) draws the same samples for that scene
+    padded = torch.cat([torch.from_numpy(history).float()[None], torch.zeros(1, 4, 8, 2)])
+    with torch.inference_mode():
+        raw = run_network(fitted, padded - padded[:1, :, -1:].mean(1, keepdim=True), torch.ones(2, 4, dtype=torch.bool))
+        batched = sample_forecast(raw, padded - padded[:1, :, -1:].mean(1, keepdim=True), 20, fitted.config, "design")
+    origin = history[:, -1].mean(0)
+    assert np.allclose(batched[:, 0].transpose(1, 2).numpy() + origin, torch_out.samples, atol=1e-3)
+    with pytest.warns(UserWarning, match="quantized design instead"):  # another count: the quantized design
+        assert Predictor(fitted, num_samples=10).sampler == "quantized"
+    with pytest.raises(ValueError, match="fitted design of 10 points"):
+        Predictor(fitted, num_samples=10, sampler="design")
+    with pytest.raises(ValueError, match="it has none"):
+        Predictor(model, num_samples=20, sampler="design")

@@ -19,7 +19,6 @@ from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
 from .files import write_text_atomic
-from .gaussian import SAMPLERS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -176,8 +175,9 @@ def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
 
 def cmd_fit_design(args: argparse.Namespace) -> None:
     from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_calibrated
+    from .data import split_files
     from .evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
-    from .files import check_outputs
+    from .files import OutputError, check_outputs
 
     torch.set_num_threads(args.threads)
     if args.in_place == (args.out is not None):
@@ -185,14 +185,25 @@ def cmd_fit_design(args: argparse.Namespace) -> None:
     root = resolve_data_root(args.data)
     sources = [resolve_checkpoint(name) for name in args.models]
     outs = sources if args.in_place else [Path(args.out) / source.name for source in sources]
-    if not args.in_place:
+    if len({out.resolve() for out in outs}) < len(outs):
+        raise OutputError("two models would write the same file; fit them into separate --out folders")
+    if args.in_place:
+        for source in sources:
+            if source.is_symlink():
+                raise OutputError(f"{source} is a symbolic link; refusing to write through it")
+    else:
         check_outputs(outs, sources, force=args.force)
-    loaded = [load_checkpoint(source) for source in sources]  # every file checked before any fit
-    for source, (model, _) in zip(sources, loaded, strict=True):
+    loaded = [load_checkpoint(source) for source in sources]  # every file and its data checked before any fit
+    for source, (model, blob) in zip(sources, loaded, strict=True):
         config = model.config
         if config.head != "probabilistic" or config.frame != "heading" or config.uncertainty != "positions":
             raise CheckpointError(f"{source}: a sampling design needs a probabilistic heading-frame model of "
                                   "position Gaussians (--variant heading, heading-stgcnn or heading-speed)")
+        split = blob.get("train_config", {}).get("split") if isinstance(blob.get("train_config"), dict) else None
+        if not isinstance(split, str):
+            raise CheckpointError(f"{source}: no train_config.split: which data it was trained on is unknown")
+        for phase in ("train", "val", "test"):
+            split_files(root, split, phase)
     results = {}
     for source, out, (model, blob) in zip(sources, outs, loaded, strict=True):
         config, recipe = model.config, blob["train_config"]
@@ -550,9 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth (None: skip them)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sampling seeds, metrics averaged")
     p.add_argument("--samples", type=POSITIVE_INT, default=20, help="samples per pedestrian (best-of-N)")
-    p.add_argument("--sampler", choices=SAMPLERS, default=None,
-                   help="Monte Carlo, scrambled Sobol, the quantized joint design or a model's fitted design "
-                        "(None: each model's own)")
+    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
+                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own, "
+                        "e.g. a heading model's fitted design)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="PyTorch CPU threads")
     p.add_argument("--strict-frames", action="store_true",
@@ -574,9 +585,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="observe the T_obs frames from this one (and score against the following ones); "
                         "None: the file's last T_obs frames")
     p.add_argument("--samples", type=POSITIVE_INT, default=20, help="sampled futures per pedestrian")
-    p.add_argument("--sampler", choices=SAMPLERS, default=None,
-                   help="Monte Carlo, scrambled Sobol, the quantized joint design or a model's fitted design "
-                        "(None: each model's own)")
+    p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
+                   help="Monte Carlo, scrambled Sobol or the quantized joint design (None: each model's own, "
+                        "e.g. a heading model's fitted design)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--out", default="prediction", help="output prefix: writes PREFIX.csv, PREFIX.json, PREFIX.png")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs (never an input)")

@@ -18,6 +18,7 @@ import torch
 from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
 from .forecast import (
+    effective_sampler,
     heading_frame_offsets,
     heading_of,
     point_forecast,
@@ -62,7 +63,7 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
     model.eval()
     config = model.config
     pred_len = config.pred_len
-    sampler = sampler or config.sampler
+    sampler = effective_sampler(config, num_samples, sampler) if num_samples else (sampler or config.sampler)
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         with torch.inference_mode():
@@ -282,6 +283,8 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
     config = model.config
     if config.frame != "heading" or config.uncertainty != "positions" or config.head != "probabilistic":
         raise ValueError("a sampling design is fitted for probabilistic heading-frame models of position Gaussians")
+    if config.position_scale is not None:
+        raise ValueError("fit the design before recalibrating the covariances (the model has a position_scale)")
     model.eval()
     means, factors, truths = [], [], []
     for indices in batch_order(scenes, batch_size, shuffle=False):

@@ -41,10 +41,12 @@ class EndToEnd(nn.Module):
     added back in float64: UTM-sized coordinates (10⁶ m, float32 spacing 0.5 m) keep their centimetres.
     """
 
-    def __init__(self, model: AttentionalGCNN, checked: bool = False):
+    def __init__(self, model: AttentionalGCNN, checked: bool = False, heading_frame: bool | None = None):
         super().__init__()
         self.model = model
         self.checked = checked
+        # the draws read in each pedestrian's heading frame (the fitted design's coupling); None: the model's own
+        self.heading_frame = model.config.sampler == "design" if heading_frame is None else heading_frame
         self.spread_limit = math.sqrt(COVARIANCE_LIMIT / max(model.config.position_scale or (1.0,)))  # on Σ_t max σ_t
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
@@ -65,7 +67,7 @@ class EndToEnd(nn.Module):
             path = path.double() + origin
             return (path, self._check(positions, path)) if self.checked else path
         # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
-        if self.model.config.sampler == "design":  # the fitted design, read in each pedestrian's heading frame
+        if self.heading_frame and self.model.config.uncertainty == "positions":  # read in each heading frame
             cos, sin = heading_of(local[None], self.model.config)
             offsets = heading_frame_offsets(raw, cos, sin, normal[:, :1])  # (K, T, N, 2)
         elif self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
@@ -116,16 +118,18 @@ def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: lis
     return path
 
 
-def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20) -> Path:
+def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20,
+                heading_frame: bool | None = None) -> Path:
     """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples); ``positions`` and
-    the returned paths are float64 world coordinates, the last output is ``check`` (see ``EndToEnd``)."""
+    the returned paths are float64 world coordinates, the last output is ``check`` (see ``EndToEnd``;
+    ``heading_frame``: how it reads the draws, None: as the model's own sampler does)."""
     config = model.config
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
         args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
         axes = {"positions": {0: "N"}, "normal": {0: "K", 1: "T_normal", 2: "N_normal"}, "path": {0: "N"},
                 "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
-        return _export(EndToEnd(model, checked=True), args, path, ["positions", "normal"],
+        return _export(EndToEnd(model, checked=True, heading_frame=heading_frame), args, path, ["positions", "normal"],
                        ["path", "samples", "raw", "check"], axes)
     axes = {"positions": {0: "N"}, "path": {0: "N"}}
     return _export(EndToEnd(model, checked=True), (positions,), path, ["positions"], ["path", "check"], axes)

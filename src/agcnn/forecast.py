@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
@@ -50,6 +52,24 @@ def position_moments(raw: torch.Tensor, config: ModelConfig) -> tuple[torch.Tens
     return mean, cov
 
 
+def effective_sampler(config: ModelConfig, num_samples: int, sampler: str | None = None) -> str:
+    """The sampler that draws ``num_samples``: ``sampler``, or the model's own (``config.sampler``). A model's
+    fitted design has a fixed number of points: for another count its own sampler becomes the quantized design
+    (with a warning); asking for ``"design"`` explicitly then, or of a model without one, is an error."""
+    chosen = sampler or config.sampler
+    if chosen != "design":
+        return chosen
+    fitted = config.sample_design
+    if fitted is not None and len(fitted) == num_samples:
+        return chosen
+    if sampler == "design" or fitted is None:
+        raise ValueError(f"sampler 'design' needs the model's fitted design of {num_samples} points; it has "
+                         f"{'none' if fitted is None else len(fitted)}")
+    warnings.warn(f"the model's fitted design has {len(fitted)} points: drawing {num_samples} samples from the "
+                  "quantized design instead", stacklevel=2)
+    return "quantized"
+
+
 def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Cosine and sine (B, N) of each pedestrian's heading frame, as the model computes it from its
     observed positions (B, N, T_obs, 2)."""
@@ -77,13 +97,14 @@ def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tenso
 
 
 def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
-                   obs: torch.Tensor | None = None) -> torch.Tensor:
+                   obs: torch.Tensor | None = None, heading_frame: bool = False) -> torch.Tensor:
     """Sampled position offsets (K, ..., T, N, 2) from the last observation, from standard normals (K, ..., T, N, 2):
     each step's own draw for ``uncertainty="steps"`` (AR(1)-mixed over steps by ``step_correlation``, see
     ``gaussian.correlate_steps``), the first step's draw for all steps for ``"positions"`` (read in each
-    pedestrian's heading frame, from ``obs`` (B, N, T_obs, 2), for ``sampler="design"``); a recalibrated
-    model's samples spread √``position_scale`` around the mean path, as its covariances are scaled."""
-    if config.uncertainty == "positions" and config.sampler == "design":
+    pedestrian's heading frame, from ``obs`` (B, N, T_obs, 2), with ``heading_frame``: the fitted design's
+    coupling); a recalibrated model's samples spread √``position_scale`` around the mean path, as its
+    covariances are scaled."""
+    if config.uncertainty == "positions" and heading_frame:
         if obs is None:
             raise ValueError("a model with a fitted design reads its draws in the heading frame: pass obs")
         cos, sin = heading_of(obs, config)
@@ -105,6 +126,6 @@ def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
 def sample_forecast(raw: torch.Tensor, obs: torch.Tensor, num_samples: int, config: ModelConfig,
                     sampler: str = "mc", generator: torch.Generator | None = None) -> torch.Tensor:
     """K sampled futures (K, B, T_pred, N, 2) of the probabilistic head ``raw`` (B, T_pred, N, 5)."""
-    design = None if config.sample_design is None else torch.tensor(config.sample_design)
+    design = torch.tensor(config.sample_design) if sampler == "design" and config.sample_design else None
     normal = standard_normal(num_samples, tuple(raw.shape[:-1]) + (2,), sampler, generator, design)
-    return obs[:, :, -1][:, None] + sample_offsets(raw, config, normal, obs)
+    return obs[:, :, -1][:, None] + sample_offsets(raw, config, normal, obs, heading_frame=sampler == "design")

@@ -134,10 +134,11 @@ def train_and_ship(
     design_fit = None
     if head == "probabilistic" and variant in DESIGN_VARIANTS:
         train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
-        design, design_fit = fit_sample_design(model, train_set)
+        design, fit = fit_sample_design(model, train_set)
         model = with_calibration(model, sampler="design", sample_design=design)
+        design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
         print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE "
-              f"{design_fit['train_bon_ped_ade_before']:.3f} → {design_fit['train_bon_ped_ade_after']:.3f})")
+              f"{fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {

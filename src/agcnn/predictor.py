@@ -34,6 +34,7 @@ import torch
 
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import COVARIANCE_LIMIT, FLOAT64, EndToEnd, OnnxForecaster, export_onnx
+from .forecast import effective_sampler
 from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
 from .graph import sparse_applies
 from .model import AttentionalGCNN
@@ -320,9 +321,10 @@ class Predictor:
         max_gap: float = 1.0,
         noise: str | None = None,
     ):
-        sampler = sampler or model.config.sampler  # None: the model's own (ModelConfig.sampler)
-        if sampler not in SAMPLERS:
+        if sampler is not None and sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
+        # None: the model's own (ModelConfig.sampler); a fitted design of another count: the quantized design
+        sampler = effective_sampler(model.config, num_samples, sampler)
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
         noise = noise or ("numpy" if backend == "onnx" and sampler != "qmc" else "torch")
@@ -343,13 +345,8 @@ class Predictor:
         self._normal_steps = 1 if self.config.uncertainty == "positions" else self.config.pred_len
         self._design = (quantizer(num_samples).double().numpy()
                         if noise == "numpy" and sampler == "quantized" and self.probabilistic else None)
-        if sampler == "design" and self.probabilistic:  # the model's fitted points: their count is fixed
-            fitted = self.config.sample_design
-            if fitted is None or len(fitted) != num_samples:
-                raise ValueError(f"sampler 'design' draws the model's fitted design "
-                                 f"({0 if fitted is None else len(fitted)} points), not {num_samples} samples: "
-                                 "ask for that many or choose sampler 'mc'")
-            self._design = np.asarray(fitted, dtype=np.float64)
+        if sampler == "design" and self.probabilistic:  # the model's fitted points (effective_sampler checked them)
+            self._design = np.asarray(self.config.sample_design, dtype=np.float64)
         self._time_step = time_step if time_step is not None else self.metadata.get("time_step")
         for name, value in (("time_step", self._time_step), ("max_gap", max_gap)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
@@ -358,12 +355,12 @@ class Predictor:
         if self._time_step == 0:
             raise ValueError("time_step must be positive")
         self.max_gap = float(max_gap)
-        self._end_to_end = EndToEnd(self.model, checked=True)
+        self._end_to_end = EndToEnd(self.model, checked=True, heading_frame=sampler == "design")
         self._onnx: OnnxForecaster | None = None
         if backend == "onnx":
             if onnx_path is None:
                 onnx_path = Path(tempfile.mkdtemp(prefix="agcnn-")) / "model.onnx"
-                export_onnx(self.model, onnx_path, num_samples)
+                export_onnx(self.model, onnx_path, num_samples, heading_frame=sampler == "design")
             self._onnx = OnnxForecaster(onnx_path)
         self._state = _Tracks()
 
