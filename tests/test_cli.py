@@ -202,6 +202,9 @@ def test_models_lists_every_shipped_model_with_test_metrics(capsys):
     row = rows["zara1-probabilistic"]
     assert row[1:3] == ["probabilistic", "npa"] and f"{meta['test']['ade']:.2f}/{meta['test']['fde']:.2f}" in row
     assert f"{meta['test']['bon_ped_ade']:.2f}/{meta['test']['bon_ped_fde']:.2f}" in row and "0.4" in row
+    heading, meta = rows["zara1-heading-probabilistic"], load_checkpoint("zara1-heading-probabilistic")[1]
+    assert heading[4:7] == ["positions", "NLL", "design"]  # trained on position NLL, samples its fitted design
+    assert heading[-1] == f"{meta['test']['position_nll']:.2f}"
 
 
 def test_train_on_a_labelled_dataset_folder_keeps_its_frame_rate_and_lengths(tmp_path, capsys):

@@ -155,13 +155,17 @@ def cmd_models(args: argparse.Namespace) -> None:
         config, test = model.config, meta.get("test", {})
         best = (f"{test['bon_ped_ade']:.2f}/{test['bon_ped_fde']:.2f}" if "bon_ped_ade" in test else "–")
         nll = f"{test['nll']:.2f}" if "nll" in test else "–"
-        loss = meta.get("train_config", {}).get("nll_on", "steps") + " NLL" if config.head == "probabilistic" else "L_cde"
+        position_nll = f"{test['position_nll']:.2f}" if "position_nll" in test else "–"
+        # a head of position Gaussians is trained on their NLL, whatever train_config.nll_on says
+        target = "positions" if config.uncertainty == "positions" else meta.get("train_config", {}).get("nll_on", "steps")
+        loss = f"{target} NLL" if config.head == "probabilistic" else "L_cde"
         rows.append([path.stem, config.head, config.graph_kernel, "equivariant" if config.equivariant else "mixing",
-                     loss, f"{config.step_correlation:g}", _cell(meta.get("time_step")), str(count_parameters(model)),
-                     f"{test['ade']:.2f}/{test['fde']:.2f}" if "ade" in test else "–", best, nll])
+                     loss, config.sampler if config.head == "probabilistic" else "–", f"{config.step_correlation:g}",
+                     _cell(meta.get("time_step")), str(count_parameters(model)),
+                     f"{test['ade']:.2f}/{test['fde']:.2f}" if "ade" in test else "–", best, nll, position_nll])
     print(f"shipped models in {PRETRAINED_DIR} (test split = the model's split; ADE/FDE in m)")
-    _print_table(["model", "head", "graph", "TXP", "loss on", "step corr", "time step s", "params",
-                  "test ADE/FDE", "best-of-20 ADE/FDE", "test NLL"], rows)
+    _print_table(["model", "head", "graph", "TXP", "loss on", "sampler", "step corr", "time step s", "params",
+                  "test ADE/FDE", "best-of-20 ADE/FDE", "test step NLL", "test position NLL"], rows)
 
 
 def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
