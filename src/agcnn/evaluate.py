@@ -292,9 +292,10 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
         with torch.inference_mode():
             raw = run_network(model, batch.obs, batch.mask)
             cos, sin = heading_of(batch.obs, config)
-            mean = position_gaussians(raw).mean  # (B, T, N, 2) offsets from the last observation
-            basis = torch.eye(2).view(2, 1, 1, 1, 2)  # z = (1, 0) and (0, 1): the columns of R Lₕ
-            columns = heading_frame_offsets(raw, cos[:, None], sin[:, None], basis.expand(2, *raw.shape[:-1], 2)) - mean
+            gaussians = position_gaussians(raw)
+            mean = gaussians.mean  # (B, T, N, 2) offsets from the last observation
+            basis = torch.eye(2).view(2, 1, 1, 1, 2).expand(2, *raw.shape[:-1], 2)  # z = (1, 0), (0, 1)
+            columns = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], basis) - mean  # of R Lₕ
         mask = batch.mask
         means.append(mean.transpose(1, 2)[mask])  # (P, T, 2)
         factors.append(columns.permute(1, 3, 2, 4, 0)[mask])  # (P, T, 2, 2): world offset = factor @ z

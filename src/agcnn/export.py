@@ -69,7 +69,7 @@ class EndToEnd(nn.Module):
         # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
         if self.heading_frame and self.model.config.uncertainty == "positions":  # read in each heading frame
             cos, sin = heading_of(local[None], self.model.config)
-            offsets = heading_frame_offsets(raw, cos, sin, normal[:, :1])  # (K, T, N, 2)
+            offsets = heading_frame_offsets(position_gaussians(raw), cos, sin, normal[:, :1])  # (K, T, N, 2)
         elif self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
             offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
         else:

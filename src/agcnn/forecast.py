@@ -77,12 +77,13 @@ def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, to
     return heading(observed_velocity(nodes, config.velocity_estimate))
 
 
-def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-    """Position offsets μ + R Lₕ z (K, ..., T, N, 2) of a head of position Gaussians ``raw`` (..., T, N, 5): the
-    draws ``normal`` (K, ..., T, N, 2) read in each pedestrian's heading frame (Lₕ: the Cholesky factor of the
-    covariance in that frame, R: its rotation to the world; ``cos``/``sin`` broadcast against raw[..., 0]).
-    The same Gaussian as μ + L z for isotropic draws; for a fixed design, z = (1, 0) is a move along the heading."""
-    gaussians = position_gaussians(raw)
+def heading_frame_offsets(gaussians: StepGaussians, cos: torch.Tensor, sin: torch.Tensor,
+                          normal: torch.Tensor) -> torch.Tensor:
+    """Position offsets μ + R Lₕ z (K, ..., T, N, 2) of position Gaussians (``position_gaussians``, (..., T, N)):
+    the draws ``normal`` (K, ..., T, N, 2) read in each pedestrian's heading frame (Lₕ: the Cholesky factor of
+    the covariance in that frame, R: its rotation to the world; ``cos``/``sin`` broadcast against the means'
+    (..., T, N)). ``gaussians.transform`` with the heading frame's square root: the same Gaussian for isotropic
+    draws; for a fixed design, z = (1, 0) is a move along the heading."""
     cov = gaussians.covariance()
     a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
     along = cos * cos * a + 2 * cos * sin * b + sin * sin * d  # Rᵀ Σ R
@@ -104,15 +105,16 @@ def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
     pedestrian's heading frame, from ``obs`` (B, N, T_obs, 2), with ``heading_frame``: the fitted design's
     coupling); a recalibrated model's samples spread √``position_scale`` around the mean path, as its
     covariances are scaled."""
-    if config.uncertainty == "positions" and heading_frame:
-        if obs is None:
-            raise ValueError("a model with a fitted design reads its draws in the heading frame: pass obs")
-        cos, sin = heading_of(obs, config)
-        mean = position_gaussians(raw).mean
-        offsets = heading_frame_offsets(raw, cos[:, None], sin[:, None], normal[..., :1, :, :].expand_as(normal))
-    elif config.uncertainty == "positions":
-        gaussians = position_gaussians(raw)
-        mean, offsets = gaussians.mean, gaussians.transform(normal[..., :1, :, :].expand_as(normal))
+    if config.uncertainty == "positions":
+        gaussians, first = position_gaussians(raw), normal[..., :1, :, :].expand_as(normal)
+        mean = gaussians.mean
+        if heading_frame:
+            if obs is None:
+                raise ValueError("a model with a fitted design reads its draws in the heading frame: pass obs")
+            cos, sin = heading_of(obs, config)
+            offsets = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], first)
+        else:
+            offsets = gaussians.transform(first)
     else:
         gaussians = StepGaussians.from_raw(raw)
         mean = gaussians.mean.cumsum(dim=-3)
