@@ -12,7 +12,7 @@ ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 HEADING_ALPHAS = --alpha 0.25 0.5 1.0 --alpha-epochs 10
 SEED_MODELS = results/seed-models
 
-.PHONY: setup demo test lint table benchmark pretrained heading seeds designs on-vehicle on-vehicle-cross report labelling labelling-images
+.PHONY: setup demo test lint table benchmark pretrained heading seeds designs tails on-vehicle on-vehicle-cross report labelling labelling-images
 
 # TrackEval (HOTA in experiment labelling) goes in without its declared dependencies: they ask for
 # opencv-python, which clashes with opencv-python-headless; its HOTA code needs numpy and scipy only
@@ -67,6 +67,12 @@ designs: setup     ## refit the heading models' sampling designs on their traini
 		src/agcnn/pretrained/*-heading-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-probabilistic.pt
 	$(BIN)/agcnn fit-design --data $(DATA) --in-place --json results/sample_design_stgcnn.json \
 		src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
+
+tails: setup       ## refit the heavy position tail of the heading and equivariant models on their training splits, in place
+	$(BIN)/agcnn fit-tail --data $(DATA) --in-place --json results/position_tail.json \
+		src/agcnn/pretrained/*-heading-probabilistic.pt src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt \
+		src/agcnn/pretrained/*-equivariant-probabilistic.pt src/agcnn/pretrained/*-equivariant-probabilistic-position-nll.pt \
+		$(SEED_MODELS)/seed*/*-heading-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json

@@ -296,3 +296,39 @@ def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, cap
     link.symlink_to(source)
     assert main(["fit-design", str(link), "--data", str(tmp_path / "data"), "--in-place"]) == 2
     assert "symbolic link" in _one_error_line(capsys, "fit-design")
+
+
+def test_fit_tail_writes_a_tailed_model_and_refuses_what_has_no_density(tmp_path, capsys):
+    from conftest import write_rows
+
+    from agcnn.checkpoint import load_checkpoint, save_atomic
+    from agcnn.model import AttentionalGCNN, ModelConfig
+
+    rows = [(f * 10, p, 0.4 * f * (1 + 0.1 * p), 0.5 * p + 0.02 * (f % 3)) for f in range(30) for p in range(4)]
+    for phase in ("train", "val", "test"):
+        write_rows(tmp_path / "data" / "s" / phase / "a.txt", rows)
+    model = AttentionalGCNN(ModelConfig(equivariant=True)).eval()
+    source = tmp_path / "s-equivariant-probabilistic.pt"
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict(),
+                 "train_config": {"split": "s", "min_peds": 2}}, source)
+    argv = ["fit-tail", str(source), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+            "--json", str(tmp_path / "tail.json")]
+    assert main(argv) == 0
+    fitted, blob = load_checkpoint(tmp_path / "out" / source.name)
+    weight, scale = fitted.config.position_tail
+    assert 0 < weight < 1 < scale and blob["tail_fit"]["tail"] == [weight, scale]
+    record = json.loads((tmp_path / "tail.json").read_text())["models"][str(tmp_path / "out" / source.name)]
+    assert record["tail"] == [weight, scale] and record["split"] == "s"
+    assert set(record["val_tail"]) == {"position_nll", "coverage_2sigma_worst_gap"}
+    # the files of the three phases are the same here: the test result stored is the tailed model's
+    assert blob["test"]["position_nll"] == pytest.approx(record["val_tail"]["position_nll"])
+    assert blob["test"]["position_nll"] != pytest.approx(record["val_gaussian"]["position_nll"])
+    assert load_checkpoint(source)[0].config.position_tail is None  # --out leaves the source alone
+    capsys.readouterr()
+    assert main(argv) == 2 and "exists; pass --force" in _one_error_line(capsys, "fit-tail")
+    deterministic = tmp_path / "s-deterministic.pt"
+    det = AttentionalGCNN(ModelConfig(head="deterministic")).eval()
+    save_atomic({"model_config": det.config.to_dict(), "model": det.state_dict(),
+                 "train_config": {"split": "s"}}, deterministic)
+    assert main(["fit-tail", str(deterministic), "--data", str(tmp_path / "data"), "--in-place"]) == 2
+    assert f"{deterministic}: a position tail needs a probabilistic model" in _one_error_line(capsys, "fit-tail")

@@ -140,7 +140,7 @@ def test_calibrated_checkpoint_round_trip(tmp_path):
     loaded, meta = load_checkpoint(tmp_path / "recalibrated.pt")
     assert loaded.config.position_scale == scale and loaded.config.step_correlation == 0.8 and meta["epoch"] == 7
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
-    with pytest.raises(ValueError, match="only step_correlation, position_scale, sampler, sample_design are"):
+    with pytest.raises(ValueError, match="only step_correlation, position_scale, sampler, sample_design, position_tail are"):
         with_calibration(model, head="deterministic")
 
 

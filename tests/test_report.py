@@ -6,7 +6,7 @@ from conftest import REPO
 
 from agcnn.report import format_table, update_readme
 
-SECTIONS = ("table1", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy",
+SECTIONS = ("table1", "tail", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy",
             "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds", "scaling", "labelling", "design")
 
 
@@ -84,3 +84,19 @@ def test_design_table_averages_splits_per_seed_and_gives_the_change():
     assert rows[0].startswith("| `heading-probabilistic`, training seed0 (2 splits) |")
     assert "0.300/0.300 → 0.200/0.200 (-33.3 %)" in rows[0]  # means over the splits, then ADE + FDE's change
     assert "1.000/1.000 → 1.100/1.100 (+10.0 %)" in rows[1] and "seed1 (1 splits)" in rows[1]
+
+
+def test_tail_table_averages_nll_and_keeps_the_worst_coverage_gap_with_its_sign():
+    from agcnn.report import format_tail
+
+    def record(tail, nll, gap, tail_nll, tail_gap) -> dict:
+        return {"tail": tail, "val_gaussian": {"position_nll": nll, "coverage_2sigma_worst_gap": gap},
+                "val_tail": {"position_nll": tail_nll, "coverage_2sigma_worst_gap": tail_gap}}
+
+    fit = {"models": {"p/eth-heading-probabilistic.pt": record([0.03, 3.4], 0.2, 3.6, 0.0, 4.6),
+                      "p/zara1-heading-probabilistic.pt": record([0.04, 3.1], 0.4, -5.0, 0.2, 1.0),
+                      "r/seed1/eth-heading-probabilistic.pt": record([0.05, 2.5], 1.0, 1.0, 0.5, -2.0)}}
+    rows = format_tail(fit).splitlines()[2:]
+    assert rows[0] == "| `heading-probabilistic`, training seed0 (2 splits) | 0.030–0.040 | 3.10–3.40 | " \
+                      "0.300 → 0.100 | -5.0 → +4.6 |"
+    assert rows[1].startswith("| `heading-probabilistic`, training seed1 (1 splits) | 0.050–0.050 |")

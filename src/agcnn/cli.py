@@ -9,6 +9,7 @@ import math
 import os
 import sys
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
@@ -19,6 +20,7 @@ from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
 from .files import write_text_atomic
+from .model import ModelConfig
 
 
 class _Parser(argparse.ArgumentParser):
@@ -177,10 +179,13 @@ def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
         print(f"{path}: {DIGEST_KEY} {blob[DIGEST_KEY][:16]}…, time_step {_cell(blob.get('time_step'))}")
 
 
-def cmd_fit_design(args: argparse.Namespace) -> None:
-    from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_calibrated
+def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], str | None],
+                     fit: Callable[..., tuple[dict, str]]) -> None:
+    """A post-training fit (network frozen) of every checkpoint in ``args.models`` on its own split: every file,
+    its ``train_config.split`` and its data are checked before the first fit (``accepts`` names what a model
+    lacks, None: it qualifies); ``fit(model, load)`` returns the record and a line to print, and writes the file."""
+    from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
     from .data import split_files
-    from .evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
     from .files import OutputError, check_outputs
 
     torch.set_num_threads(args.threads)
@@ -199,10 +204,9 @@ def cmd_fit_design(args: argparse.Namespace) -> None:
         check_outputs(outs, sources, force=args.force)
     loaded = [load_checkpoint(source) for source in sources]  # every file and its data checked before any fit
     for source, (model, blob) in zip(sources, loaded, strict=True):
-        config = model.config
-        if config.head != "probabilistic" or config.frame != "heading" or config.uncertainty != "positions":
-            raise CheckpointError(f"{source}: a sampling design needs a probabilistic heading-frame model of "
-                                  "position Gaussians (--variant heading, heading-stgcnn or heading-speed)")
+        lacks = accepts(model.config)
+        if lacks is not None:
+            raise CheckpointError(f"{source}: {lacks}")
         split = blob.get("train_config", {}).get("split") if isinstance(blob.get("train_config"), dict) else None
         if not isinstance(split, str):
             raise CheckpointError(f"{source}: no train_config.split: which data it was trained on is unknown")
@@ -211,24 +215,67 @@ def cmd_fit_design(args: argparse.Namespace) -> None:
     results = {}
     for source, out, (model, blob) in zip(sources, outs, loaded, strict=True):
         config, recipe = model.config, blob["train_config"]
-        split = recipe["split"]
 
         def load(phase: str, config=config, recipe=recipe):  # the model's own split, windows and scene filter
             return load_split(root, recipe["split"], phase, config.obs_len, config.pred_len, recipe.get("min_peds", 2))
 
+        record, line = fit(model, load, source, out)
+        results[str(out)] = {"split": recipe["split"], **record}
+        print(f"{out}: {line}", flush=True)
+    if args.json:
+        _write_json({"models": results}, Path(args.json))
+
+
+def cmd_fit_design(args: argparse.Namespace) -> None:
+    from .checkpoint import save_calibrated
+    from .evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
+
+    def accepts(config: ModelConfig) -> str | None:
+        if config.head == "probabilistic" and config.frame == "heading" and config.uncertainty == "positions":
+            return None
+        return ("a sampling design needs a probabilistic heading-frame model of position Gaussians "
+                "(--variant heading, heading-stgcnn or heading-speed)")
+
+    def fit(model, load, source, out):
         base = with_calibration(model, sampler="quantized", sample_design=None)  # refits never build on a fit
-        design, fit = fit_sample_design(base, load("train"), seed=args.seed)
+        design, record = fit_sample_design(base, load("train"), seed=args.seed)
         fitted = with_calibration(base, sampler="design", sample_design=design)
         val, keys = load("val"), ("bon_ped_ade", "bon_ped_fde", "bon_scene_ade", "bon_scene_fde")
         before, after = (evaluate(network_forecaster(m), val, seeds=(0, 1, 2)) for m in (base, fitted))
-        record = {"fit": fit, "val_quantized": {k: before[k] for k in keys}, "val_design": {k: after[k] for k in keys}}
+        record = {"fit": record, "val_quantized": {k: before[k] for k in keys}, "val_design": {k: after[k] for k in keys}}
         save_calibrated(fitted, source, out, design_fit=record, test=evaluate(network_forecaster(fitted), load("test")))
-        results[str(out)] = {"split": split, **record}
-        print(f"{out}: validation best of 20 per pedestrian {before['bon_ped_ade']:.3f}/{before['bon_ped_fde']:.3f} "
-              f"→ {after['bon_ped_ade']:.3f}/{after['bon_ped_fde']:.3f}, per scene {before['bon_scene_ade']:.3f}/"
-              f"{before['bon_scene_fde']:.3f} → {after['bon_scene_ade']:.3f}/{after['bon_scene_fde']:.3f}", flush=True)
-    if args.json:
-        _write_json({"models": results}, Path(args.json))
+        return record, (f"validation best of 20 per pedestrian {before['bon_ped_ade']:.3f}/{before['bon_ped_fde']:.3f} "
+                        f"→ {after['bon_ped_ade']:.3f}/{after['bon_ped_fde']:.3f}, per scene {before['bon_scene_ade']:.3f}/"
+                        f"{before['bon_scene_fde']:.3f} → {after['bon_scene_ade']:.3f}/{after['bon_scene_fde']:.3f}")
+
+    _fit_checkpoints(args, accepts, fit)
+
+
+def cmd_fit_tail(args: argparse.Namespace) -> None:
+    from .checkpoint import save_calibrated
+    from .evaluate import evaluate, fit_position_tail, network_forecaster, tail_summary, with_calibration
+
+    def accepts(config: ModelConfig) -> str | None:
+        if config.head != "probabilistic":
+            return "a position tail needs a probabilistic model"
+        if config.position_scale is not None:
+            return "the model is recalibrated (position_scale): fit the tail on its Gaussians before that"
+        return None
+
+    def fit(model, load, source, out):
+        base = with_calibration(model, position_tail=None)  # refits never build on a fit
+        tail, record = fit_position_tail(base, load("train"), seed=args.seed)
+        fitted = with_calibration(base, position_tail=tail)
+        val = load("val")
+        before, after = (tail_summary(evaluate(network_forecaster(m, num_samples=0), val, seeds=(0,)))
+                         for m in (base, fitted))
+        record = {"tail": list(tail), "fit": record, "val_gaussian": before, "val_tail": after}
+        save_calibrated(fitted, source, out, tail_fit=record, test=evaluate(network_forecaster(fitted), load("test")))
+        return record, (f"tail weight {tail[0]:.3f}, scale {tail[1]:.2f}; validation position NLL "
+                        f"{before['position_nll']:.3f} → {after['position_nll']:.3f}, worst 2σ-region coverage "
+                        f"{before['coverage_2sigma_worst_gap']:+.1f} → {after['coverage_2sigma_worst_gap']:+.1f} points")
+
+    _fit_checkpoints(args, accepts, fit)
 
 
 def cmd_download(args: argparse.Namespace) -> None:
@@ -490,6 +537,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write every fit and its validation numbers here")
     p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
     p.set_defaults(func=cmd_fit_design)
+
+    p = sub.add_parser("fit-tail", help="fit a probabilistic model's heavy position tail on its training split "
+                                        "(network frozen); reports validation NLL and coverage before and after")
+    _add_data(p)
+    p.add_argument("models", nargs="+", metavar="MODEL", help="checkpoint files or shipped model names")
+    p.add_argument("--out", help="write the fitted checkpoints into this folder (same file names)")
+    p.add_argument("--in-place", action="store_true", help="rewrite the given checkpoints instead (files you trust)")
+    p.add_argument("--force", action="store_true", help="with --out: overwrite existing files")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
+    p.add_argument("--json", help="write every fit and its validation numbers here")
+    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
+    p.set_defaults(func=cmd_fit_tail)
 
     p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")
     p.add_argument("--out", default="data/eth_ucy", help="folder for <split>/{train,val,test}/*.txt")

@@ -8,6 +8,7 @@ several sampling seeds and reported as mean and standard deviation.
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -30,11 +31,14 @@ from .forecast import (
 from .gaussian import (
     StepGaussians,
     gaussian_nll,
+    log_det_and_mahalanobis,
     mahalanobis_squared,
     position_covariance,
     position_nll,
     quantizer,
     region_probability,
+    region_radius2,
+    tail_mixture_nll,
 )
 from .metrics import MetricSums, ade_fde, best_of_n_per_pedestrian, best_of_n_per_scene
 from .model import AttentionalGCNN
@@ -47,6 +51,14 @@ class Forecast:
     nll: torch.Tensor | None = None  # (B, T, N), displacement NLL of the truth
     position_nll: torch.Tensor | None = None  # (B, T, N), NLL of the true position
     position_cov: torch.Tensor | None = None  # (B, T, N, 2, 2), covariance of ``point`` (probabilistic head)
+    # squared Mahalanobis radii (under position_cov) of the regions that hold the 1σ and 2σ shares (39.3 %,
+    # 86.5 %) of the forecast's density: (1, 4) for Gaussians, wider with a fitted tail (``ModelConfig.position_tail``)
+    region_radius2: tuple[float, float] = (1.0, 4.0)
+
+
+def region_radii2(tail: tuple[float, float] | None) -> tuple[float, float]:
+    """``Forecast.region_radius2`` of a density with the fitted ``tail`` (None: Gaussian)."""
+    return region_radius2(region_probability(1.0), tail), region_radius2(region_probability(2.0), tail)
 
 
 Forecaster = Callable[[Batch, torch.Generator], Forecast]
@@ -58,12 +70,14 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
     ``num_samples=0`` skips sampling (validation during training); ``sampler`` None: the model's own
     (``ModelConfig.sampler``). The model's ``position_scale`` (post-hoc recalibration, see
     ``coverage_scales``) multiplies the position covariances, and its square root the samples'
-    deviations from the μ path. The step NLL exists only for a head of step Gaussians.
+    deviations from the μ path. The step NLL exists only for a head of step Gaussians; a fitted
+    ``position_tail`` makes the position NLL and the coverage regions the mixture's.
     """
     model.eval()
     config = model.config
     pred_len = config.pred_len
     sampler = effective_sampler(config, num_samples, sampler) if num_samples else (sampler or config.sampler)
+    tail, radii = config.position_tail, region_radii2(config.position_tail)
 
     def forecast(batch: Batch, generator: torch.Generator) -> Forecast:
         with torch.inference_mode():
@@ -75,8 +89,10 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             truth_steps = torch.diff(batch.positions[:, :, -pred_len - 1 :], dim=2).transpose(1, 2)
             mean, position_cov = position_moments(raw, config)
             step_nll = StepGaussians.from_raw(raw).nll(truth_steps) if config.uncertainty == "steps" else None
+            residual = truth_steps.cumsum(dim=1) - mean
+            nll = gaussian_nll(residual, position_cov) if tail is None else tail_mixture_nll(residual, position_cov, tail)
             return Forecast(point=point, samples=samples, nll=step_nll, position_cov=position_cov,
-                            position_nll=gaussian_nll(truth_steps.cumsum(dim=1) - mean, position_cov))
+                            position_nll=nll, region_radius2=radii)
 
     return forecast
 
@@ -155,8 +171,8 @@ def _one_pass(forecaster: Forecaster, scenes: SceneSet, seed: int, batch_size: i
             sums.add_total("position_nll", (out.position_nll * mask[:, None, :]).sum())
         if out.position_cov is not None and out.point is not None:
             maha2 = mahalanobis_squared(truth - out.point, out.position_cov)  # (B, T, N)
-            for k in (1, 2):
-                covered = ((maha2 <= k * k) & mask[:, None, :]).sum(dim=(0, 2))  # (T,) real pedestrians inside
+            for k, radius2 in zip((1, 2), out.region_radius2, strict=True):
+                covered = ((maha2 <= radius2) & mask[:, None, :]).sum(dim=(0, 2))  # (T,) real pedestrians inside
                 for step, count in enumerate(covered.tolist(), start=1):
                     sums.add_total(f"coverage_{k}sigma@{step}", count)
     return sums.summary()
@@ -206,20 +222,23 @@ def permutation_sensitivity(model: AttentionalGCNN, scenes: SceneSet, permutatio
 
 
 def _position_mahalanobis(forecaster: Forecaster, scenes: SceneSet, batch_size: int = 256,
-                          seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+                          seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float]]:
     """Squared Mahalanobis distance of every true position under the forecast's position Gaussian,
-    (pedestrian windows, T_pred), and the index of each row's pedestrian in ``scenes``."""
+    (pedestrian windows, T_pred), the index of each row's pedestrian in ``scenes`` and the forecast's
+    ``region_radius2``."""
     values: list[torch.Tensor] = []
     rows: list[torch.Tensor] = []
+    radii = (1.0, 4.0)
     for indices in batch_order(scenes, batch_size, shuffle=False):
         batch = make_batch(scenes, indices)
         out = forecaster(batch, torch.Generator().manual_seed(seed))
         if out.point is None or out.position_cov is None:
             raise ValueError("coverage needs a forecaster with a point forecast and position covariances")
         maha2 = mahalanobis_squared(batch.future.transpose(1, 2) - out.point, out.position_cov)  # (B, T, N)
+        radii = out.region_radius2
         values.append(maha2.transpose(1, 2)[batch.mask])  # real pedestrians, scene by scene
         rows.extend(torch.arange(int(scenes.starts[i]), int(scenes.starts[i + 1])) for i in indices.tolist())
-    return torch.cat(values), torch.cat(rows)
+    return torch.cat(values), torch.cat(rows), radii
 
 
 def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, sigmas: float = 2.0,
@@ -228,7 +247,7 @@ def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, sigmas: float = 2.
     region covers its nominal share of ``scenes`` (fit on validation data, applied to test: post-hoc
     recalibration)."""
     unscaled = with_calibration(model, position_scale=None)
-    maha2, _ = _position_mahalanobis(network_forecaster(unscaled, num_samples=0), scenes, batch_size)
+    maha2, _, _ = _position_mahalanobis(network_forecaster(unscaled, num_samples=0), scenes, batch_size)
     return torch.quantile(maha2, region_probability(sigmas), dim=0) / sigmas**2
 
 
@@ -240,8 +259,8 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
     (source file, pedestrian id) are resampled, not windows: with few tracks the
     intervals say how far a measured coverage can be trusted.
     """
-    maha2, rows = _position_mahalanobis(forecaster, scenes, batch_size, seed)
-    hits = (maha2[..., None] <= torch.tensor([1.0, 4.0])).numpy()  # (windows, T, 2): inside 1σ, 2σ
+    maha2, rows, radii = _position_mahalanobis(forecaster, scenes, batch_size, seed)
+    hits = (maha2[..., None] <= torch.tensor(radii)).numpy()  # (windows, T, 2): inside the 1σ, 2σ regions
     row_index = rows.numpy()
     scene_of_row = np.searchsorted(scenes.starts.numpy(), row_index, side="right") - 1
     file_index = np.unique(np.asarray(scenes.scene_files), return_inverse=True)[1][scene_of_row]
@@ -258,13 +277,13 @@ def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int 
             for t in range(hits.shape[1]) for i, k in enumerate((1, 2))}
 
 
-CALIBRATION = ("step_correlation", "position_scale", "sampler", "sample_design")
+CALIBRATION = ("step_correlation", "position_scale", "sampler", "sample_design", "position_tail")
 
 
 def with_calibration(model: AttentionalGCNN, **changes) -> AttentionalGCNN:
-    """The same trained network with other ``step_correlation`` / ``position_scale`` / ``sampler`` and
-    ``sample_design`` (eval mode): how its Gaussians combine into positions and how they are drawn, not its
-    weights."""
+    """The same trained network with other ``step_correlation`` / ``position_scale`` / ``sampler``,
+    ``sample_design`` and ``position_tail`` (eval mode): how its Gaussians combine into positions, how they
+    are drawn and how heavy their tails are, not its weights."""
     if not set(changes) <= set(CALIBRATION):
         raise ValueError(f"only {', '.join(CALIBRATION)} are calibration, got {sorted(changes)}")
     copy = AttentionalGCNN(replace(model.config, **changes))
@@ -321,6 +340,64 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
     design = tuple((float(x), float(y)) for x, y in points.detach().tolist())
     return design, {"train_bon_ped_ade_before": before, "train_bon_ped_ade_after": after, "steps": steps,
                     "pedestrians": len(mean), "seed": seed}
+
+
+def fit_position_tail(model: AttentionalGCNN, scenes: SceneSet, steps: int = 300, lr: float = 0.05,
+                      pedestrians: int = 12000, seed: int = 0, batch_size: int = 512
+                      ) -> tuple[tuple[float, float], dict]:
+    """The heavy tail (ε, k) of ``ModelConfig.position_tail`` fitted to ``scenes`` (the training split) by maximum
+    likelihood of the true positions under (1 − ε) N(μ, Σ) + ε N(μ, k² Σ), the model's position Gaussians frozen:
+    full-batch Adam on (logit ε, log(k − 1)) from ε = 0.05, k = 3, over a seeded sample of ``pedestrians``
+    pedestrian windows. Reproducible. Returns the tail and the fit's mean position NLL per step before (the
+    Gaussians alone) and after."""
+    config = model.config
+    if config.head != "probabilistic":
+        raise ValueError("a position tail is fitted for a probabilistic head")
+    if config.position_scale is not None:
+        raise ValueError("fit the tail before recalibrating the covariances (the model has a position_scale)")
+    model.eval()
+    log_dets, mahalanobis = [], []
+    for indices in batch_order(scenes, batch_size, shuffle=False):
+        batch = make_batch(scenes, indices)
+        with torch.inference_mode():
+            mean, cov = position_moments(run_network(model, batch.obs, batch.mask), config)
+            residual = (batch.future - batch.obs[:, :, -1:]).transpose(1, 2) - mean  # (B, T, N, 2)
+            log_det, maha2 = log_det_and_mahalanobis(residual, cov)
+        log_dets.append(log_det.transpose(1, 2)[batch.mask])  # (P, T)
+        mahalanobis.append(maha2.transpose(1, 2)[batch.mask])
+    log_det, maha2 = torch.cat(log_dets), torch.cat(mahalanobis)
+    chosen = torch.randperm(len(log_det), generator=torch.Generator().manual_seed(seed))[:pedestrians]
+    log_det, maha2 = log_det[chosen], maha2[chosen]
+    constant = float((math.log(2 * math.pi) + 0.5 * log_det).mean())
+
+    def nll(logit_weight: torch.Tensor, log_excess: torch.Tensor) -> torch.Tensor:
+        weight, scale = torch.sigmoid(logit_weight), 1.0 + log_excess.exp()
+        core = torch.log1p(-weight) - 0.5 * maha2
+        wide = weight.log() - 2 * scale.log() - 0.5 * maha2 / scale**2
+        return constant - torch.logaddexp(core, wide).mean()
+
+    start = torch.tensor([np.log(0.05 / 0.95), np.log(2.0)], dtype=torch.float64)
+    parameters = start.clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([parameters], lr=lr)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        nll(*parameters).backward()
+        optimizer.step()
+    logit_weight, log_excess = parameters.detach().tolist()
+    tail = (float(1 / (1 + np.exp(-logit_weight))), float(1 + np.exp(log_excess)))
+    before = constant + 0.5 * float(maha2.mean())
+    with torch.no_grad():
+        after = float(nll(*parameters.detach()))
+    return tail, {"train_position_nll_before": before, "train_position_nll_after": after, "steps": steps,
+                  "pedestrians": len(log_det), "seed": seed}
+
+
+def tail_summary(metrics: dict[str, float]) -> dict[str, float]:
+    """What a fitted tail is judged by: the position NLL and the per-step 2σ-region coverage's largest
+    departure from its nominal 86.5 % (signed, percentage points)."""
+    nominal = region_probability(2.0)
+    gaps = [100 * (v - nominal) for k, v in metrics.items() if k.startswith("coverage_2sigma@")]
+    return {"position_nll": metrics["position_nll"], "coverage_2sigma_worst_gap": max(gaps, key=abs)}
 
 
 CORRELATION_GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)

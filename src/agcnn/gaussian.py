@@ -143,6 +143,11 @@ def _scaled_terms(residual: torch.Tensor, cov: torch.Tensor,
     return det.log() + 2 * trace.log(), mahalanobis
 
 
+def log_det_and_mahalanobis(residual: torch.Tensor, cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log det Σ, rᵀ Σ⁻¹ r) in float64 (see ``_scaled_terms``): the two terms of every Gaussian log-density."""
+    return _scaled_terms(residual, cov)
+
+
 def mahalanobis_squared(residual: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
     """r^T Σ^-1 r for residuals (..., 2) and covariances (..., 2, 2)."""
     return _scaled_terms(residual, cov)[1].to(residual.dtype)
@@ -153,6 +158,34 @@ def gaussian_nll(residual: torch.Tensor, cov: torch.Tensor, log_det_floor: torch
     float64 on the trace-normalised covariance (see ``_scaled_terms``), returned in the residuals' dtype."""
     log_det, mahalanobis = _scaled_terms(residual, cov, log_det_floor)
     return (_LOG_2PI + 0.5 * log_det + 0.5 * mahalanobis).to(residual.dtype)
+
+
+def tail_mixture_nll(residual: torch.Tensor, cov: torch.Tensor, tail: tuple[float, float]) -> torch.Tensor:
+    """NLL of (..., 2) residuals under the scale mixture (1 − ε) N(0, Σ) + ε N(0, k² Σ), ``tail`` = (ε, k): a
+    Gaussian core and a heavy tail of the same shape (``ModelConfig.position_tail``), in float64 as
+    ``gaussian_nll``, returned in the residuals' dtype."""
+    weight, scale = tail
+    log_det, mahalanobis = _scaled_terms(residual, cov)
+    core = math.log1p(-weight) - 0.5 * mahalanobis
+    wide = math.log(weight) - 2 * math.log(scale) - 0.5 * mahalanobis / scale**2
+    return (_LOG_2PI + 0.5 * log_det - torch.logaddexp(core, wide)).to(residual.dtype)
+
+
+def region_radius2(probability: float, tail: tuple[float, float] | None = None) -> float:
+    """Squared Mahalanobis radius (under Σ) of the region that holds ``probability`` of N(0, Σ), or of the
+    ``tail`` mixture of ``tail_mixture_nll``: 4 for a Gaussian's 86.5 %, more with a tail. The radial CDF
+    1 − exp(−r²/2) (per component) is inverted by bisection."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"a region holds a probability in (0, 1), got {probability!r}")
+    if tail is None:
+        return -2.0 * math.log1p(-probability)
+    weight, scale = tail
+    low, high = 0.0, -2.0 * math.log1p(-probability) * scale**2  # the wide component alone reaches it there
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        held = (1 - weight) * -math.expm1(-middle / 2) + weight * -math.expm1(-middle / (2 * scale**2))
+        low, high = (middle, high) if held < probability else (low, middle)
+    return 0.5 * (low + high)
 
 
 def position_nll(gaussians: StepGaussians, offsets: torch.Tensor, cov: torch.Tensor | None = None) -> torch.Tensor:

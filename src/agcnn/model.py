@@ -74,6 +74,10 @@ class ModelConfig:
     # (evaluate.fit_sample_design), read in each pedestrian's own heading frame (frame "heading", uncertainty
     # "positions" only); sample k is the same manoeuvre for every pedestrian of a scene. Not a weight
     sample_design: tuple[tuple[float, float], ...] | None = None
+    # probabilistic head: (weight ε, scale k) of a heavy tail fitted after training on the training split
+    # (evaluate.fit_position_tail): each position's density is (1 − ε) N(μ, Σ) + ε N(μ, k² Σ), its probability
+    # regions (coverage) the mixture's; μ, Σ and the samples are unchanged. None: the Gaussian alone. Not a weight
+    position_tail: tuple[float, float] | None = None
 
     def __post_init__(self):
         for name, choices in (("head", HEADS), ("layout", LAYOUTS), ("frame", FRAMES),
@@ -107,6 +111,16 @@ class ModelConfig:
             if self.frame != "heading" or self.uncertainty != "positions":
                 raise ValueError("sample_design needs frame 'heading' and uncertainty 'positions'")
             object.__setattr__(self, "sample_design", design)
+        if self.position_tail is not None:
+            try:  # a checkpoint's dict holds a list
+                weight, scale = (float(v) for v in self.position_tail)
+            except (TypeError, ValueError):
+                raise ValueError(f"position_tail must be (weight, scale), got {self.position_tail!r}") from None
+            if not (0.0 < weight < 1.0 and 1.0 < scale < math.inf):
+                raise ValueError(f"position_tail needs a weight in (0, 1) and a scale above 1, got {self.position_tail!r}")
+            if self.head != "probabilistic":
+                raise ValueError("position_tail describes a probabilistic head's density")
+            object.__setattr__(self, "position_tail", (weight, scale))
         if self.sampler == "design" and self.sample_design is None:
             raise ValueError("sampler 'design' needs a fitted sample_design (agcnn fit-design)")
 

@@ -11,7 +11,14 @@ from typing import Any
 from . import distributed
 from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
 from .data import load_split
-from .evaluate import evaluate, fit_sample_design, fit_step_correlation, network_forecaster, with_calibration
+from .evaluate import (
+    evaluate,
+    fit_position_tail,
+    fit_sample_design,
+    fit_step_correlation,
+    network_forecaster,
+    with_calibration,
+)
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -39,6 +46,10 @@ TRAINING["heading-stgcnn"] = TRAINING["heading"]  # NPA against the kernel under
 # heading-frame variants whose samples come from a design fitted on the training split after training (network
 # frozen: evaluate.fit_sample_design), chosen on validation over the quantized design (results/sample_design.json)
 DESIGN_VARIANTS = ("heading", "heading-stgcnn")
+# variants whose probabilistic models get a heavy position tail fitted on the training split after training
+# (network frozen: evaluate.fit_position_tail), chosen on validation by a rule fixed beforehand
+# (results/position_tail*.json, README "A heavy tail")
+TAIL_VARIANTS = ("heading", "heading-stgcnn", "equivariant")
 # the speed-unit ablation as validation compared it with the heading frame: both at 60 epochs
 TRAINING["heading-speed"] = {**TRAINING["heading"], "probabilistic": {**TRAINING["heading"]["probabilistic"], "epochs": 60}}
 
@@ -139,6 +150,14 @@ def train_and_ship(
         design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
         print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE "
               f"{fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
+    tail_fit = None
+    if head == "probabilistic" and variant in TAIL_VARIANTS:
+        train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
+        tail, fit = fit_position_tail(model, train_set)
+        model = with_calibration(model, position_tail=tail)
+        tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
+        print(f"{split}/{name}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
+              f"position NLL {fit['train_position_nll_before']:.3f} → {fit['train_position_nll_after']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
@@ -146,6 +165,7 @@ def train_and_ship(
         "model_config": model.config.to_dict(),
         "step_correlation_fit": correlation_fit,
         "design_fit": design_fit,
+        "tail_fit": tail_fit,
         "model": blob["model"],
         "name": f"{split}-{name}",
         # seconds per frame: what the streaming API resamples tracks onto

@@ -35,7 +35,15 @@ import torch
 from .checkpoint import DEFAULT_MODEL, load_checkpoint
 from .export import COVARIANCE_LIMIT, FLOAT64, EndToEnd, OnnxForecaster, export_onnx
 from .forecast import effective_sampler
-from .gaussian import SAMPLERS, StepGaussians, position_covariance, quantizer, standard_normal
+from .gaussian import (
+    SAMPLERS,
+    StepGaussians,
+    gaussian_nll,
+    position_covariance,
+    quantizer,
+    standard_normal,
+    tail_mixture_nll,
+)
 from .graph import sparse_applies
 from .model import AttentionalGCNN
 
@@ -132,7 +140,9 @@ class Prediction:
     the step displacements, so its covariance is the running sum of the step covariances
     when the steps are independent, and includes their cross terms when the model's
     ``step_correlation`` is not 0 (as the samples do); a recalibrated model's
-    ``position_scale`` multiplies it per step.
+    ``position_scale`` multiplies it per step. ``position_log_density`` scores points under each
+    position's forecast density: N(point, position_cov), or with a fitted ``position_tail`` (ε, k) the
+    mixture (1 − ε) N(point, position_cov) + ε N(point, k² position_cov); the samples stay the core's.
     Streaming only: ``timestamps`` (T_pred,) of the forecast steps, and ``coasted``: the
     track was not detected in this frame, its history since its last detection (at most
     ``max_gap`` seconds) continues at its last velocity. The covariances are computed when
@@ -145,6 +155,7 @@ class Prediction:
     step_correlation: float = 0.0  # the model's AR(1) correlation of the steps (``ModelConfig.step_correlation``)
     position_scale: tuple[float, ...] | None = None  # per-step factors of position_cov (``ModelConfig.position_scale``)
     uncertainty: str = "steps"  # ``raw`` describes each step's displacement, or each position (``ModelConfig.uncertainty``)
+    position_tail: tuple[float, float] | None = None  # (weight, scale) of the heavy tail (``ModelConfig.position_tail``)
     timestamps: np.ndarray | None = None
     coasted: bool = False
     scene_row: tuple[Prediction, int] | None = field(default=None, repr=False, compare=False)  # set by ``track``
@@ -182,6 +193,20 @@ class Prediction:
             cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
         return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
 
+    def position_log_density(self, points: np.ndarray) -> np.ndarray:
+        """(N, T_pred) log-density of world points (N, T_pred, 2) under each pedestrian's forecast position
+        density at each step (see the class docstring); float64."""
+        cov = self.position_cov
+        if cov is None:
+            raise ValueError("a deterministic forecast has no density")
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape != self.point.shape:
+            raise ValueError(f"points must have the forecast's shape {self.point.shape}, got {points.shape}")
+        residual, covariance = torch.from_numpy(points - self.point), torch.from_numpy(cov.astype(np.float64))
+        tail = self.position_tail
+        nll = gaussian_nll(residual, covariance) if tail is None else tail_mixture_nll(residual, covariance, tail)
+        return -nll.numpy()
+
     def finite(self) -> np.ndarray:
         """(N,) whether every number of each pedestrian's forecast is finite, covariances included.
 
@@ -209,6 +234,7 @@ class Prediction:
             step_correlation=self.step_correlation,
             position_scale=self.position_scale,
             uncertainty=self.uncertainty,
+            position_tail=self.position_tail,
             timestamps=timestamps,
             coasted=coasted,
             scene_row=(self, index),
@@ -415,7 +441,8 @@ class Predictor:
             return Prediction(point=outputs[0]), shown
         point, samples, raw = outputs
         return Prediction(point=point, samples=samples, raw=raw, step_correlation=self.config.step_correlation,
-                          position_scale=self.config.position_scale, uncertainty=self.config.uncertainty), shown
+                          position_scale=self.config.position_scale, uncertainty=self.config.uncertainty,
+                          position_tail=self.config.position_tail), shown
 
     def predict(self, histories: np.ndarray | torch.Tensor) -> Prediction:
         """Forecast one scene from (N, T_obs, 2) absolute observed positions (world frame, any origin).

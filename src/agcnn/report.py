@@ -444,6 +444,25 @@ def format_design(*fits: dict) -> str:
     return "\n".join(lines)
 
 
+def format_tail(fit: dict) -> str:
+    """Per model kind and training seed (``agcnn fit-tail`` file): the fitted tails and, on validation, the
+    five-split average position NLL and the worst per-step 2σ-region coverage gap, Gaussian → with the tail."""
+    lines = ["| validation, five splits | tail weight ε | tail scale k | position NLL: Gaussian → tail | "
+             "worst 2σ-region coverage gap, points: Gaussian → tail |", "|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for path, record in fit["models"].items():
+        name = Path(path).stem.split("-", 1)[1]
+        seed = Path(path).parent.name if Path(path).parent.name.startswith("seed") else "seed0"
+        groups.setdefault((name, seed), []).append(record)
+    for (name, seed), records in sorted(groups.items()):
+        weights, scales = [r["tail"][0] for r in records], [r["tail"][1] for r in records]
+        nll = [statistics.fmean(r[key]["position_nll"] for r in records) for key in ("val_gaussian", "val_tail")]
+        gap = [max((r[key]["coverage_2sigma_worst_gap"] for r in records), key=abs) for key in ("val_gaussian", "val_tail")]
+        lines.append(f"| `{name}`, training {seed} ({len(records)} splits) | {min(weights):.3f}–{max(weights):.3f} | "
+                     f"{min(scales):.2f}–{max(scales):.2f} | {nll[0]:.3f} → {nll[1]:.3f} | {gap[0]:+.1f} → {gap[1]:+.1f} |")
+    return "\n".join(lines)
+
+
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
@@ -454,6 +473,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("seeds", ["eth_ucy.json", "eth_ucy_seed1.json", "eth_ucy_seed2.json"], format_seed_table),
         ("validation", ["velocity_window.json"], format_validation),
         ("design", ["sample_design.json", "sample_design_stgcnn.json"], format_design),
+        ("tail", ["position_tail.json"], format_tail),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
