@@ -6,8 +6,9 @@ from conftest import REPO
 
 from agcnn.report import format_table, update_readme
 
-SECTIONS = ("table1", "tail", "permutation", "calibration", "qmc", "velocity_window", "deploy", "onvehicle", "onvehicle_eth_ucy",
-            "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds", "scaling", "labelling", "design")
+SECTIONS = ("table1", "tail", "pace_tail", "permutation", "calibration", "qmc", "velocity_window", "deploy",
+            "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds",
+            "scaling", "labelling", "design")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):

@@ -6,6 +6,8 @@ Positions are the running sum of displacements from the last observed position.
 Samples draw each step from its Gaussian; the standard normals behind them are
 independent over steps or AR(1)-correlated (``correlate_steps``), which leaves every
 step's Gaussian as it is and changes only how the steps add up to positions.
+A fitted heavy tail (``tail_mixture_nll``, ``region_radius2``) turns a position's Gaussian
+into a scale mixture of two of the same shape, for its density and its probability regions.
 """
 
 from __future__ import annotations

@@ -463,6 +463,34 @@ def format_tail(fit: dict) -> str:
     return "\n".join(lines)
 
 
+PACE_MODELS = ("heading-probabilistic", "equivariant-probabilistic")
+
+
+def format_pace_tail(plain_1: dict, plain_2: dict, tail_1: dict, tail_2: dict) -> str:
+    """The pace-shifted validation (``agcnn evaluate --phase val --frame-stride 1/2``) of the heading and the
+    equivariant model, without and with their fitted tails: five-split average position NLL and best-of-20
+    per-scene ADE + FDE at each stride, their means over the strides, and stride 1's worst 2σ-region coverage gap."""
+    nominal = region_probability(2.0)
+    lines = ["| validation, five-split average | stride 1: NLL, per-scene ADE + FDE | stride 2: NLL, per-scene ADE + FDE "
+             "| mean over strides: NLL, per scene | stride 1: worst 2σ-region coverage gap, points |",
+             "|---|---|---|---|---|"]
+    for label, one, two in (("Gaussian", plain_1, plain_2), ("fitted tail", tail_1, tail_2)):
+        for model in PACE_MODELS:
+            if any(model not in split for run in (one, two) for split in run["splits"].values()):
+                continue
+            cells = []
+            for run in (one, two):
+                splits = [split[model] for split in run["splits"].values()]
+                cells.append((statistics.fmean(r["position_nll"] for r in splits),
+                              statistics.fmean(r["bon_scene_ade"] + r["bon_scene_fde"] for r in splits)))
+            gaps = [100 * (r[f"coverage_2sigma@{t}"] - nominal) for r in (s[model] for s in one["splits"].values())
+                    for t in range(1, one["protocol"]["pred_len"] + 1)]
+            mean = [(cells[0][i] + cells[1][i]) / 2 for i in (0, 1)]
+            lines.append(f"| `{model}`, {label} | " + " | ".join(f"{nll:.3f}, {scene:.3f}" for nll, scene in cells)
+                         + f" | {mean[0]:.3f}, {mean[1]:.3f} | {max(gaps, key=abs):+.1f} |")
+    return "\n".join(lines)
+
+
 def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections updated."""
     from .benchmark import format_benchmark
@@ -474,6 +502,8 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("validation", ["velocity_window.json"], format_validation),
         ("design", ["sample_design.json", "sample_design_stgcnn.json"], format_design),
         ("tail", ["position_tail.json"], format_tail),
+        ("pace_tail", ["ablation_pace_shift_stride1_val.json", "ablation_pace_shift_stride2_val.json",
+                       "ablation_tail_pace_stride1_val.json", "ablation_tail_pace_stride2_val.json"], format_pace_tail),
         ("permutation", ["eth_ucy.json"], format_permutation),
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
