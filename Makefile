@@ -81,8 +81,9 @@ table: setup       ## Table 1 with every shipped model → results/eth_ucy.json 
 		--json results/eth_ucy_seed$$seed.json || exit 1; done
 	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
 
-benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json
+benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling.json, sparse_graph.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
+	$(BIN)/agcnn benchmark --data $(DATA) --sparse-accuracy results/sparse_graph.json --scaling results/benchmark_scaling.json
 
 on-vehicle: setup  ## the paper's on-vehicle setting from CITR (and ETH/UCY) → results/on_vehicle*.{json,png}
 	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle

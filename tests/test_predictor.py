@@ -153,14 +153,17 @@ def test_absurd_jumps_and_broken_weights_never_give_non_finite_forecasts(backend
         Predictor(broken, backend=backend).predict(np.stack([walk, walk + 1.0]))
 
 
-def test_default_predictor_is_the_shipped_equivariant_model(scenes):
+def test_default_predictor_is_the_shipped_heading_model_and_ignores_track_order(scenes):
     predictor = Predictor.from_checkpoint(num_samples=20)
-    assert predictor.config.equivariant and predictor.probabilistic
+    config = predictor.config
+    assert config.equivariant and config.frame == "heading" and predictor.probabilistic
+    assert config.sampler == "design" and config.position_tail is not None  # both fitted on zara1's training split
     assert predictor.metadata["data_fingerprint"]["test"] == scenes.fingerprint()  # trained for zara1, tested on it
     histories = scenes.scene(5)[:, :8].numpy()
     order = np.random.default_rng(0).permutation(len(histories))
     a, b = predictor.predict(histories), predictor.predict(histories[order])
     assert np.allclose(a.point[order], b.point, atol=1e-5)  # the tracker's order does not matter
+    assert np.allclose(a.samples[:, order], b.samples, atol=1e-5)  # nor for the design's joint samples
 
 
 def test_predict_cli_writes_nothing_for_a_non_finite_forecast(tmp_path, capsys):

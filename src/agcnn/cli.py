@@ -404,7 +404,7 @@ def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
         for split, by_k in change["splits"].items():
             print(split, {k: f"{v['mean_m']:.1e} m mean, {v['max_m']:.1e} max" for k, v in by_k.items()})
     if args.scaling:
-        scaling = latency_vs_n(load_checkpoint(DEFAULT_MODEL)[0])
+        scaling = {"model": DEFAULT_MODEL, **latency_vs_n(load_checkpoint(DEFAULT_MODEL)[0])}
         _write_json(scaling, Path(args.scaling))
         plot_latency(scaling, Path(args.scaling).with_name("latency_vs_n.png"))
         for row in scaling["rows"]:
@@ -669,9 +669,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--splits", type=_one_split, default="zara1", help="the split whose shipped models and test "
                                                                      "scenes are timed")
     p.add_argument("--split", dest="splits", type=_one_split, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p.add_argument("--models", nargs="+", default=["deterministic", "probabilistic", DEFAULT_KIND, "heading-probabilistic"],
-                   help="shipped models <split>-<name> to time (both heads of the paper, the deployment default and "
-                        "the selected heading-frame variant)")
+    p.add_argument("--models", nargs="+",
+                   default=["deterministic", "probabilistic", "equivariant-probabilistic", DEFAULT_KIND],
+                   help="shipped models <split>-<name> to time (both heads of the paper, the world-frame equivariant "
+                        "model and the deployment default)")
     p.add_argument("--throughput-split", default="univ", choices=SPLITS, help="test split for batched throughput")
     p.add_argument("--repeats", type=POSITIVE_INT, default=500, help="timed calls per measurement")
     p.add_argument("--json", help="write the results here")

@@ -139,7 +139,9 @@ def format_scaling(scaling: dict, change: dict) -> str:
     sizes = sorted({r["pedestrians"] for r in scaling["rows"]})
     runs = sorted({(r["graph"], r["backend"]) for r in scaling["rows"]}, reverse=True)
     cell = {(r["graph"], r["backend"], r["pedestrians"]): r for r in scaling["rows"]}
-    lines = ["| end-to-end, CPU ms / wall ms (process peak RSS so far, MiB) | " + " | ".join(f"N={n:,}" for n in sizes) + " |",
+    lines = [f"`{scaling.get('model', 'the deployment default')}`, {scaling['samples']} samples, "
+             f"{scaling['threads']} thread(s):", "",
+             "| end-to-end, CPU ms / wall ms (process peak RSS so far, MiB) | " + " | ".join(f"N={n:,}" for n in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for graph, backend in runs:
         values = [f"{cell[graph, backend, n]['cpu_median_ms']:.1f} / {cell[graph, backend, n]['median_ms']:.1f} "
