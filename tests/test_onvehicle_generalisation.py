@@ -82,8 +82,9 @@ def test_cross_experiment_table_selection_and_shipped_models(two_datasets, tmp_p
     for head, by_source in results["selection"].items():
         assert list(by_source) == ["slow", "fast", ALL]
         for source, selection in by_source.items():  # each source chooses on its own validation split
-            scores = {s: c["score"] for s, c in selection["candidates"].items()}
-            assert selection["trained_on"] == source and selection["chosen"] == min(scores, key=scores.get)
+            assert set(selection["candidates"]) == {"no-prior", "lsq-heading"}  # both trained and scored
+            assert selection["eligible"] == ["lsq-heading"]  # no velocity prior is never chosen
+            assert selection["trained_on"] == source and selection["chosen"] == "lsq-heading"
             seen = {"slow", "fast"} if source == ALL else {source}
             assert set(selection["candidates"]["lsq-heading"]["per_dataset"]) == seen
             row = next(r for r in results["rows"] if r["method"] == head and r["trained_on"] == source)
@@ -96,6 +97,13 @@ def test_cross_experiment_table_selection_and_shipped_models(two_datasets, tmp_p
     assert len(point) == 2 + 2 * 3 and point[0].startswith("| Linear | – | ") and point[0].count("(+0 %)") == 2
     assert len(sampled) == 3 * 3 and all(line.count("NLL") == 2 for line in sampled if "Ours" in line)
     assert len(chosen) == 2 and sum(line.count("(chosen)") for line in chosen) == 2 * 3  # per head and source
+    assert "(not eligible)" in next(line for line in chosen if line.startswith("| no-prior |"))
+    assert "(not eligible)" not in next(line for line in chosen if line.startswith("| lsq-heading |"))
+
+
+def test_cross_experiment_needs_an_eligible_setting(two_datasets, tmp_path):
+    with pytest.raises(ValueError, match="none of the settings"):
+        run_cross_experiment(two_datasets, ["slow"], tmp_path / "runs", settings=("no-prior",))
 
 
 @pytest.mark.parametrize("head", list(SHIPPED))

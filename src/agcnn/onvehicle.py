@@ -242,13 +242,16 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
 
 # Candidate settings of both heads, compared on validation only (each training source's own; the all-data
 # models: the mean over the datasets of each one's score, so the largest does not decide alone). "no-prior" is
-# the CITR-only models' setting of `experiment on-vehicle`.
+# the CITR-only models' setting of `experiment on-vehicle`: trained and reported, but not eligible, since a model
+# for 10 Hz sensor data needs a velocity prior that is robust to its noise (the issue: "a learned or
+# least-squares velocity prior instead of none")
 CROSS_SETTINGS: dict[str, dict] = {
     "no-prior": {"velocity_prior": False},
     "lsq": {"velocity_estimate": "lsq"},
     "lsq-heading": {"velocity_estimate": "lsq", "frame": "heading"},
     "last-heading": {"velocity_estimate": "last", "frame": "heading"},
 }
+CROSS_ELIGIBLE = ("lsq", "lsq-heading", "last-heading")  # the settings validation chooses from
 CROSS_HEADS: dict[str, tuple[dict, dict]] = {  # head: (model fields, training recipe); all permutation-equivariant
     "deterministic": ({"equivariant": True}, {"optimizer": "adam", "lr": 0.0015, "schedule": "cosine"}),
     "probabilistic": ({"equivariant": True, "uncertainty": "positions"},  # trained on the NLL of the positions
@@ -336,19 +339,24 @@ def _val_score(model, val_sets: dict) -> dict:
 
 def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs: int = 60, seed: int = 0,
                          seeds: tuple[int, ...] = (0, 1, 2), settings: tuple[str, ...] = tuple(CROSS_SETTINGS),
-                         limit_scenes: int | None = None, ship: Path | None = None) -> dict:
+                         limit_scenes: int | None = None, ship: Path | None = None,
+                         eligible: tuple[str, ...] = CROSS_ELIGIBLE) -> dict:
     """Train on each dataset alone and on all of them, test every model on every dataset's test split.
 
-    The setting of each head is chosen among ``settings`` for each training source on that source's own
-    validation split (the all-data models: the mean over every dataset's). Sampled baselines get their spread
-    on the training source's validation. ``epochs`` is the all-data models'; a single dataset's model takes as
-    many optimiser steps (more epochs over its fewer batches), so a small dataset is not also trained less.
+    Every setting of ``settings`` is trained; each head's is chosen among those also ``eligible`` for each
+    training source on that source's own validation split (the all-data models: the mean over every dataset's).
+    Sampled baselines get their spread on the training source's validation. ``epochs`` is the all-data models';
+    a single dataset's model takes as many optimiser steps (more epochs over its fewer batches), so a small
+    dataset is not also trained less.
     ``ship``: a folder to write the chosen all-data models into (``SHIPPED`` names, time_step 0.1 s).
     """
     from .data import load_split
     from .evaluate import baseline_forecaster, evaluate, fit_baseline_scale, network_forecaster
     from .train import TrainConfig
 
+    choices = [s for s in settings if s in eligible]
+    if not choices:
+        raise ValueError(f"none of the settings {list(settings)} is eligible ({list(eligible)})")
     folders = dataset_folders(root, datasets)
     sources = dict(folders)
     if len(folders) > 1:
@@ -380,8 +388,8 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
             trained = {s: _cross_model(folder.parent, folder.name, head, s, out_dir, epochs_of[source], seed,
                                        limit_scenes) for s in settings}
             scores = {s: {"fields": CROSS_SETTINGS[s], **_val_score(model, own_val)} for s, (model, _) in trained.items()}
-            chosen = min(settings, key=lambda s: scores[s]["score"])
-            selection[head][source] = {"trained_on": source, "candidates": scores, "chosen": chosen}
+            chosen = min(choices, key=lambda s: scores[s]["score"])
+            selection[head][source] = {"trained_on": source, "candidates": scores, "eligible": choices, "chosen": chosen}
             summary = ", ".join(f"{s} {v['score']:.3f}" for s, v in scores.items())
             print(f"{head} on {source}: validation {summary} → {chosen}", flush=True)
             model, blob = trained[chosen]

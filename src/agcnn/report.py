@@ -724,5 +724,8 @@ def format_cross(results: dict) -> str:
             score = f"{chosen['candidates'][name]['score']:.3f}"
             cells.append(f"**{score}** (chosen)" if chosen["chosen"] == name else score)
         setting = ", ".join(f"{k}={v}" for k, v in candidate["fields"].items())
+        eligible = results["selection"][heads[0]][sources[0]].get("eligible")  # files before it: every setting
+        if eligible is not None and name not in eligible:
+            setting += " (not eligible)"
         lines.append(f"| {name} | {setting} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
