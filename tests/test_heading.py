@@ -296,3 +296,20 @@ def test_design_samples_agree_across_backends_and_need_their_count():
         Predictor(fitted, num_samples=10, sampler="design")
     with pytest.raises(ValueError, match="it has none"):
         Predictor(model, num_samples=20, sampler="design")
+
+
+def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the_world():
+    from agcnn.forecast import heading_frame_offsets, heading_frame_samples, heading_of, position_gaussians, scene_graph
+
+    model = _trained_like(HEADING)
+    obs = _scene(6, seed=2)
+    with torch.inference_mode():
+        in_frame, (cos, sin) = model.forward_in_frame(*scene_graph(model, obs, None))
+        world = model.to_world(in_frame, (cos, sin))
+        assert torch.allclose(world, run_network(model, obs, None))  # forward is forward_in_frame, then to_world
+        assert torch.allclose(torch.stack(heading_of(obs, model.config)), torch.stack([cos, sin]))
+        normal = torch.randn(20, 1, 1, 1, 2, generator=torch.Generator().manual_seed(0))
+        direct = heading_frame_samples(in_frame, cos[:, None], sin[:, None], normal)
+        round_trip = heading_frame_offsets(position_gaussians(world), cos[:, None], sin[:, None], normal)
+    assert direct.shape == (20, 1, 12, 6, 2)
+    assert torch.allclose(direct, round_trip, atol=1e-5)

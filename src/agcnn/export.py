@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .forecast import heading_frame_offsets, heading_of, position_gaussians, run_network
+from .forecast import heading_frame_samples, position_gaussians, scene_graph
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
@@ -47,6 +47,8 @@ class EndToEnd(nn.Module):
         self.checked = checked
         # the draws read in each pedestrian's heading frame (the fitted design's coupling); None: the model's own
         self.heading_frame = model.config.sampler == "design" if heading_frame is None else heading_frame
+        if self.heading_frame and (model.config.frame != "heading" or model.config.uncertainty != "positions"):
+            raise ValueError("draws read in the heading frame need a heading-frame model of position Gaussians")
         self.spread_limit = math.sqrt(COVARIANCE_LIMIT / max(model.config.position_scale or (1.0,)))  # on Σ_t max σ_t
         correlation = model.config.step_correlation
         # the AR(1) mixing of the sampling noise over steps, precomputed (ONNX has no Cholesky)
@@ -60,16 +62,16 @@ class EndToEnd(nn.Module):
         positions = positions.double()
         origin = scene_origin(positions)
         local = (positions - origin).float()  # the only float64 → float32 step
-        raw = run_network(self.model, local[None], None)[0]  # (T, N, 5)
+        in_frame, frame = self.model.forward_in_frame(*scene_graph(self.model, local[None], None))
+        raw = self.model.to_world(in_frame, frame)[0]  # (T, N, 5)
         last = local[:, -1][None]  # (1, N, 2)
         path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
         if normal is None:
             path = path.double() + origin
             return (path, self._check(positions, path)) if self.checked else path
         # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
-        if self.heading_frame and self.model.config.uncertainty == "positions":  # read in each heading frame
-            cos, sin = heading_of(local[None], self.model.config)
-            offsets = heading_frame_offsets(position_gaussians(raw), cos, sin, normal[:, :1])  # (K, T, N, 2)
+        if self.heading_frame and frame is not None:  # read in each heading frame, from the model's own outputs
+            offsets = heading_frame_samples(in_frame[0], frame[0], frame[1], normal[:, :1])  # (K, T, N, 2)
         elif self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
             offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
         else:

@@ -7,18 +7,24 @@ import warnings
 import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
-from .graph import build_graph, build_sparse_graph, displacements, graph_neighbours
+from .graph import SparseAdjacency, build_graph, build_sparse_graph, displacements, graph_neighbours
 from .model import AttentionalGCNN, ModelConfig, heading, observed_velocity
+
+
+def scene_graph(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor | SparseAdjacency]:
+    """Nodes and adjacency of observed positions (B, N, T_obs, 2) for ``model``: the dense graph, or for large
+    crowds the sparse k-nearest one (``graph_neighbours``)."""
+    config = model.config
+    neighbours = graph_neighbours(obs.shape[1], config.graph_kernel)
+    if neighbours is not None:
+        return build_sparse_graph(obs, mask, neighbours, config.graph_kernel, config.normalisation)
+    return build_graph(obs, mask, config.graph_kernel, config.normalisation)
 
 
 def run_network(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Raw head output (B, T_pred, N, 5) for observed positions (B, N, T_obs, 2); ``mask`` None: no padding."""
-    config = model.config
-    neighbours = graph_neighbours(obs.shape[1], config.graph_kernel)  # large crowds: the sparse k-nearest graph
-    if neighbours is not None:
-        return model(*build_sparse_graph(obs, mask, neighbours, config.graph_kernel, config.normalisation), mask)
-    nodes, adjacency = build_graph(obs, mask, config.graph_kernel, config.normalisation)
-    return model(nodes, adjacency, mask)
+    return model(*scene_graph(model, obs, mask), mask)
 
 
 def to_positions(displacements: torch.Tensor, last_obs: torch.Tensor) -> torch.Tensor:
@@ -95,6 +101,21 @@ def heading_frame_offsets(gaussians: StepGaussians, cos: torch.Tensor, sin: torc
     z1, z2 = normal.unbind(-1)
     u, v = l11 * z1, l21 * z1 + l22 * z2  # the heading frame's offset
     return gaussians.mean + torch.stack([cos * u - sin * v, sin * u + cos * v], dim=-1)
+
+
+def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                          normal: torch.Tensor) -> torch.Tensor:
+    """``heading_frame_offsets`` from the outputs the model gives in each pedestrian's heading frame
+    (``AttentionalGCNN.forward_in_frame``: (..., T, N, 5), uncertainty "positions"), with no round trip
+    through the world frame: Lₕ is the Cholesky factor of those Gaussians themselves. ``cos``/``sin``
+    broadcast against (..., T, N); ``normal`` (K, ..., T, N, 2)."""
+    gaussians = position_gaussians(raw)
+    sx, sy = gaussians.sigma.unbind(-1)
+    rho = gaussians.rho
+    z1, z2 = normal.unbind(-1)
+    u, v = sx * z1, sy * (rho * z1 + torch.exp(0.5 * gaussians.log_one_minus_rho2()) * z2)  # Lₕ z, heading frame
+    mean_x, mean_y = gaussians.mean.unbind(-1)
+    return torch.stack([cos * (mean_x + u) - sin * (mean_y + v), sin * (mean_x + u) + cos * (mean_y + v)], dim=-1)
 
 
 def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,

@@ -289,6 +289,26 @@ class AttentionalGCNN(nn.Module):
 
     def forward(self, nodes: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``mask`` (B, N) marks real pedestrians; None means no padding (skips the masking work)."""
+        return self.to_world(*self.forward_in_frame(nodes, adjacency, mask), mask)
+
+    def to_world(self, raw: torch.Tensor, frame: tuple[torch.Tensor, torch.Tensor] | None,
+                 mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``forward_in_frame``'s outputs (B, T_pred, N, 5) in the world frame."""
+        if frame is None:
+            return raw
+        cos, sin = frame
+        if self.config.head == "deterministic":  # only the path is trained: rotate it, leave the rest
+            return torch.cat([rotate(raw[..., :2], cos[:, None], sin[:, None]), raw[..., 2:]], dim=-1)
+        raw = gaussian_to_world(raw, cos, sin)
+        if mask is not None and self.config.uncertainty == "positions":
+            raw = raw * mask[:, None, :, None].to(raw.dtype)
+        return raw
+
+    def forward_in_frame(self, nodes: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None = None
+                         ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """The raw outputs in the model's own frame and that frame: for ``frame="heading"`` each pedestrian's
+        (cos, sin) (B, N) of its heading, the outputs in it (what ``forward`` rotates to the world); else the
+        world-frame outputs and None. Samples read in the heading frame need no round trip through the world."""
         config = self.config
         batch, _, _, count = nodes.shape
         mask4 = None if mask is None else mask[:, None, None, :].to(nodes.dtype)
@@ -319,12 +339,10 @@ class AttentionalGCNN(nn.Module):
             spread = torch.cat([spread[..., :2] + unit.log()[:, None, :, None], spread[..., 2:]], dim=-1)
         raw = torch.cat([mean, spread], dim=-1)
         if config.frame == "heading":
-            if config.head == "deterministic":  # only the path is trained: rotate it, leave the rest
-                return torch.cat([rotate(mean, cos[:, None], sin[:, None]), spread], dim=-1)
-            raw = gaussian_to_world(raw, cos, sin)
+            return raw, (cos, sin)
         if mask is not None and config.uncertainty == "positions":
             raw = raw * mask[:, None, :, None].to(raw.dtype)
-        return raw
+        return raw, None
 
 
 def count_parameters(model: nn.Module) -> int:
