@@ -68,10 +68,9 @@ designs: setup     ## refit the heading models' sampling designs on their traini
 	$(BIN)/agcnn fit-design --data $(DATA) --in-place --json results/sample_design_stgcnn.json \
 		src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
 
-tails: setup       ## refit the heavy position tail of the heading and equivariant models on their training splits, in place
+tails: setup       ## refit the heavy position tail of the heading models on their training splits, in place
 	$(BIN)/agcnn fit-tail --data $(DATA) --in-place --json results/position_tail.json \
 		src/agcnn/pretrained/*-heading-probabilistic.pt src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt \
-		src/agcnn/pretrained/*-equivariant-probabilistic.pt src/agcnn/pretrained/*-equivariant-probabilistic-position-nll.pt \
 		$(SEED_MODELS)/seed*/*-heading-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
 
 table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)

@@ -205,19 +205,18 @@ def _raw_with_heading_covariance(angles: list[float], along: float, cross: float
 
 
 def test_heading_frame_offsets_read_the_design_along_and_across_each_heading():
-    from agcnn.forecast import heading_frame_offsets, position_gaussians
+    from agcnn.forecast import heading_frame_offsets
 
     angles = [0.0, math.pi / 2, 2.0]
     raw = _raw_with_heading_covariance(angles, along=2.0, cross=0.5)
     cos, sin = torch.tensor([[math.cos(a) for a in angles]]), torch.tensor([[math.sin(a) for a in angles]])
     design = torch.tensor([[1.0, 0.0], [0.0, 1.0]]).view(2, 1, 1, 1, 2).expand(2, 1, 2, 3, 2)
-    gaussians = position_gaussians(raw)
-    offsets = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], design)  # (2, 1, T, N, 2)
+    offsets = heading_frame_offsets(raw, cos, sin, design)  # (2, 1, T, N, 2)
     for n, angle in enumerate(angles):  # z = (1, 0): 2 m along the heading; z = (0, 1): 0.5 m to its left
         assert torch.allclose(offsets[0, 0, 1, n], 2.0 * torch.tensor([math.cos(angle), math.sin(angle)]), atol=1e-4)
         assert torch.allclose(offsets[1, 0, 1, n], 0.5 * torch.tensor([-math.sin(angle), math.cos(angle)]), atol=1e-4)
     draws = torch.randn(200_000, 1, 1, 3, 2, generator=torch.Generator().manual_seed(0)).expand(-1, 1, 2, 3, 2)
-    samples = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], draws)[:, 0, 0]  # (K, N, 2)
+    samples = heading_frame_offsets(raw, cos, sin, draws)[:, 0, 0]  # (K, N, 2)
     for n, angle in enumerate(angles):  # random draws: exactly the Gaussian, whatever frame reads them
         rotation = _rotation(angle)
         expected = rotation @ torch.diag(torch.tensor([4.0, 0.25])) @ rotation.T
@@ -299,7 +298,7 @@ def test_design_samples_agree_across_backends_and_need_their_count():
 
 
 def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the_world():
-    from agcnn.forecast import heading_frame_offsets, heading_frame_samples, heading_of, position_gaussians, scene_graph
+    from agcnn.forecast import heading_frame_offsets, heading_frame_samples, heading_of, scene_graph
 
     model = _trained_like(HEADING)
     obs = _scene(6, seed=2)
@@ -310,6 +309,6 @@ def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the
         assert torch.allclose(torch.stack(heading_of(obs, model.config)), torch.stack([cos, sin]))
         normal = torch.randn(20, 1, 1, 1, 2, generator=torch.Generator().manual_seed(0))
         direct = heading_frame_samples(in_frame, cos[:, None], sin[:, None], normal)
-        round_trip = heading_frame_offsets(position_gaussians(world), cos[:, None], sin[:, None], normal)
+        round_trip = heading_frame_offsets(world, cos, sin, normal)
     assert direct.shape == (20, 1, 12, 6, 2)
     assert torch.allclose(direct, round_trip, atol=1e-5)

@@ -101,3 +101,19 @@ def test_tail_table_averages_nll_and_keeps_the_worst_coverage_gap_with_its_sign(
     assert rows[0] == "| `heading-probabilistic`, training seed0 (2 splits) | 0.030–0.040 | 3.10–3.40 | " \
                       "0.300 → 0.100 | -5.0 → +4.6 |"
     assert rows[1].startswith("| `heading-probabilistic`, training seed1 (1 splits) | 0.050–0.050 |")
+
+
+def test_pace_tail_table_averages_splits_per_stride_and_keeps_the_worst_gap():
+    from agcnn.report import format_pace_tail
+
+    def run(nll: float, scene: float, coverage: list[float]) -> dict:
+        row = {"position_nll": nll, "bon_scene_ade": scene / 2, "bon_scene_fde": scene / 2,
+               **{f"coverage_2sigma@{t}": c for t, c in enumerate(coverage, start=1)}}
+        return {"protocol": {"pred_len": 2}, "splits": {"a": {"heading-probabilistic": row},
+                                                        "b": {"heading-probabilistic": {**row, "position_nll": nll + 2}}}}
+
+    lines = format_pace_tail(run(1.0, 2.0, [0.8647, 0.90]), run(3.0, 4.0, [0.5, 0.5]),
+                             run(0.0, 2.0, [0.8647, 0.80]), run(1.0, 4.0, [0.5, 0.5])).splitlines()[2:]
+    # NLL: mean of splits a (x) and b (x + 2); the gap is stride 1's, signed, the largest over splits and steps
+    assert lines == ["| `heading-probabilistic`, Gaussian | 2.000, 2.000 | 4.000, 4.000 | 3.000, 3.000 | +3.5 |",
+                     "| `heading-probabilistic`, fitted tail | 1.000, 2.000 | 2.000, 4.000 | 1.500, 3.000 | -6.5 |"]

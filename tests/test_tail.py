@@ -52,7 +52,7 @@ def test_region_radius_inverts_the_mixture_radial_cdf():
 def test_tail_config_is_validated_and_survives_a_checkpoint(tmp_path):
     from agcnn.checkpoint import load_checkpoint, save_atomic
 
-    for bad in ((0.0, 3.0), (1.0, 3.0), (0.1, 1.0), (0.1, math.inf), (0.1,), "ab", (float("nan"), 2.0)):
+    for bad in ((0.0, 3.0), (1.0, 3.0), (0.1, 1.0), (0.1, math.inf), (0.1, 1e200), (0.1,), "ab", (float("nan"), 2.0)):
         with pytest.raises(ValueError, match="position_tail"):
             replace(HEADING, position_tail=bad)
     with pytest.raises(ValueError, match="probabilistic head"):
@@ -100,11 +100,29 @@ def test_fit_recovers_a_planted_tail_and_the_evaluator_uses_it(data_root, monkey
     tail_out = evaluate(network_forecaster(tailed), scenes, (0,))
     assert tail_out["bon_ped_ade"] == plain_out["bon_ped_ade"] and tail_out["ade"] == plain_out["ade"]
     assert tail_out["position_nll"] != plain_out["position_nll"]
-    # coverage counts the mixture's wider 86.5 % region: never less than the Gaussian's 2σ ellipse
+    # coverage counts the truths inside the mixture's 86.5 % region, a radius² above 4, at every step
+    maha2, _, radii = evaluation._position_mahalanobis(network_forecaster(tailed, num_samples=0), scenes)
+    assert radii[1] == pytest.approx(region_radius2(region_probability(2.0), tail)) and radii[1] > 4.0
     for step in range(1, 13):
-        assert tail_out[f"coverage_2sigma@{step}"] >= plain_out[f"coverage_2sigma@{step}"]
+        inside = float((maha2[:, step - 1] <= radii[1]).double().mean())
+        assert tail_out[f"coverage_2sigma@{step}"] == pytest.approx(inside)
+        assert plain_out[f"coverage_2sigma@{step}"] == pytest.approx(float((maha2[:, step - 1] <= 4.0).double().mean()))
     with pytest.raises(ValueError, match="position_scale"):
         fit_position_tail(with_calibration(model, position_scale=(2.0,) * 12), scenes)
+
+
+def test_recalibrated_scales_follow_the_tail_region(data_root):
+    """coverage_scales of a tailed model put the mixture's 86.5 % region, not the 2σ ellipse, at the quantile."""
+    from agcnn.data import load_split
+    from agcnn.evaluate import coverage_scales, evaluate, network_forecaster, with_calibration
+
+    scenes = load_split(data_root, "zara1", "val")
+    tailed = with_calibration(_planted_tail_model(HEADING), position_tail=(0.1, 4.0))
+    scales = coverage_scales(tailed, scenes)
+    recalibrated = evaluate(network_forecaster(with_calibration(tailed, position_scale=tuple(scales.tolist())),
+                                               num_samples=0), scenes, (0,))
+    for step in range(1, 13):  # fitted on these scenes: each step's region then holds its nominal share
+        assert recalibrated[f"coverage_2sigma@{step}"] == pytest.approx(region_probability(2.0), abs=0.01)
 
 
 def test_prediction_log_density_is_the_mixture_in_both_backends():
@@ -127,5 +145,20 @@ def test_prediction_log_density_is_the_mixture_in_both_backends():
     assert np.allclose(gauss.position_log_density(truth), -gaussian_nll(torch.from_numpy(truth - gauss.point), cov).numpy())
     assert np.allclose(out.samples, gauss.samples)  # the samples are the core's
     assert np.allclose(out.track(1).position_log_density(truth[1:2]), density[1:2])
+    assert out.region_radius2() == pytest.approx(region_radius2(region_probability(2.0), (0.05, 3.0)))
+    assert gauss.region_radius2() == pytest.approx(4.0) and gauss.region_radius2(region_probability(1.0)) == 1.0
     with pytest.raises(ValueError, match="shape"):
         out.position_log_density(truth[:, :3])
+
+
+def test_predict_writes_the_shipped_default_tail_beside_its_covariances(tmp_path):
+    import json
+
+    from agcnn.checkpoint import DEFAULT_MODEL, load_checkpoint
+    from agcnn.cli import main
+
+    assert main(["predict", "--out", str(tmp_path / "demo")]) == 0  # the built-in demo scene, the default model
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    weight, scale = load_checkpoint(DEFAULT_MODEL)[0].config.position_tail
+    assert summary["position_tail"] == {"weight": weight, "scale": scale}
+    assert np.asarray(summary["position_cov"]).shape[-2:] == (2, 2)

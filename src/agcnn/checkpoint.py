@@ -26,10 +26,11 @@ from .model import AttentionalGCNN, ModelConfig
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 # the deployment default (``Predictor``, ``agcnn predict``, ``agcnn export``): the heading-frame model, which
-# replaced the world-frame equivariant one under the rule fixed before the pace-shifted validation once both had
-# their fitted heavy tails: averaged over frame strides 1 and 2 its position NLL is lower (0.519 against 0.861)
-# and its best of 20 per scene no worse (ADE + FDE 1.786 against 2.151; results/ablation_tail_pace_stride{1,2}
-# _val.json). Both are permutation-equivariant: a forecast does not depend on the order a tracker lists pedestrians
+# replaced the world-frame equivariant one under the rule fixed before the pace-shifted validation once it had its
+# fitted heavy tail: averaged over frame strides 1 and 2 its position NLL is lower (0.519 against 1.541; the
+# equivariant model's own tail failed the tail rule) and its best of 20 per scene no worse (ADE + FDE 1.786 against
+# 2.151; results/ablation_tail_pace_stride{1,2}_val.json, ablation_pace_shift_stride{1,2}_val.json). Both are
+# permutation-equivariant: a forecast does not depend on the order a tracker lists pedestrians
 DEFAULT_KIND = "heading-probabilistic"
 DEFAULT_MODEL = f"zara1-{DEFAULT_KIND}"
 ETH_UCY_TIME_STEP = 0.4  # seconds between the frames of the ETH/UCY splits (2.5 Hz)

@@ -161,12 +161,13 @@ def cmd_models(args: argparse.Namespace) -> None:
         # a head of position Gaussians is trained on their NLL, whatever train_config.nll_on says
         target = "positions" if config.uncertainty == "positions" else meta.get("train_config", {}).get("nll_on", "steps")
         loss = f"{target} NLL" if config.head == "probabilistic" else "L_cde"
+        tail = "–" if config.position_tail is None else "ε {:.3f}, k {:.2f}".format(*config.position_tail)
         rows.append([path.stem, config.head, config.graph_kernel, "equivariant" if config.equivariant else "mixing",
-                     loss, config.sampler if config.head == "probabilistic" else "–", f"{config.step_correlation:g}",
+                     loss, config.sampler if config.head == "probabilistic" else "–", tail, f"{config.step_correlation:g}",
                      _cell(meta.get("time_step")), str(count_parameters(model)),
                      f"{test['ade']:.2f}/{test['fde']:.2f}" if "ade" in test else "–", best, nll, position_nll])
     print(f"shipped models in {PRETRAINED_DIR} (test split = the model's split; ADE/FDE in m)")
-    _print_table(["model", "head", "graph", "TXP", "loss on", "sampler", "step corr", "time step s", "params",
+    _print_table(["model", "head", "graph", "TXP", "loss on", "sampler", "tail", "step corr", "time step s", "params",
                   "test ADE/FDE", "best-of-20 ADE/FDE", "test step NLL", "test position NLL"], rows)
 
 
@@ -267,8 +268,8 @@ def cmd_fit_tail(args: argparse.Namespace) -> None:
         tail, record = fit_position_tail(base, load("train"), seed=args.seed)
         fitted = with_calibration(base, position_tail=tail)
         val = load("val")
-        before, after = (tail_summary(evaluate(network_forecaster(m, num_samples=0), val, seeds=(0,)))
-                         for m in (base, fitted))
+        before, after = (tail_summary(evaluate(network_forecaster(m, num_samples=0), val, seeds=(0,)),
+                                      m.config.pred_len) for m in (base, fitted))
         record = {"tail": list(tail), "fit": record, "val_gaussian": before, "val_tail": after}
         save_calibrated(fitted, source, out, tail_fit=record, test=evaluate(network_forecaster(fitted), load("test")))
         return record, (f"tail weight {tail[0]:.3f}, scale {tail[1]:.2f}; validation position NLL "

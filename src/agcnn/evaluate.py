@@ -33,6 +33,7 @@ from .gaussian import (
     gaussian_nll,
     log_det_and_mahalanobis,
     mahalanobis_squared,
+    mixture_log_shape,
     position_covariance,
     position_nll,
     quantizer,
@@ -244,11 +245,12 @@ def _position_mahalanobis(forecaster: Forecaster, scenes: SceneSet, batch_size: 
 def coverage_scales(model: AttentionalGCNN, scenes: SceneSet, sigmas: float = 2.0,
                     batch_size: int = 256) -> torch.Tensor:
     """Per-step factors (T_pred,) for the model's unscaled position covariances so that the ``sigmas``-σ
-    region covers its nominal share of ``scenes`` (fit on validation data, applied to test: post-hoc
-    recalibration)."""
+    region (of the fitted tail's mixture, if the model has one) covers its nominal share of ``scenes`` (fit on
+    validation data, applied to test: post-hoc recalibration)."""
     unscaled = with_calibration(model, position_scale=None)
     maha2, _, _ = _position_mahalanobis(network_forecaster(unscaled, num_samples=0), scenes, batch_size)
-    return torch.quantile(maha2, region_probability(sigmas), dim=0) / sigmas**2
+    share = region_probability(sigmas)
+    return torch.quantile(maha2, share, dim=0) / region_radius2(share, model.config.position_tail)
 
 
 def coverage_intervals(forecaster: Forecaster, scenes: SceneSet, resamples: int = 2000, seed: int = 0,
@@ -314,7 +316,7 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
             gaussians = position_gaussians(raw)
             mean = gaussians.mean  # (B, T, N, 2) offsets from the last observation
             basis = torch.eye(2).view(2, 1, 1, 1, 2).expand(2, *raw.shape[:-1], 2)  # z = (1, 0), (0, 1)
-            columns = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], basis) - mean  # of R Lₕ
+            columns = heading_frame_offsets(raw, cos, sin, basis) - mean  # of R Lₕ
         mask = batch.mask
         means.append(mean.transpose(1, 2)[mask])  # (P, T, 2)
         factors.append(columns.permute(1, 3, 2, 4, 0)[mask])  # (P, T, 2, 2): world offset = factor @ z
@@ -371,10 +373,7 @@ def fit_position_tail(model: AttentionalGCNN, scenes: SceneSet, steps: int = 300
     constant = float((math.log(2 * math.pi) + 0.5 * log_det).mean())
 
     def nll(logit_weight: torch.Tensor, log_excess: torch.Tensor) -> torch.Tensor:
-        weight, scale = torch.sigmoid(logit_weight), 1.0 + log_excess.exp()
-        core = torch.log1p(-weight) - 0.5 * maha2
-        wide = weight.log() - 2 * scale.log() - 0.5 * maha2 / scale**2
-        return constant - torch.logaddexp(core, wide).mean()
+        return constant - mixture_log_shape(maha2, torch.sigmoid(logit_weight), 1.0 + log_excess.exp()).mean()
 
     start = torch.tensor([np.log(0.05 / 0.95), np.log(2.0)], dtype=torch.float64)
     parameters = start.clone().requires_grad_(True)
@@ -392,12 +391,15 @@ def fit_position_tail(model: AttentionalGCNN, scenes: SceneSet, steps: int = 300
                   "pedestrians": len(log_det), "seed": seed}
 
 
-def tail_summary(metrics: dict[str, float]) -> dict[str, float]:
-    """What a fitted tail is judged by: the position NLL and the per-step 2σ-region coverage's largest
-    departure from its nominal 86.5 % (signed, percentage points)."""
+def coverage_gap(metrics: dict, pred_len: int) -> float:
+    """The per-step 2σ-region coverage's largest departure from its nominal 86.5 % (signed, percentage points)."""
     nominal = region_probability(2.0)
-    gaps = [100 * (v - nominal) for k, v in metrics.items() if k.startswith("coverage_2sigma@")]
-    return {"position_nll": metrics["position_nll"], "coverage_2sigma_worst_gap": max(gaps, key=abs)}
+    return max((100 * (metrics[f"coverage_2sigma@{t}"] - nominal) for t in range(1, pred_len + 1)), key=abs)
+
+
+def tail_summary(metrics: dict[str, float], pred_len: int) -> dict[str, float]:
+    """What a fitted tail is judged by: the position NLL and ``coverage_gap``."""
+    return {"position_nll": metrics["position_nll"], "coverage_2sigma_worst_gap": coverage_gap(metrics, pred_len)}
 
 
 CORRELATION_GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)

@@ -8,7 +8,7 @@ import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
 from .graph import SparseAdjacency, build_graph, build_sparse_graph, displacements, graph_neighbours
-from .model import AttentionalGCNN, ModelConfig, heading, observed_velocity
+from .model import AttentionalGCNN, ModelConfig, gaussian_to_world, heading, observed_velocity, rotate
 
 
 def scene_graph(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None
@@ -83,39 +83,21 @@ def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, to
     return heading(observed_velocity(nodes, config.velocity_estimate))
 
 
-def heading_frame_offsets(gaussians: StepGaussians, cos: torch.Tensor, sin: torch.Tensor,
-                          normal: torch.Tensor) -> torch.Tensor:
-    """Position offsets μ + R Lₕ z (K, ..., T, N, 2) of position Gaussians (``position_gaussians``, (..., T, N)):
-    the draws ``normal`` (K, ..., T, N, 2) read in each pedestrian's heading frame (Lₕ: the Cholesky factor of
-    the covariance in that frame, R: its rotation to the world; ``cos``/``sin`` broadcast against the means'
-    (..., T, N)). ``gaussians.transform`` with the heading frame's square root: the same Gaussian for isotropic
-    draws; for a fixed design, z = (1, 0) is a move along the heading."""
-    cov = gaussians.covariance()
-    a, b, d = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    along = cos * cos * a + 2 * cos * sin * b + sin * sin * d  # Rᵀ Σ R
-    cross = (cos * cos - sin * sin) * b + cos * sin * (d - a)
-    side = sin * sin * a - 2 * cos * sin * b + cos * cos * d
-    l11 = along.clamp(min=1e-30).sqrt()
-    l21 = cross / l11
-    l22 = (side - l21 * l21).clamp(min=0.0).sqrt()
-    z1, z2 = normal.unbind(-1)
-    u, v = l11 * z1, l21 * z1 + l22 * z2  # the heading frame's offset
-    return gaussians.mean + torch.stack([cos * u - sin * v, sin * u + cos * v], dim=-1)
-
-
 def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
                           normal: torch.Tensor) -> torch.Tensor:
-    """``heading_frame_offsets`` from the outputs the model gives in each pedestrian's heading frame
-    (``AttentionalGCNN.forward_in_frame``: (..., T, N, 5), uncertainty "positions"), with no round trip
-    through the world frame: Lₕ is the Cholesky factor of those Gaussians themselves. ``cos``/``sin``
-    broadcast against (..., T, N); ``normal`` (K, ..., T, N, 2)."""
-    gaussians = position_gaussians(raw)
-    sx, sy = gaussians.sigma.unbind(-1)
-    rho = gaussians.rho
-    z1, z2 = normal.unbind(-1)
-    u, v = sx * z1, sy * (rho * z1 + torch.exp(0.5 * gaussians.log_one_minus_rho2()) * z2)  # Lₕ z, heading frame
-    mean_x, mean_y = gaussians.mean.unbind(-1)
-    return torch.stack([cos * (mean_x + u) - sin * (mean_y + v), sin * (mean_x + u) + cos * (mean_y + v)], dim=-1)
+    """Position offsets R (μₕ + Lₕ z) (K, ..., T, N, 2) from a head's outputs given in each pedestrian's heading
+    frame (``AttentionalGCNN.forward_in_frame``: (..., T, N, 5), uncertainty "positions"): the draws ``normal``
+    (K, ..., T, N, 2) read in that frame (Lₕ the Cholesky factor of its Gaussian there), then rotated to the world
+    (R; ``cos``/``sin`` broadcast against (..., T, N)). For isotropic draws this is the same Gaussian as the world
+    frame's; for a fixed design, z = (1, 0) is a move along the heading."""
+    return rotate(position_gaussians(raw).transform(normal), cos, sin)
+
+
+def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                          normal: torch.Tensor) -> torch.Tensor:
+    """``heading_frame_samples`` from world-frame outputs (B, T, N, 5) and each pedestrian's heading (B, N):
+    they are rotated into the heading frames first (what ``AttentionalGCNN.to_world`` undid)."""
+    return heading_frame_samples(gaussian_to_world(raw, cos, -sin), cos[:, None], sin[:, None], normal)
 
 
 def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
@@ -133,7 +115,7 @@ def sample_offsets(raw: torch.Tensor, config: ModelConfig, normal: torch.Tensor,
             if obs is None:
                 raise ValueError("a model with a fitted design reads its draws in the heading frame: pass obs")
             cos, sin = heading_of(obs, config)
-            offsets = heading_frame_offsets(gaussians, cos[:, None], sin[:, None], first)
+            offsets = heading_frame_offsets(raw, cos, sin, first)
         else:
             offsets = gaussians.transform(first)
     else:

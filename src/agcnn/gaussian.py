@@ -162,15 +162,22 @@ def gaussian_nll(residual: torch.Tensor, cov: torch.Tensor, log_det_floor: torch
     return (_LOG_2PI + 0.5 * log_det + 0.5 * mahalanobis).to(residual.dtype)
 
 
+def mixture_log_shape(mahalanobis: torch.Tensor, weight: torch.Tensor | float, scale: torch.Tensor | float
+                      ) -> torch.Tensor:
+    """log[(1 − ε) exp(−m/2) + ε k⁻² exp(−m/(2k²))] of squared Mahalanobis distances m: the part of the scale
+    mixture's log-density that is not the Gaussian's −log(2π) − ½ log det Σ (ε, k floats or tensors)."""
+    weight, scale = torch.as_tensor(weight, dtype=mahalanobis.dtype), torch.as_tensor(scale, dtype=mahalanobis.dtype)
+    core = torch.log1p(-weight) - 0.5 * mahalanobis
+    wide = weight.log() - 2 * scale.log() - 0.5 * mahalanobis / scale**2
+    return torch.logaddexp(core, wide)
+
+
 def tail_mixture_nll(residual: torch.Tensor, cov: torch.Tensor, tail: tuple[float, float]) -> torch.Tensor:
     """NLL of (..., 2) residuals under the scale mixture (1 − ε) N(0, Σ) + ε N(0, k² Σ), ``tail`` = (ε, k): a
     Gaussian core and a heavy tail of the same shape (``ModelConfig.position_tail``), in float64 as
     ``gaussian_nll``, returned in the residuals' dtype."""
-    weight, scale = tail
     log_det, mahalanobis = _scaled_terms(residual, cov)
-    core = math.log1p(-weight) - 0.5 * mahalanobis
-    wide = math.log(weight) - 2 * math.log(scale) - 0.5 * mahalanobis / scale**2
-    return (_LOG_2PI + 0.5 * log_det - torch.logaddexp(core, wide)).to(residual.dtype)
+    return (_LOG_2PI + 0.5 * log_det - mixture_log_shape(mahalanobis, *tail)).to(residual.dtype)
 
 
 def region_radius2(probability: float, tail: tuple[float, float] | None = None) -> float:
@@ -228,7 +235,7 @@ def standard_normal(
 
     For ``design`` the K draws are the (K, 2) points of a model's fitted ``design``
     (``ModelConfig.sample_design``), as they are, shared by every step and pedestrian of a scene;
-    the model reads them in each pedestrian's heading frame (``forecast.heading_frame_offsets``).
+    the model reads them in each pedestrian's heading frame (``forecast.heading_frame_samples``).
     """
     if sampler == "mc":
         return torch.randn((num_samples, *shape), generator=generator)

@@ -32,6 +32,7 @@ LAYOUTS = ("transpose", "reference")
 FRAMES = ("world", "heading")
 UNCERTAINTIES = ("steps", "positions")
 VELOCITY_ESTIMATES = ("last", "lsq")
+TAIL_SCALE_LIMIT = 1e3  # the widest heavy tail a config may hold (fitted ones are about 3)
 OUT_CHANNELS = 5  # μx, μy, log σx, log σy, atanh ρ; the deterministic head is trained on (μx, μy) alone
 
 
@@ -116,8 +117,9 @@ class ModelConfig:
                 weight, scale = (float(v) for v in self.position_tail)
             except (TypeError, ValueError):
                 raise ValueError(f"position_tail must be (weight, scale), got {self.position_tail!r}") from None
-            if not (0.0 < weight < 1.0 and 1.0 < scale < math.inf):
-                raise ValueError(f"position_tail needs a weight in (0, 1) and a scale above 1, got {self.position_tail!r}")
+            if not (0.0 < weight < 1.0 and 1.0 < scale <= TAIL_SCALE_LIMIT):
+                raise ValueError(f"position_tail needs a weight in (0, 1) and a scale in (1, {TAIL_SCALE_LIMIT:g}], "
+                                 f"got {self.position_tail!r}")
             if self.head != "probabilistic":
                 raise ValueError("position_tail describes a probabilistic head's density")
             object.__setattr__(self, "position_tail", (weight, scale))
@@ -307,8 +309,9 @@ class AttentionalGCNN(nn.Module):
     def forward_in_frame(self, nodes: torch.Tensor, adjacency: Adjacency, mask: torch.Tensor | None = None
                          ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """The raw outputs in the model's own frame and that frame: for ``frame="heading"`` each pedestrian's
-        (cos, sin) (B, N) of its heading, the outputs in it (what ``forward`` rotates to the world); else the
-        world-frame outputs and None. Samples read in the heading frame need no round trip through the world."""
+        (cos, sin) (B, N) of its heading, the outputs in it (what ``forward`` rotates to the world; padded slots
+        are not zeroed here, ``to_world`` does it); else the world-frame outputs and None. Samples read in the
+        heading frame need no round trip through the world."""
         config = self.config
         batch, _, _, count = nodes.shape
         mask4 = None if mask is None else mask[:, None, None, :].to(nodes.dtype)

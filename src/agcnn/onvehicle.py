@@ -354,6 +354,9 @@ def run_cross_experiment(root: Path, datasets: list[str], out_dir: Path, epochs:
     from .evaluate import baseline_forecaster, evaluate, fit_baseline_scale, network_forecaster
     from .train import TrainConfig
 
+    unknown = set(settings) - set(CROSS_SETTINGS) | set(eligible) - set(CROSS_SETTINGS)
+    if unknown:
+        raise ValueError(f"unknown on-vehicle settings {sorted(unknown)}; choose from {list(CROSS_SETTINGS)}")
     choices = [s for s in settings if s in eligible]
     if not choices:
         raise ValueError(f"none of the settings {list(settings)} is eligible ({list(eligible)})")

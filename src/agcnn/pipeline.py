@@ -47,9 +47,10 @@ TRAINING["heading-stgcnn"] = TRAINING["heading"]  # NPA against the kernel under
 # frozen: evaluate.fit_sample_design), chosen on validation over the quantized design (results/sample_design.json)
 DESIGN_VARIANTS = ("heading", "heading-stgcnn")
 # variants whose probabilistic models get a heavy position tail fitted on the training split after training
-# (network frozen: evaluate.fit_position_tail), chosen on validation by a rule fixed beforehand
-# (results/position_tail*.json, README "A heavy tail")
-TAIL_VARIANTS = ("heading", "heading-stgcnn", "equivariant")
+# (network frozen: evaluate.fit_position_tail), chosen on validation by a rule fixed beforehand for the selected
+# heading model (results/ablation_tail_pace_stride{1,2}_val.json); the world-frame equivariant model's tail
+# failed the same rule's coverage condition, so it has none
+TAIL_VARIANTS = ("heading", "heading-stgcnn")
 # the speed-unit ablation as validation compared it with the heading frame: both at 60 epochs
 TRAINING["heading-speed"] = {**TRAINING["heading"], "probabilistic": {**TRAINING["heading"]["probabilistic"], "epochs": 60}}
 

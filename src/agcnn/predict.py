@@ -134,6 +134,9 @@ def run_predict(args: argparse.Namespace) -> None:
     if prediction.samples is not None and prediction.position_cov is not None:
         summary["samples"] = prediction.samples.tolist()
         summary["position_cov"] = prediction.position_cov.tolist()
+        # the density is (1 − weight) N(point, cov) + weight N(point, scale² cov) with a fitted tail, else N(point, cov)
+        tail = prediction.position_tail
+        summary["position_tail"] = None if tail is None else {"weight": tail[0], "scale": tail[1]}
     title = f"{args.model} on {Path(source).name}"
     notes = []
     if window.truth is None:

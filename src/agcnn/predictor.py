@@ -41,6 +41,7 @@ from .gaussian import (
     gaussian_nll,
     position_covariance,
     quantizer,
+    region_radius2,
     standard_normal,
     tail_mixture_nll,
 )
@@ -155,9 +156,9 @@ class Prediction:
     step_correlation: float = 0.0  # the model's AR(1) correlation of the steps (``ModelConfig.step_correlation``)
     position_scale: tuple[float, ...] | None = None  # per-step factors of position_cov (``ModelConfig.position_scale``)
     uncertainty: str = "steps"  # ``raw`` describes each step's displacement, or each position (``ModelConfig.uncertainty``)
-    position_tail: tuple[float, float] | None = None  # (weight, scale) of the heavy tail (``ModelConfig.position_tail``)
     timestamps: np.ndarray | None = None
     coasted: bool = False
+    position_tail: tuple[float, float] | None = None  # (weight, scale) of the heavy tail (``ModelConfig.position_tail``)
     scene_row: tuple[Prediction, int] | None = field(default=None, repr=False, compare=False)  # set by ``track``
 
     def _scene_rows(self, name: str) -> np.ndarray | None:
@@ -192,6 +193,11 @@ class Prediction:
         else:
             cov = position_covariance(self._gaussians, self.step_correlation).numpy().swapaxes(0, 1)
         return cov if self.position_scale is None else cov * np.asarray(self.position_scale)[:, None, None]
+
+    def region_radius2(self, probability: float = 1 - math.exp(-2)) -> float:
+        """Squared Mahalanobis radius (under ``position_cov``) of the region that holds ``probability`` of each
+        position's forecast density: 4 for Gaussians and 86.5 %, wider with a fitted ``position_tail``."""
+        return region_radius2(probability, self.position_tail)
 
     def position_log_density(self, points: np.ndarray) -> np.ndarray:
         """(N, T_pred) log-density of world points (N, T_pred, 2) under each pedestrian's forecast position

@@ -16,6 +16,7 @@ from .data import load_split
 from .evaluate import (
     SAMPLED_BASELINES,
     baseline_forecaster,
+    coverage_gap,
     evaluate,
     fit_baseline_scale,
     network_forecaster,
@@ -42,12 +43,12 @@ LABELS = {
     "equivariant-deterministic": "Ours, deterministic, equivariant TXP",
     "equivariant-probabilistic-position-nll": "Ours, probabilistic, equivariant TXP, trained on position NLL",
     "npa-literal-probabilistic": "Ours, probabilistic, NPA as printed (ablation)",
-    "heading-probabilistic": "Ours, heading frame, position Gaussians, fitted joint design",
-    "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians, random samples",
+    "heading-probabilistic": "Ours, heading frame, position Gaussians with a fitted tail, fitted joint design",
+    "heading-probabilistic" + "-mc": "Ours, heading frame, position Gaussians with a fitted tail, random samples",
     "heading-deterministic": "Ours, deterministic, heading frame",
     "heading-speed-probabilistic": "Ours, heading frame in units of the walker's speed, quantized joint samples",
     "heading-speed-probabilistic" + "-mc": "Ours, heading frame in units of the walker's speed, random samples",
-    "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians, fitted design",
+    "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians with a fitted tail, fitted design",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
@@ -108,8 +109,8 @@ def evaluate_table(
             rows[name]["permutation"] = permutation_sensitivity(model, scenes)
             if sampler is None and model.config.head == "probabilistic" and model.config.sampler != "mc":
                 rows[name + "-mc"] = evaluate(network_forecaster(model, num_samples, "mc"), scenes, seeds)
-            if model.config.step_correlation:  # what the fitted step correlation changes
-                independent = with_calibration(model, step_correlation=0.0)
+            if model.config.step_correlation:  # what the fitted step correlation changes (a tail fitted for the
+                independent = with_calibration(model, step_correlation=0.0, position_tail=None)  # correlated one goes)
                 rows[name + INDEPENDENT] = evaluate(network_forecaster(independent, num_samples, sampler), scenes, seeds)
         per_split[split] = rows
         print(f"evaluated {split}: {len(rows)} methods", flush=True)
@@ -225,8 +226,7 @@ def _spread(values: list[float]) -> str:
 
 def _worst_coverage_gap(metrics: dict, pred_len: int) -> float:
     """Largest distance (percentage points) of the 2σ position coverage from its nominal share, over the steps."""
-    nominal = 100 * region_probability(2)
-    return max(abs(100 * metrics[f"coverage_2sigma@{t}"] - nominal) for t in range(1, pred_len + 1))
+    return abs(coverage_gap(metrics, pred_len))
 
 
 # shipped models trained once, shown beside the seeded rows: the deployment default (equivariant), its
@@ -470,9 +470,8 @@ def format_pace_tail(plain_1: dict, plain_2: dict, tail_1: dict, tail_2: dict) -
     """The pace-shifted validation (``agcnn evaluate --phase val --frame-stride 1/2``) of the heading and the
     equivariant model, without and with their fitted tails: five-split average position NLL and best-of-20
     per-scene ADE + FDE at each stride, their means over the strides, and stride 1's worst 2σ-region coverage gap."""
-    nominal = region_probability(2.0)
-    lines = ["| validation, five-split average | stride 1: NLL, per-scene ADE + FDE | stride 2: NLL, per-scene ADE + FDE "
-             "| mean over strides: NLL, per scene | stride 1: worst 2σ-region coverage gap, points |",
+    lines = ["| validation | stride 1: NLL, per-scene ADE + FDE (five-split average) | stride 2: the same "
+             "| mean over strides: NLL, per scene | stride 1: worst 2σ-region coverage gap over splits and steps, points |",
              "|---|---|---|---|---|"]
     for label, one, two in (("Gaussian", plain_1, plain_2), ("fitted tail", tail_1, tail_2)):
         for model in PACE_MODELS:
@@ -483,8 +482,7 @@ def format_pace_tail(plain_1: dict, plain_2: dict, tail_1: dict, tail_2: dict) -
                 splits = [split[model] for split in run["splits"].values()]
                 cells.append((statistics.fmean(r["position_nll"] for r in splits),
                               statistics.fmean(r["bon_scene_ade"] + r["bon_scene_fde"] for r in splits)))
-            gaps = [100 * (r[f"coverage_2sigma@{t}"] - nominal) for r in (s[model] for s in one["splits"].values())
-                    for t in range(1, one["protocol"]["pred_len"] + 1)]
+            gaps = [coverage_gap(split[model], one["protocol"]["pred_len"]) for split in one["splits"].values()]
             mean = [(cells[0][i] + cells[1][i]) / 2 for i in (0, 1)]
             lines.append(f"| `{model}`, {label} | " + " | ".join(f"{nll:.3f}, {scene:.3f}" for nll, scene in cells)
                          + f" | {mean[0]:.3f}, {mean[1]:.3f} | {max(gaps, key=abs):+.1f} |")
