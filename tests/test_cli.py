@@ -256,16 +256,22 @@ def test_experiment_flags_that_do_not_apply_are_refused(tmp_path, capsys):
     assert "no dataset folder" in err and "zara1" in err  # a typo of an ETH/UCY name, not a request for --time-step
 
 
+def _one_split_folder(folder):
+    """A split whose train, val and test phases hold the same four walkers, for the post-training fit commands."""
+    from conftest import write_rows
+
+    rows = [(f * 10, p, 0.4 * f * (1 + 0.1 * p), 0.5 * p + 0.02 * (f % 3)) for f in range(30) for p in range(4)]
+    for phase in ("train", "val", "test"):
+        write_rows(folder / phase / "a.txt", rows)
+
+
 def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, capsys):
     import torch
-    from conftest import write_rows
 
     from agcnn.checkpoint import load_checkpoint, save_atomic
     from agcnn.model import AttentionalGCNN, ModelConfig
 
-    rows = [(f * 10, p, 0.4 * f * (1 + 0.1 * p), 0.5 * p + 0.02 * (f % 3)) for f in range(30) for p in range(4)]
-    for phase in ("train", "val", "test"):
-        write_rows(tmp_path / "data" / "s" / phase / "a.txt", rows)
+    _one_split_folder(tmp_path / "data" / "s")
     model = AttentionalGCNN(ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized",
                                         width=8)).eval()
     source = tmp_path / "s-heading-probabilistic.pt"
@@ -299,14 +305,11 @@ def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, cap
 
 
 def test_fit_tail_writes_a_tailed_model_and_refuses_what_has_no_density(tmp_path, capsys):
-    from conftest import write_rows
 
     from agcnn.checkpoint import load_checkpoint, save_atomic
     from agcnn.model import AttentionalGCNN, ModelConfig
 
-    rows = [(f * 10, p, 0.4 * f * (1 + 0.1 * p), 0.5 * p + 0.02 * (f % 3)) for f in range(30) for p in range(4)]
-    for phase in ("train", "val", "test"):
-        write_rows(tmp_path / "data" / "s" / phase / "a.txt", rows)
+    _one_split_folder(tmp_path / "data" / "s")
     model = AttentionalGCNN(ModelConfig(equivariant=True)).eval()
     source = tmp_path / "s-equivariant-probabilistic.pt"
     save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict(),

@@ -527,29 +527,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-step", type=POSITIVE, help="seconds between the model's frames (0.4 for ETH/UCY)")
     p.set_defaults(func=cmd_upgrade_checkpoint)
 
-    p = sub.add_parser("fit-design", help="fit a heading-frame model's sampling design on its training split "
-                                          "(network frozen); reports validation before and after")
-    _add_data(p)
-    p.add_argument("models", nargs="+", metavar="MODEL", help="checkpoint files or shipped model names")
-    p.add_argument("--out", help="write the fitted checkpoints into this folder (same file names)")
-    p.add_argument("--in-place", action="store_true", help="rewrite the given checkpoints instead (files you trust)")
-    p.add_argument("--force", action="store_true", help="with --out: overwrite existing files")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
-    p.add_argument("--json", help="write every fit and its validation numbers here")
-    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
-    p.set_defaults(func=cmd_fit_design)
-
-    p = sub.add_parser("fit-tail", help="fit a probabilistic model's heavy position tail on its training split "
-                                        "(network frozen); reports validation NLL and coverage before and after")
-    _add_data(p)
-    p.add_argument("models", nargs="+", metavar="MODEL", help="checkpoint files or shipped model names")
-    p.add_argument("--out", help="write the fitted checkpoints into this folder (same file names)")
-    p.add_argument("--in-place", action="store_true", help="rewrite the given checkpoints instead (files you trust)")
-    p.add_argument("--force", action="store_true", help="with --out: overwrite existing files")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
-    p.add_argument("--json", help="write every fit and its validation numbers here")
-    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
-    p.set_defaults(func=cmd_fit_tail)
+    for name, what, func in (
+            ("fit-design", "fit a heading-frame model's sampling design on its training split (network frozen); "
+                           "reports validation before and after", cmd_fit_design),
+            ("fit-tail", "fit a probabilistic model's heavy position tail on its training split (network frozen); "
+                         "reports validation NLL and coverage before and after", cmd_fit_tail)):
+        p = sub.add_parser(name, help=what)
+        _add_data(p)
+        p.add_argument("models", nargs="+", metavar="MODEL", help="checkpoint files or shipped model names")
+        p.add_argument("--out", help="write the fitted checkpoints into this folder (same file names)")
+        p.add_argument("--in-place", action="store_true", help="rewrite the given checkpoints instead (files you trust)")
+        p.add_argument("--force", action="store_true", help="with --out: overwrite existing files")
+        p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
+        p.add_argument("--json", help="write every fit and its validation numbers here")
+        p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
+        p.set_defaults(func=func)
 
     p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")
     p.add_argument("--out", default="data/eth_ucy", help="folder for <split>/{train,val,test}/*.txt")

@@ -421,6 +421,17 @@ DESIGN_METRICS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
                   ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"))
 
 
+def _by_model_and_seed(fit: dict) -> dict[tuple[str, str], list[dict]]:
+    """A post-training fit file's records ({path: record}) grouped by (model kind, training seed), sorted; a file in
+    a ``seed<k>`` folder is that seed's, a shipped one seed 0's."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for path, record in fit["models"].items():
+        name = Path(path).stem.split("-", 1)[1]
+        seed = Path(path).parent.name if Path(path).parent.name.startswith("seed") else "seed0"
+        groups.setdefault((name, seed), []).append(record)
+    return dict(sorted(groups.items()))
+
+
 def format_design(*fits: dict) -> str:
     """Validation, five-split average per model kind and training seed: the quantized design against the design
     fitted on the training split (``agcnn fit-design`` files), ADE/FDE and the change of ADE + FDE."""
@@ -428,12 +439,7 @@ def format_design(*fits: dict) -> str:
         f"{title}: quantized → fitted" for title, _, _ in DESIGN_METRICS) + " |"
     lines = [header, "|---|" + "---|" * len(DESIGN_METRICS)]
     for fit in fits:
-        groups: dict[tuple[str, str], list[dict]] = {}
-        for path, record in fit["models"].items():
-            name = Path(path).stem.split("-", 1)[1]
-            seed = Path(path).parent.name if Path(path).parent.name.startswith("seed") else "seed0"
-            groups.setdefault((name, seed), []).append(record)
-        for (name, seed), records in sorted(groups.items()):
+        for (name, seed), records in _by_model_and_seed(fit).items():
             cells = []
             for _, ade, fde in DESIGN_METRICS:
                 before = [statistics.fmean(r["val_quantized"][k] for r in records) for k in (ade, fde)]
@@ -449,12 +455,7 @@ def format_tail(fit: dict) -> str:
     five-split average position NLL and the worst per-step 2σ-region coverage gap, Gaussian → with the tail."""
     lines = ["| validation, five splits | tail weight ε | tail scale k | position NLL: Gaussian → tail | "
              "worst 2σ-region coverage gap, points: Gaussian → tail |", "|---|---|---|---|---|"]
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for path, record in fit["models"].items():
-        name = Path(path).stem.split("-", 1)[1]
-        seed = Path(path).parent.name if Path(path).parent.name.startswith("seed") else "seed0"
-        groups.setdefault((name, seed), []).append(record)
-    for (name, seed), records in sorted(groups.items()):
+    for (name, seed), records in _by_model_and_seed(fit).items():
         weights, scales = [r["tail"][0] for r in records], [r["tail"][1] for r in records]
         nll = [statistics.fmean(r[key]["position_nll"] for r in records) for key in ("val_gaussian", "val_tail")]
         gap = [max((r[key]["coverage_2sigma_worst_gap"] for r in records), key=abs) for key in ("val_gaussian", "val_tail")]
