@@ -162,3 +162,21 @@ def test_predict_writes_the_shipped_default_tail_beside_its_covariances(tmp_path
     weight, scale = load_checkpoint(DEFAULT_MODEL)[0].config.position_tail
     assert summary["position_tail"] == {"weight": weight, "scale": scale}
     assert np.asarray(summary["position_cov"]).shape[-2:] == (2, 2)
+
+
+def test_training_a_heading_model_fits_its_design_and_its_tail(tmp_path, data_root):
+    from agcnn.checkpoint import load_checkpoint
+    from agcnn.cli import main
+    from agcnn.data import load_split
+    from agcnn.evaluate import evaluate, network_forecaster
+
+    runs = tmp_path / "runs"
+    assert main(["train", "--data", str(data_root), "--splits", "zara1", "--head", "probabilistic", "--variant",
+                 "heading", "--epochs", "1", "--limit-scenes", "48", "--out", str(runs)]) == 0
+    model, blob = load_checkpoint(runs / "zara1-heading-probabilistic" / "final.pt")
+    assert model.config.sampler == "design" and len(model.config.sample_design) == 20
+    assert model.config.position_tail == tuple(blob["tail_fit"]["tail"])  # the fit, as recorded, is the model's
+    assert blob["tail_fit"]["fit"]["pedestrians"] == 12000 and blob["design_fit"]["fit"]["pedestrians"] == 12000
+    # the test metrics stored are the tailed model's: its position NLL under the mixture, recomputed here
+    scenes = load_split(data_root, "zara1", "test")
+    assert blob["test"]["position_nll"] == pytest.approx(evaluate(network_forecaster(model), scenes, (0,))["position_nll"])

@@ -143,17 +143,16 @@ def train_and_ship(
         model = with_calibration(model, step_correlation=correlation)
         print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
               f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
-    design_fit = None
-    if head == "probabilistic" and variant in DESIGN_VARIANTS:
+    design_fit = tail_fit = None
+    if head == "probabilistic" and variant in DESIGN_VARIANTS + TAIL_VARIANTS:  # both fits read the training split
         train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
+    if head == "probabilistic" and variant in DESIGN_VARIANTS:
         design, fit = fit_sample_design(model, train_set)
         model = with_calibration(model, sampler="design", sample_design=design)
         design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
         print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE "
               f"{fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
-    tail_fit = None
     if head == "probabilistic" and variant in TAIL_VARIANTS:
-        train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
         tail, fit = fit_position_tail(model, train_set)
         model = with_calibration(model, position_tail=tail)
         tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
