@@ -20,13 +20,12 @@ from . import baselines
 from .data import Batch, SceneSet, batch_order, make_batch
 from .forecast import (
     effective_sampler,
-    heading_frame_offsets,
-    heading_of,
+    heading_frame_factor,
     point_forecast,
-    position_gaussians,
     position_moments,
     run_network,
     sample_forecast,
+    scene_graph,
 )
 from .gaussian import (
     StepGaussians,
@@ -311,15 +310,13 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
     for indices in batch_order(scenes, batch_size, shuffle=False):
         batch = make_batch(scenes, indices)
         with torch.inference_mode():
-            raw = run_network(model, batch.obs, batch.mask)
-            cos, sin = heading_of(batch.obs, config)
-            gaussians = position_gaussians(raw)
-            mean = gaussians.mean  # (B, T, N, 2) offsets from the last observation
-            basis = torch.eye(2).view(2, 1, 1, 1, 2).expand(2, *raw.shape[:-1], 2)  # z = (1, 0), (0, 1)
-            columns = heading_frame_offsets(raw, cos, sin, basis) - mean  # of R Lₕ
+            in_frame, frame = model.forward_in_frame(*scene_graph(model, batch.obs, batch.mask), batch.mask)
+            assert frame is not None  # a heading-frame model (checked above)
+            cos, sin = frame[0][:, None], frame[1][:, None]
+            mean, factor = heading_frame_factor(in_frame, cos, sin)  # (B, T, N, 2), (B, T, N, 2, 2)
         mask = batch.mask
-        means.append(mean.transpose(1, 2)[mask])  # (P, T, 2)
-        factors.append(columns.permute(1, 3, 2, 4, 0)[mask])  # (P, T, 2, 2): world offset = factor @ z
+        means.append(mean.transpose(1, 2)[mask])  # (P, T, 2) offsets from the last observation
+        factors.append(factor.transpose(1, 2)[mask])  # (P, T, 2, 2): world offset = factor @ z
         truths.append((batch.future - batch.obs[:, :, -1:])[mask])  # (P, T, 2) offsets from the last observation
     mean, factor, truth = torch.cat(means), torch.cat(factors), torch.cat(truths)
     chosen = torch.randperm(len(mean), generator=torch.Generator().manual_seed(seed))[:pedestrians]

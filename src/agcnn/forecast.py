@@ -83,14 +83,35 @@ def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, to
     return heading(observed_velocity(nodes, config.velocity_estimate))
 
 
+def _heading_frame_terms(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
+                         ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """World mean offsets (..., T, N, 2) and the entries (f00, f01, f10, f11) of F = R Lₕ (..., T, N) for position
+    Gaussians given in each pedestrian's heading frame (Lₕ their Cholesky factor there, R the rotation to the world)."""
+    gaussians = position_gaussians(raw)
+    sx, sy = gaussians.sigma.unbind(-1)
+    low, diagonal = sy * gaussians.rho, sy * torch.exp(0.5 * gaussians.log_one_minus_rho2())  # Lₕ = [[sx, 0], [low, diagonal]]
+    entries = (cos * sx - sin * low, -sin * diagonal, sin * sx + cos * low, cos * diagonal)
+    return rotate(gaussians.mean, cos, sin), entries
+
+
+def heading_frame_factor(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World mean offsets μ (..., T, N, 2) and factors F = R Lₕ (..., T, N, 2, 2) of a head's position Gaussians given
+    in each pedestrian's heading frame (``AttentionalGCNN.forward_in_frame``): a draw z reads as μ + F z."""
+    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
+    return mean, torch.stack([torch.stack([f00, f01], -1), torch.stack([f10, f11], -1)], -2)
+
+
 def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
                           normal: torch.Tensor) -> torch.Tensor:
-    """Position offsets R (μₕ + Lₕ z) (K, ..., T, N, 2) from a head's outputs given in each pedestrian's heading
-    frame (``AttentionalGCNN.forward_in_frame``: (..., T, N, 5), uncertainty "positions"): the draws ``normal``
-    (K, ..., T, N, 2) read in that frame (Lₕ the Cholesky factor of its Gaussian there), then rotated to the world
+    """Position offsets μ + R Lₕ z (K, ..., T, N, 2) from a head's outputs given in each pedestrian's heading frame
+    (``AttentionalGCNN.forward_in_frame``: (..., T, N, 5), uncertainty "positions"): the draws ``normal``
+    (K, ..., T, N, 2) read in that frame (Lₕ the Cholesky factor of its Gaussian there) and rotated to the world
     (R; ``cos``/``sin`` broadcast against (..., T, N)). For isotropic draws this is the same Gaussian as the world
-    frame's; for a fixed design, z = (1, 0) is a move along the heading."""
-    return rotate(position_gaussians(raw).transform(normal), cos, sin)
+    frame's; for a fixed design, z = (1, 0) is a move along the heading. F = R Lₕ is formed once per pedestrian and
+    step, so each of the K draws costs one 2 × 2 product."""
+    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
+    z1, z2 = normal.unbind(-1)
+    return mean + torch.stack([f00 * z1 + f01 * z2, f10 * z1 + f11 * z2], dim=-1)
 
 
 def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
