@@ -204,6 +204,8 @@ def test_models_lists_every_shipped_model_with_test_metrics(capsys):
     assert f"{meta['test']['bon_ped_ade']:.2f}/{meta['test']['bon_ped_fde']:.2f}" in row and "0.4" in row
     heading, meta = rows["zara1-heading-probabilistic"], load_checkpoint("zara1-heading-probabilistic")[1]
     assert heading[4:7] == ["positions", "NLL", "design"]  # trained on position NLL, samples its fitted design
+    assert heading[7] == "{:.3f}/{:.2f}".format(*load_checkpoint("zara1-heading-probabilistic")[0].config.position_tail)
+    assert rows["zara1-equivariant-probabilistic"][7] == "–"  # no tail
     assert heading[-1] == f"{meta['test']['position_nll']:.2f}"
 
 

@@ -312,3 +312,29 @@ def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the
         round_trip = heading_frame_offsets(world, cos, sin, normal)
     assert direct.shape == (20, 1, 12, 6, 2)
     assert torch.allclose(direct, round_trip, atol=1e-5)
+
+
+def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gaussian():
+    """F = R Lₕ for heading-frame Gaussians with ρ ≠ 0 there: against torch's Cholesky, and F Fᵀ against the
+    world covariance of the same outputs rotated to the world."""
+    from agcnn.forecast import heading_frame_factor, heading_frame_offsets, heading_frame_samples, position_gaussians
+    from agcnn.model import gaussian_to_world
+
+    generator = torch.Generator().manual_seed(5)
+    in_frame = torch.randn(2, 12, 4, 5, generator=generator, dtype=torch.float64)
+    in_frame[..., 4] = torch.tensor([-1.2, -0.4, 0.5, 1.5], dtype=torch.float64)  # ρ from −0.83 to 0.91
+    angle = torch.rand(2, 4, generator=generator, dtype=torch.float64) * 2 * math.pi
+    cos, sin = angle.cos(), angle.sin()
+    mean, factor = heading_frame_factor(in_frame, cos[:, None], sin[:, None])
+    own = position_gaussians(in_frame)
+    rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)[:, None]  # (2, 1, 4, 2, 2)
+    assert torch.allclose(factor, rotation @ torch.linalg.cholesky(own.covariance()), atol=1e-12)
+    world = gaussian_to_world(in_frame, cos, sin)
+    assert torch.allclose(factor @ factor.transpose(-1, -2), position_gaussians(world).covariance(), rtol=1e-5, atol=1e-9)
+    assert torch.allclose(mean, position_gaussians(world).mean, atol=1e-12)
+    draws = torch.randn(20, 1, 1, 1, 2, generator=generator, dtype=torch.float64)
+    samples = heading_frame_samples(in_frame, cos[:, None], sin[:, None], draws)
+    assert torch.allclose(samples, mean + (factor @ draws[..., None])[..., 0], atol=1e-12)
+    assert torch.allclose(heading_frame_offsets(world, cos, sin, draws), samples, atol=1e-5)  # the world-frame entry
+    with pytest.raises(ValueError, match=r"\(B, T, N, 5\)"):
+        heading_frame_offsets(world[0], cos, sin, draws)

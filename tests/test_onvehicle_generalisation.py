@@ -104,6 +104,10 @@ def test_cross_experiment_table_selection_and_shipped_models(two_datasets, tmp_p
 def test_cross_experiment_needs_an_eligible_setting(two_datasets, tmp_path):
     with pytest.raises(ValueError, match="none of the settings"):
         run_cross_experiment(two_datasets, ["slow"], tmp_path / "runs", settings=("no-prior",))
+    with pytest.raises(ValueError, match=r"unknown on-vehicle settings \['lsq-headnig'\]"):
+        run_cross_experiment(two_datasets, ["slow"], tmp_path / "runs", settings=("lsq", "lsq-headnig"))
+    with pytest.raises(ValueError, match=r"unknown on-vehicle settings \['last'\]"):
+        run_cross_experiment(two_datasets, ["slow"], tmp_path / "runs", eligible=("last",))
 
 
 @pytest.mark.parametrize("head", list(SHIPPED))

@@ -106,14 +106,38 @@ def test_tail_table_averages_nll_and_keeps_the_worst_coverage_gap_with_its_sign(
 def test_pace_tail_table_averages_splits_per_stride_and_keeps_the_worst_gap():
     from agcnn.report import format_pace_tail
 
-    def run(nll: float, scene: float, coverage: list[float]) -> dict:
-        row = {"position_nll": nll, "bon_scene_ade": scene / 2, "bon_scene_fde": scene / 2,
-               **{f"coverage_2sigma@{t}": c for t, c in enumerate(coverage, start=1)}}
-        return {"protocol": {"pred_len": 2}, "splits": {"a": {"heading-probabilistic": row},
-                                                        "b": {"heading-probabilistic": {**row, "position_nll": nll + 2}}}}
+    def run(nll: float, scene: float, coverage: list[float], other: list[float]) -> dict:
+        def row(nll: float, coverage: list[float]) -> dict:
+            return {"position_nll": nll, "bon_scene_ade": scene / 2, "bon_scene_fde": scene / 2,
+                    **{f"coverage_2sigma@{t}": c for t, c in enumerate(coverage, start=1)}}
+        return {"protocol": {"pred_len": 2}, "splits": {"a": {"heading-probabilistic": row(nll, coverage)},
+                                                        "b": {"heading-probabilistic": row(nll + 2, other)}}}
 
-    lines = format_pace_tail(run(1.0, 2.0, [0.8647, 0.90]), run(3.0, 4.0, [0.5, 0.5]),
-                             run(0.0, 2.0, [0.8647, 0.80]), run(1.0, 4.0, [0.5, 0.5])).splitlines()[2:]
+    lines = format_pace_tail(run(1.0, 2.0, [0.8647, 0.90], [0.8647, 0.95]), run(3.0, 4.0, [0.5, 0.5], [0.5, 0.5]),
+                             run(0.0, 2.0, [0.8647, 0.80], [0.86, 0.87]), run(1.0, 4.0, [0.5, 0.5], [0.5, 0.5])
+                             ).splitlines()[2:]
     # NLL: mean of splits a (x) and b (x + 2); the gap is stride 1's, signed, the largest over splits and steps
-    assert lines == ["| `heading-probabilistic`, Gaussian | 2.000, 2.000 | 4.000, 4.000 | 3.000, 3.000 | +3.5 |",
+    # (split b's +8.5 in the first row, split a's −6.5 in the second)
+    assert lines == ["| `heading-probabilistic`, Gaussian | 2.000, 2.000 | 4.000, 4.000 | 3.000, 3.000 | +8.5 |",
                      "| `heading-probabilistic`, fitted tail | 1.000, 2.000 | 2.000, 4.000 | 1.500, 3.000 | -6.5 |"]
+
+
+def test_the_independent_steps_row_drops_a_tail_fitted_for_the_correlated_steps(tmp_path, data_root):
+    import torch
+
+    from agcnn.checkpoint import save_atomic
+    from agcnn.data import load_split
+    from agcnn.evaluate import evaluate, network_forecaster, with_calibration
+    from agcnn.model import AttentionalGCNN, ModelConfig
+    from agcnn.report import evaluate_table
+
+    torch.manual_seed(0)
+    model = AttentionalGCNN(ModelConfig(equivariant=True, step_correlation=0.8, position_tail=(0.05, 3.0))).eval()
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict()}, tmp_path / "zara1-both.pt")
+    table = evaluate_table(data_root, ["zara1"], models=tmp_path, seeds=(0,), baselines=False, phase="val")
+    rows, scenes = table["splits"]["zara1"], load_split(data_root, "zara1", "val")
+    plain = with_calibration(model, step_correlation=0.0, position_tail=None)
+    assert rows["both-independent"]["position_nll"] == pytest.approx(
+        evaluate(network_forecaster(plain, num_samples=0), scenes, (0,))["position_nll"])
+    assert rows["both"]["position_nll"] == pytest.approx(  # the model's own row keeps its tail
+        evaluate(network_forecaster(model, num_samples=0), scenes, (0,))["position_nll"])

@@ -161,13 +161,13 @@ def cmd_models(args: argparse.Namespace) -> None:
         # a head of position Gaussians is trained on their NLL, whatever train_config.nll_on says
         target = "positions" if config.uncertainty == "positions" else meta.get("train_config", {}).get("nll_on", "steps")
         loss = f"{target} NLL" if config.head == "probabilistic" else "L_cde"
-        tail = "–" if config.position_tail is None else "ε {:.3f}, k {:.2f}".format(*config.position_tail)
+        tail = "–" if config.position_tail is None else "{:.3f}/{:.2f}".format(*config.position_tail)  # ε/k
         rows.append([path.stem, config.head, config.graph_kernel, "equivariant" if config.equivariant else "mixing",
                      loss, config.sampler if config.head == "probabilistic" else "–", tail, f"{config.step_correlation:g}",
                      _cell(meta.get("time_step")), str(count_parameters(model)),
                      f"{test['ade']:.2f}/{test['fde']:.2f}" if "ade" in test else "–", best, nll, position_nll])
     print(f"shipped models in {PRETRAINED_DIR} (test split = the model's split; ADE/FDE in m)")
-    _print_table(["model", "head", "graph", "TXP", "loss on", "sampler", "tail", "step corr", "time step s", "params",
+    _print_table(["model", "head", "graph", "TXP", "loss on", "sampler", "tail ε/k", "step corr", "time step s", "params",
                   "test ADE/FDE", "best-of-20 ADE/FDE", "test step NLL", "test position NLL"], rows)
 
 

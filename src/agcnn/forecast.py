@@ -118,6 +118,9 @@ def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tenso
                           normal: torch.Tensor) -> torch.Tensor:
     """``heading_frame_samples`` from world-frame outputs (B, T, N, 5) and each pedestrian's heading (B, N):
     they are rotated into the heading frames first (what ``AttentionalGCNN.to_world`` undid)."""
+    if raw.dim() != 4 or tuple(cos.shape) != (raw.shape[0], raw.shape[2]):
+        raise ValueError(f"heading_frame_offsets takes outputs (B, T, N, 5) and headings (B, N), got {tuple(raw.shape)} "
+                         f"and {tuple(cos.shape)}")
     return heading_frame_samples(gaussian_to_world(raw, cos, -sin), cos[:, None], sin[:, None], normal)
 
 

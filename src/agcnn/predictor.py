@@ -136,11 +136,12 @@ class Prediction:
 
     ``point`` (N, T_pred, 2): the deterministic path, or the most-likely (μ) path.
     Probabilistic head only: ``samples`` (K, N, T_pred, 2) and ``raw`` (T_pred, N, 5)
-    Gaussian parameters of each step's displacement, from which ``step_cov`` and
-    ``position_cov`` (N, T_pred, 2, 2) are derived. The position at step t is the sum of
-    the step displacements, so its covariance is the running sum of the step covariances
-    when the steps are independent, and includes their cross terms when the model's
-    ``step_correlation`` is not 0 (as the samples do); a recalibrated model's
+    Gaussian parameters of each step's displacement (or, for ``uncertainty="positions"``, of each
+    position around the μ path), from which ``step_cov`` and ``position_cov`` (N, T_pred, 2, 2) are
+    derived. For step Gaussians the position at step t is the sum of the step displacements, so its
+    covariance is the running sum of the step covariances when the steps are independent, and
+    includes their cross terms when the model's ``step_correlation`` is not 0 (as the samples do); a
+    recalibrated model's
     ``position_scale`` multiplies it per step. ``position_log_density`` scores points under each
     position's forecast density: N(point, position_cov), or with a fitted ``position_tail`` (ε, k) the
     mixture (1 − ε) N(point, position_cov) + ε N(point, k² position_cov); the samples stay the core's.

@@ -469,8 +469,9 @@ PACE_MODELS = ("heading-probabilistic", "equivariant-probabilistic")
 
 def format_pace_tail(plain_1: dict, plain_2: dict, tail_1: dict, tail_2: dict) -> str:
     """The pace-shifted validation (``agcnn evaluate --phase val --frame-stride 1/2``) of the heading and the
-    equivariant model, without and with their fitted tails: five-split average position NLL and best-of-20
-    per-scene ADE + FDE at each stride, their means over the strides, and stride 1's worst 2σ-region coverage gap."""
+    equivariant model, without and with their fitted tails (the equivariant model's was rejected by the tail
+    rule and is not shipped): five-split average position NLL and best-of-20 per-scene ADE + FDE at each stride,
+    their means over the strides, and stride 1's worst 2σ-region coverage gap over splits and steps."""
     lines = ["| validation | stride 1: NLL, per-scene ADE + FDE (five-split average) | stride 2: the same "
              "| mean over strides: NLL, per scene | stride 1: worst 2σ-region coverage gap over splits and steps, points |",
              "|---|---|---|---|---|"]
