@@ -180,3 +180,11 @@ def test_training_a_heading_model_fits_its_design_and_its_tail(tmp_path, data_ro
     # the test metrics stored are the tailed model's: its position NLL under the mixture, recomputed here
     scenes = load_split(data_root, "zara1", "test")
     assert blob["test"]["position_nll"] == pytest.approx(evaluate(network_forecaster(model), scenes, (0,))["position_nll"])
+
+
+def test_mixture_nll_without_a_tail_is_the_gaussian_nll():
+    generator = torch.Generator().manual_seed(0)
+    residual = torch.randn(7, 2, generator=generator, dtype=torch.float64)
+    factor = torch.randn(7, 2, 2, generator=generator, dtype=torch.float64)
+    cov = factor @ factor.transpose(-1, -2) + 0.1 * torch.eye(2, dtype=torch.float64)
+    assert torch.equal(tail_mixture_nll(residual, cov, None), gaussian_nll(residual, cov))

@@ -29,7 +29,6 @@ from .forecast import (
 )
 from .gaussian import (
     StepGaussians,
-    gaussian_nll,
     log_det_and_mahalanobis,
     mahalanobis_squared,
     mixture_log_shape,
@@ -90,9 +89,8 @@ def network_forecaster(model: AttentionalGCNN, num_samples: int = 20, sampler: s
             mean, position_cov = position_moments(raw, config)
             step_nll = StepGaussians.from_raw(raw).nll(truth_steps) if config.uncertainty == "steps" else None
             residual = truth_steps.cumsum(dim=1) - mean
-            nll = gaussian_nll(residual, position_cov) if tail is None else tail_mixture_nll(residual, position_cov, tail)
             return Forecast(point=point, samples=samples, nll=step_nll, position_cov=position_cov,
-                            position_nll=nll, region_radius2=radii)
+                            position_nll=tail_mixture_nll(residual, position_cov, tail), region_radius2=radii)
 
     return forecast
 

@@ -172,10 +172,12 @@ def mixture_log_shape(mahalanobis: torch.Tensor, weight: torch.Tensor | float, s
     return torch.logaddexp(core, wide)
 
 
-def tail_mixture_nll(residual: torch.Tensor, cov: torch.Tensor, tail: tuple[float, float]) -> torch.Tensor:
+def tail_mixture_nll(residual: torch.Tensor, cov: torch.Tensor, tail: tuple[float, float] | None) -> torch.Tensor:
     """NLL of (..., 2) residuals under the scale mixture (1 − ε) N(0, Σ) + ε N(0, k² Σ), ``tail`` = (ε, k): a
     Gaussian core and a heavy tail of the same shape (``ModelConfig.position_tail``), in float64 as
-    ``gaussian_nll``, returned in the residuals' dtype."""
+    ``gaussian_nll``, returned in the residuals' dtype; ``tail`` None: the Gaussian's, ``gaussian_nll``."""
+    if tail is None:
+        return gaussian_nll(residual, cov)
     log_det, mahalanobis = _scaled_terms(residual, cov)
     return (_LOG_2PI + 0.5 * log_det - mixture_log_shape(mahalanobis, *tail)).to(residual.dtype)
 

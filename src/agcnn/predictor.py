@@ -38,7 +38,6 @@ from .forecast import effective_sampler
 from .gaussian import (
     SAMPLERS,
     StepGaussians,
-    gaussian_nll,
     position_covariance,
     quantizer,
     region_radius2,
@@ -210,9 +209,7 @@ class Prediction:
         if points.shape != self.point.shape:
             raise ValueError(f"points must have the forecast's shape {self.point.shape}, got {points.shape}")
         residual, covariance = torch.from_numpy(points - self.point), torch.from_numpy(cov.astype(np.float64))
-        tail = self.position_tail
-        nll = gaussian_nll(residual, covariance) if tail is None else tail_mixture_nll(residual, covariance, tail)
-        return -nll.numpy()
+        return -tail_mixture_nll(residual, covariance, self.position_tail).numpy()
 
     def finite(self) -> np.ndarray:
         """(N,) whether every number of each pedestrian's forecast is finite, covariances included.
