@@ -297,6 +297,36 @@ def test_design_samples_agree_across_backends_and_need_their_count():
         Predictor(model, num_samples=20, sampler="design")
 
 
+def test_recalibrated_design_model_agrees_across_backends_and_with_the_evaluator():
+    """The deployment graph of a design model (samples as one matrix product, world outputs from the factors) with a
+    recalibration ``position_scale``: same samples, path and Gaussians as the evaluator's batched path, in both
+    backends; and it takes the scene's design points only, never per-pedestrian draws (an error, not a guess)."""
+    from dataclasses import replace
+
+    from agcnn.predictor import Predictor
+
+    design = tuple((0.3 * math.cos(k), 0.2 * k - 2.0) for k in range(20))
+    scale = tuple(float(x) for x in np.linspace(0.5, 2.0, 12))
+    model = _trained_like(HEADING)
+    fitted = AttentionalGCNN(replace(HEADING, sampler="design", sample_design=design, position_scale=scale))
+    fitted.load_state_dict(model.state_dict())
+    fitted.eval()
+    history = (_scene(4)[0].double() + 500.0).numpy()
+    origin = history[:, -1].mean(0)
+    local = torch.from_numpy(history - origin).float()[None]
+    with torch.inference_mode():
+        raw = run_network(fitted, local, None)
+        samples = sample_forecast(raw, local, 20, fitted.config, "design")[:, 0].transpose(1, 2).double().numpy()
+    for backend in ("torch", "onnx"):
+        out = Predictor(fitted, num_samples=20, backend=backend).predict(history)
+        assert np.allclose(out.samples, samples + origin, atol=1e-4), backend
+        assert np.allclose(out.raw, raw[0].numpy(), atol=1e-5), backend
+        assert np.allclose(out.point, (local[0, :, -1:] + raw[0, ..., :2].cumsum(0).transpose(0, 1)).numpy() + origin,
+                           atol=1e-5), backend
+    with torch.inference_mode(), pytest.raises(RuntimeError, match="invalid"):
+        EndToEnd(fitted)(torch.from_numpy(history), torch.randn(20, 1, 4, 2))
+
+
 def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the_world():
     from agcnn.forecast import heading_frame_offsets, heading_frame_samples, heading_of, scene_graph
 
@@ -317,7 +347,13 @@ def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the
 def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gaussian():
     """F = R Lₕ for heading-frame Gaussians with ρ ≠ 0 there: against torch's Cholesky, and F Fᵀ against the
     world covariance of the same outputs rotated to the world."""
-    from agcnn.forecast import heading_frame_factor, heading_frame_offsets, heading_frame_samples, position_gaussians
+    from agcnn.forecast import (
+        heading_frame_factor,
+        heading_frame_forecast,
+        heading_frame_offsets,
+        heading_frame_samples,
+        position_gaussians,
+    )
     from agcnn.model import gaussian_to_world
 
     generator = torch.Generator().manual_seed(5)
@@ -336,5 +372,17 @@ def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gau
     samples = heading_frame_samples(in_frame, cos[:, None], sin[:, None], draws)
     assert torch.allclose(samples, mean + (factor @ draws[..., None])[..., 0], atol=1e-12)
     assert torch.allclose(heading_frame_offsets(world, cos, sin, draws), samples, atol=1e-5)  # the world-frame entry
+    # the deployment graph's world outputs, from the same factors (F Fᵀ), are to_world's
+    forecast = heading_frame_forecast(in_frame, cos[:, None], sin[:, None])
+    assert torch.allclose(forecast.raw, world, atol=1e-9)
+    assert torch.allclose(forecast.mean, mean) and torch.allclose(forecast.samples(draws), samples)
+    path = (forecast.mean[0].transpose(0, 1) + 100.0)  # one scene (N, T, 2) around a far origin
+    design = draws[:, 0, 0, 0]  # (K, 2)
+    spread = torch.linspace(0.5, 2.0, 12, dtype=torch.float64)[:, None]
+    one = heading_frame_forecast(in_frame[0], cos[:1], sin[:1])
+    by_product, matrix = one.design_samples(design, path, spread)
+    expected = path + spread * (mean[0] + (factor[0] @ design[:, None, None, :, None])[..., 0] - mean[0]).transpose(1, 2)
+    assert by_product.shape == (20, 4, 12, 2) and matrix.shape == (2, 4 * 12 * 2)
+    assert torch.allclose(by_product, expected, atol=1e-12)
     with pytest.raises(ValueError, match=r"\(B, T, N, 5\)"):
         heading_frame_offsets(world[0], cos, sin, draws)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .forecast import heading_frame_samples, position_gaussians, scene_graph
+from .forecast import heading_frame_forecast, position_gaussians, scene_graph
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
@@ -27,7 +27,8 @@ def scene_origin(positions: torch.Tensor) -> torch.Tensor:
 class EndToEnd(nn.Module):
     """One scene, no padding: world positions (N, T_obs, 2) float64 [and standard normals (K, T_pred, N, 2), or
     any shape that broadcasts to it: (K, 1, N, 2) for a head with ``uncertainty="positions"``, which uses one
-    draw per pedestrian, or (K, 1, 1, 2) for the ``quantized`` design shared by a scene] →
+    draw per pedestrian, or (K, 1, 1, 2) for the ``quantized`` design shared by a scene; ``heading_frame``: only
+    (K, 1, 1, 2), the design points shared by the scene, read in each pedestrian's heading frame] →
 
     deterministic head: ``path`` (N, T_pred, 2) float64;
     probabilistic head: ``path`` (μ), ``samples`` (K, N, T_pred, 2) float64 and ``raw`` (T_pred, N, 5) float32
@@ -63,37 +64,46 @@ class EndToEnd(nn.Module):
         origin = scene_origin(positions)
         local = (positions - origin).float()  # the only float64 → float32 step
         in_frame, frame = self.model.forward_in_frame(*scene_graph(self.model, local[None], None))
-        raw = self.model.to_world(in_frame, frame)[0]  # (T, N, 5)
         last = local[:, -1][None]  # (1, N, 2)
-        path = (last + raw[..., :2].cumsum(0)).transpose(0, 1)
+        # draws read in each heading frame: the world outputs, the μ path and the samples from one set of factors
+        forecast = heading_frame_forecast(in_frame[0], *frame) if self.heading_frame and frame is not None else None
+        raw = self.model.to_world(in_frame, frame)[0] if forecast is None else forecast.raw  # (T, N, 5)
+        local_path = (last + (raw[..., :2].cumsum(0) if forecast is None else forecast.mean)).transpose(0, 1)
+        path = local_path.double() + origin
         if normal is None:
-            path = path.double() + origin
             return (path, self._check(positions, path)) if self.checked else path
-        # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
-        if self.heading_frame and frame is not None:  # read in each heading frame, from the model's own outputs
-            offsets = heading_frame_samples(in_frame[0], frame[0], frame[1], normal[:, :1])  # (K, T, N, 2)
-        elif self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
-            offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
+        if forecast is not None:  # the design points (K, 1, 1, 2), shared by the scene: one matrix product
+            samples, factors = forecast.design_samples(normal.reshape(normal.shape[0], 2), path, self.sample_spread)
+            # finite factors, design and path make finite samples (float32 numbers cannot overflow float64 here)
+            outputs = (path, samples, raw)
+            finite_terms: tuple[torch.Tensor, ...] = (factors, normal)
         else:
-            if self.noise_factor is not None:  # the mixing over steps needs every step's draw
-                normal = apply_noise_factor(normal * self.step_ones, self.noise_factor)
-            offsets = StepGaussians.from_raw(raw).transform(normal).cumsum(1)
-        samples = (last[None] + offsets).transpose(1, 2)
-        if self.sample_spread is not None:
-            samples = path + self.sample_spread * (samples - path)
-        outputs = (path.double() + origin, samples.double() + origin, raw)
-        return (*outputs, self._check(positions, *outputs)) if self.checked else outputs
+            # broadcasting, not an explicit expand (a dozen shape nodes in the ONNX graph), fills the (K, T, N, 2) draws
+            if self.model.config.uncertainty == "positions":  # one latent per pedestrian, shared by the steps
+                offsets = position_gaussians(raw).transform(normal[:, :1])  # (K, T, N, 2)
+            else:
+                if self.noise_factor is not None:  # the mixing over steps needs every step's draw
+                    normal = apply_noise_factor(normal * self.step_ones, self.noise_factor)
+                offsets = StepGaussians.from_raw(raw).transform(normal).cumsum(1)
+            samples = (last[None] + offsets).transpose(1, 2)
+            if self.sample_spread is not None:
+                samples = local_path + self.sample_spread * (samples - local_path)
+            outputs = (path, samples.double() + origin, raw)
+            finite_terms = (outputs[1],)
+        return (*outputs, self._check(positions, path, finite_terms, raw)) if self.checked else outputs
 
-    def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: torch.Tensor | None = None,
+    def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: tuple[torch.Tensor, ...] = (),
                raw: torch.Tensor | None = None) -> torch.Tensor:
+        """``samples``: the samples, or the terms whose finiteness makes them finite."""
         # sums kept 1-element, not 0-d: the TorchScript exporter casts 0-d float64 arithmetic to float32
         total = lambda x: x.sum(dim=tuple(range(x.dim())), keepdim=True)  # noqa: E731
         check = total(positions) + total(path)
-        if samples is not None and raw is not None:
+        if raw is not None:
             # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once;
             # the log is finite exactly when the bound holds (NaN above it, or for a NaN spread)
             spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp())
-            check = check + total(samples) + total(raw.double()) + (self.spread_limit - spread).log()
+            check = check + sum(total(term.double()) for term in samples) + total(raw.double())
+            check = check + (self.spread_limit - spread).log()
         return check.reshape(())
 
 
@@ -128,11 +138,14 @@ def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: in
     config = model.config
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
-        args = (positions, torch.randn(num_samples, config.pred_len, 3, 2))
-        axes = {"positions": {0: "N"}, "normal": {0: "K", 1: "T_normal", 2: "N_normal"}, "path": {0: "N"},
-                "samples": {0: "K", 1: "N"}, "raw": {1: "N"}}
-        return _export(EndToEnd(model, checked=True, heading_frame=heading_frame), args, path, ["positions", "normal"],
-                       ["path", "samples", "raw", "check"], axes)
+        module = EndToEnd(model, checked=True, heading_frame=heading_frame)
+        # draws read in the heading frames are the scene's K design points (K, 1, 1, 2); others broadcast
+        normal_axes = {0: "K"} if module.heading_frame else {0: "K", 1: "T_normal", 2: "N_normal"}
+        normal = torch.randn(num_samples, *((1, 1) if module.heading_frame else (config.pred_len, 3)), 2)
+        axes = {"positions": {0: "N"}, "normal": normal_axes, "path": {0: "N"}, "samples": {0: "K", 1: "N"},
+                "raw": {1: "N"}}
+        return _export(module, (positions, normal), path, ["positions", "normal"], ["path", "samples", "raw", "check"],
+                       axes)
     axes = {"positions": {0: "N"}, "path": {0: "N"}}
     return _export(EndToEnd(model, checked=True), (positions,), path, ["positions"], ["path", "check"], axes)
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import warnings
+from typing import NamedTuple
 
 import torch
 
 from .gaussian import StepGaussians, correlate_steps, position_covariance, standard_normal
 from .graph import SparseAdjacency, build_graph, build_sparse_graph, displacements, graph_neighbours
-from .model import AttentionalGCNN, ModelConfig, gaussian_to_world, heading, observed_velocity, rotate
+from .model import AttentionalGCNN, ModelConfig, covariance_to_raw, gaussian_to_world, heading, observed_velocity, rotate
 
 
 def scene_graph(model: AttentionalGCNN, obs: torch.Tensor, mask: torch.Tensor | None
@@ -101,6 +102,50 @@ def heading_frame_factor(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
     return mean, torch.stack([torch.stack([f00, f01], -1), torch.stack([f10, f11], -1)], -2)
 
 
+class HeadingFrameForecast(NamedTuple):
+    """What a head of position Gaussians given in each pedestrian's heading frame forecasts, in the world frame:
+    ``raw`` (..., T, N, 5) (as ``AttentionalGCNN.to_world`` gives it), the position offsets ``mean`` (..., T, N, 2)
+    from the last observation, and the factor entries (f00, f01, f10, f11) (..., T, N) of F = R Lₕ."""
+
+    raw: torch.Tensor
+    mean: torch.Tensor
+    factor: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+    def samples(self, normal: torch.Tensor) -> torch.Tensor:
+        """Offsets μ + F z (K, ..., T, N, 2) of the draws ``normal`` (K, ..., T, N, 2) read in the heading frames."""
+        return _factor_samples(self.mean, self.factor, normal)
+
+    def design_samples(self, design: torch.Tensor, path: torch.Tensor, spread: torch.Tensor | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Samples path + F z_k (K, N, T, 2) of one scene's (T, N) forecast for K design points ``design`` (K, 2) shared
+        by its pedestrians, around ``path`` (N, T, 2), in its dtype (float64 world coordinates); ``spread`` (T, 1)
+        scales F per step (a recalibrated model). One matrix product, written in the output's layout; also returns the
+        (2, N·T·2) matrix of F's columns it multiplied, whose numbers decide whether the samples are finite."""
+        f00, f01, f10, f11 = self.factor
+        if spread is not None:
+            f00, f01, f10, f11 = f00 * spread, f01 * spread, f10 * spread, f11 * spread
+        columns = torch.stack([torch.stack([f00, f10], -1), torch.stack([f01, f11], -1)])  # (2, T, N, 2)
+        matrix = columns.transpose(1, 2).reshape(2, -1).to(path.dtype)
+        samples = torch.addmm(path.reshape(1, -1), design.to(path.dtype), matrix)
+        return samples.view(-1, *path.shape), matrix
+
+
+def _factor_samples(mean: torch.Tensor, factor: tuple[torch.Tensor, ...], normal: torch.Tensor) -> torch.Tensor:
+    f00, f01, f10, f11 = factor
+    z1, z2 = normal.unbind(-1)
+    return mean + torch.stack([f00 * z1 + f01 * z2, f10 * z1 + f11 * z2], dim=-1)
+
+
+def heading_frame_forecast(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> HeadingFrameForecast:
+    """World outputs, position means and factors of a head's outputs given in each pedestrian's heading frame, from one
+    set of factor entries: the world covariance of each position is F Fᵀ = R Σₕ Rᵀ, so the world ``raw`` needs no
+    rotation of its own (the deployment graph computes the three together; ``to_world`` gives the same ``raw``)."""
+    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
+    world = covariance_to_raw(rotate(raw[..., :2], cos, sin), f00 * f00 + f01 * f01, f00 * f10 + f01 * f11,
+                              f10 * f10 + f11 * f11)
+    return HeadingFrameForecast(world, mean, (f00, f01, f10, f11))
+
+
 def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
                           normal: torch.Tensor) -> torch.Tensor:
     """Position offsets μ + R Lₕ z (K, ..., T, N, 2) from a head's outputs given in each pedestrian's heading frame
@@ -109,9 +154,7 @@ def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tenso
     (R; ``cos``/``sin`` broadcast against (..., T, N)). For isotropic draws this is the same Gaussian as the world
     frame's; for a fixed design, z = (1, 0) is a move along the heading. F = R Lₕ is formed once per pedestrian and
     step, so each of the K draws costs one 2 × 2 product."""
-    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
-    z1, z2 = normal.unbind(-1)
-    return mean + torch.stack([f00 * z1 + f01 * z2, f10 * z1 + f11 * z2], dim=-1)
+    return _factor_samples(*_heading_frame_terms(raw, cos, sin), normal)
 
 
 def heading_frame_offsets(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,

@@ -266,8 +266,13 @@ def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -
     world_a = c * c * a - 2 * c * s * b + s * s * d
     world_d = s * s * a + 2 * c * s * b + c * c * d
     world_b = c * s * (a - d) + (c * c - s * s) * b
-    log_sx, log_sy = 0.5 * world_a.clamp(min=1e-30).log(), 0.5 * world_d.clamp(min=1e-30).log()
-    rho = (world_b * torch.exp(-log_sx - log_sy)).clamp(-1 + 1e-6, 1 - 1e-6)
+    return covariance_to_raw(mean, world_a, world_b, world_d)
+
+
+def covariance_to_raw(mean: torch.Tensor, var_x: torch.Tensor, cov_xy: torch.Tensor, var_y: torch.Tensor) -> torch.Tensor:
+    """Raw Gaussians (..., 5) of means (..., 2) and covariance entries [[var_x, cov_xy], [cov_xy, var_y]] (...)."""
+    log_sx, log_sy = 0.5 * var_x.clamp(min=1e-30).log(), 0.5 * var_y.clamp(min=1e-30).log()
+    rho = (cov_xy * torch.exp(-log_sx - log_sy)).clamp(-1 + 1e-6, 1 - 1e-6)
     atanh_rho = 0.5 * torch.log((1 + rho) / (1 - rho))  # atanh, written out: the ONNX exporter has no atanh
     return torch.cat([mean, torch.stack([log_sx, log_sy, atanh_rho], dim=-1)], dim=-1)
 

@@ -419,7 +419,9 @@ class Predictor:
             return numpy_normal(self.generator.rng, self.num_samples, (self._normal_steps, count, 2), self.sampler,
                                 self._design)
         design = None if self._design is None else torch.from_numpy(self._design)
-        return standard_normal(self.num_samples, (self.config.pred_len, count, 2), self.sampler, self.generator, design)
+        # the design points as they are (K, 1, 1, 2): what the heading-frame graph takes
+        shape = (1, 1, 2) if self.sampler == "design" else (self.config.pred_len, count, 2)
+        return standard_normal(self.num_samples, shape, self.sampler, self.generator, design)
 
     def _onnx_for(self, count: int) -> OnnxForecaster | None:
         """The ONNX session for a scene of ``count`` pedestrians, or None where PyTorch runs it (the torch

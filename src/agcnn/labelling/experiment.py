@@ -201,7 +201,7 @@ def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: in
     train, test = data.logs < first_held, data.logs >= first_held
     chosen = np.random.default_rng(seed).permutation(np.nonzero(train)[0])[:max_clusters]
     train = np.isin(np.arange(len(train)), chosen)
-    model = train_classifier(data.voxels[train], torch.from_numpy(data.label[train]), epochs=epochs, seed=seed,
+    model = train_classifier(data.voxels[torch.from_numpy(train)], torch.from_numpy(data.label[train]), epochs=epochs, seed=seed,
                              progress=progress)
     rule = fit_geometric_rule(data.shape[train], data.label[train])
     along = data.along_error[train & (data.label == 1)]
@@ -214,7 +214,7 @@ def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: in
               "train_pedestrians": int(data.label[train].sum()), "surface_offset": offset, "epochs": epochs,
               "seed": seed}
     if test.any():
-        probability, _ = pedestrian_probability(model, data.voxels[test])
+        probability, _ = pedestrian_probability(model, data.voxels[torch.from_numpy(test)])
         report["held_out_cnn"] = scores(probability >= 0.5, data.label[test])
         report["held_out_geometric"] = scores(rule(data.shape[test]), data.label[test])
     save_classifier(model, rule, out, {"surface_offset": offset, "training": report})

@@ -81,7 +81,7 @@ def collect(logs: list[Path], config: LabelConfig, patches: bool, progress: bool
         shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
         if result.patches is not None:
             images.append(torch.from_numpy(result.patches[known]))
-        parts.append((result.voxels[known].float(), shape[known], (source[known] == 0).astype(np.int64),
+        parts.append((result.voxels[torch.from_numpy(known)].float(), shape[known], (source[known] == 0).astype(np.int64),
                       np.where(source[known] == 0, along[known], np.nan), np.full(known.sum(), index), source[known]))
     if not parts:
         raise ValueError(f"no clusters in the logs {[str(log) for log in logs]}")
