@@ -96,3 +96,18 @@ def test_sparse_graph_has_finite_gradients_where_pedestrians_coincide():
     _, sparse = build_sparse_graph(positions, mask, 2, "npa", "symmetric")
     (sparse.weight.sum() + sparse.self_weight.sum()).backward()
     assert positions.grad is not None and torch.isfinite(positions.grad).all()
+
+
+def test_nearest_candidates_never_list_a_pedestrian_as_its_own_neighbour_when_others_coincide():
+    """Ten pedestrians on one spot (the k-d tree returns them in any order, itself not always first) and two far
+    away: each keeps k others, never itself, each once; the far pair keep each other."""
+    from agcnn.graph import nearest_candidates
+
+    positions = torch.zeros(1, 12, 8, 2)
+    positions[0, 10:, :, 0] = torch.tensor([50.0, 51.0])[:, None]
+    index, valid = nearest_candidates(positions, None, 3)
+    assert valid.all()
+    for row, near in enumerate(index[0].tolist()):
+        assert row not in near and len(set(near)) == 3
+        assert set(near) <= (set(range(10)) if row < 10 else set(range(12)))
+    assert 11 in index[0, 10].tolist() and 10 in index[0, 11].tolist()

@@ -155,10 +155,13 @@ def nearest_candidates(positions: torch.Tensor, mask: torch.Tensor | None, count
             continue
         width = min(count + 1, len(slots))  # the pedestrian itself comes back too, at distance 0
         found = cKDTree(points[slots]).query(points[slots], k=width)[1].reshape(len(slots), width)
-        others = found != np.arange(len(slots))[:, None]
-        # each row keeps its first ``width - 1`` others (itself dropped, wherever ties put it)
-        order = np.argsort(~others, axis=1, kind="stable")[:, : width - 1]
-        index[scene, slots, : width - 1] = slots[np.take_along_axis(found, order, axis=1)]
+        own = np.arange(len(slots))
+        if (found[:, 0] == own).all():  # the usual case: each pedestrian first, at distance 0
+            nearest = found[:, 1:]
+        else:  # each row keeps its first ``width - 1`` others (itself dropped, wherever ties put it)
+            order = np.argsort(found == own[:, None], axis=1, kind="stable")[:, : width - 1]
+            nearest = np.take_along_axis(found, order, axis=1)
+        index[scene, slots, : width - 1] = slots[nearest]
         valid[scene, slots, : width - 1] = True
     return torch.from_numpy(index).to(positions.device), torch.from_numpy(valid).to(positions.device)
 
@@ -205,10 +208,11 @@ def aggregate(features: torch.Tensor, adjacency: torch.Tensor | SparseAdjacency)
     """h_v = Σ_w Â_vw h_w for features (B, C, T, N): a dense (B, T, N, N) Â or gathered neighbours."""
     if isinstance(adjacency, torch.Tensor):
         return torch.einsum("bctw,btvw->bctv", features, adjacency)
-    rows = features.permute(0, 3, 1, 2)  # (B, N, C, T)
-    near = neighbour_rows(rows, adjacency.neighbour)  # (B, N, K, C, T)
-    out = rows * adjacency.self_weight[:, :, None] + (near * adjacency.weight[:, :, :, None]).sum(dim=2)
-    return out.permute(0, 2, 3, 1)
+    # one channel at a time (C is the 2 input displacements): each product and sum over the K neighbours then runs
+    # on (B, N, K, T) blocks laid out as the weights are, several times faster than one (B, N, K, C, T) block
+    out = [neighbour_rows(rows, adjacency.neighbour).mul_(adjacency.weight).sum(dim=2) + rows * adjacency.self_weight
+           for rows in features.transpose(2, 3).contiguous().unbind(1)]  # each (B, N, T)
+    return torch.stack(out, dim=1).transpose(2, 3)
 
 
 def row_sums(adjacency: torch.Tensor | SparseAdjacency) -> torch.Tensor:
