@@ -85,31 +85,33 @@ def heading_of(obs: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, to
 
 
 def _heading_frame_terms(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
-                         ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """World mean offsets (..., T, N, 2) and the entries (f00, f01, f10, f11) of F = R Lₕ (..., T, N) for position
-    Gaussians given in each pedestrian's heading frame (Lₕ their Cholesky factor there, R the rotation to the world)."""
+                         ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """World mean offsets (..., T, N, 2) and the columns (..., T, N, 2) of F = R Lₕ for position Gaussians given in each
+    pedestrian's heading frame (Lₕ = [[σx, 0], [σy ρ, σy √(1 − ρ²)]] their Cholesky factor there, R the rotation to
+    the world): R (σx, σy ρ) and R (0, σy √(1 − ρ²))."""
     gaussians = position_gaussians(raw)
-    sx, sy = gaussians.sigma.unbind(-1)
-    low, diagonal = sy * gaussians.rho, sy * torch.exp(0.5 * gaussians.log_one_minus_rho2())  # Lₕ = [[sx, 0], [low, diagonal]]
-    entries = (cos * sx - sin * low, -sin * diagonal, sin * sx + cos * low, cos * diagonal)
-    return rotate(gaussians.mean, cos, sin), entries
+    sy = gaussians.sigma[..., 1:]
+    first = torch.cat([gaussians.sigma[..., :1], sy * gaussians.rho[..., None]], dim=-1)
+    diagonal = sy * torch.exp(0.5 * gaussians.log_one_minus_rho2())[..., None]
+    second = diagonal * torch.stack([-sin, cos], dim=-1)  # R (0, d) = d (−sin, cos)
+    return rotate(gaussians.mean, cos, sin), (rotate(first, cos, sin), second)
 
 
 def heading_frame_factor(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World mean offsets μ (..., T, N, 2) and factors F = R Lₕ (..., T, N, 2, 2) of a head's position Gaussians given
     in each pedestrian's heading frame (``AttentionalGCNN.forward_in_frame``): a draw z reads as μ + F z."""
-    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
-    return mean, torch.stack([torch.stack([f00, f01], -1), torch.stack([f10, f11], -1)], -2)
+    mean, columns = _heading_frame_terms(raw, cos, sin)
+    return mean, torch.stack(columns, dim=-1)
 
 
 class HeadingFrameForecast(NamedTuple):
     """What a head of position Gaussians given in each pedestrian's heading frame forecasts, in the world frame:
     ``raw`` (..., T, N, 5) (as ``AttentionalGCNN.to_world`` gives it), the position offsets ``mean`` (..., T, N, 2)
-    from the last observation, and the factor entries (f00, f01, f10, f11) (..., T, N) of F = R Lₕ."""
+    from the last observation, and the two columns (..., T, N, 2) of F = R Lₕ."""
 
     raw: torch.Tensor
     mean: torch.Tensor
-    factor: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+    factor: tuple[torch.Tensor, torch.Tensor]
 
     def samples(self, normal: torch.Tensor) -> torch.Tensor:
         """Offsets μ + F z (K, ..., T, N, 2) of the draws ``normal`` (K, ..., T, N, 2) read in the heading frames."""
@@ -121,29 +123,28 @@ class HeadingFrameForecast(NamedTuple):
         by its pedestrians, around ``path`` (N, T, 2), in its dtype (float64 world coordinates); ``spread`` (T, 1)
         scales F per step (a recalibrated model). One matrix product, written in the output's layout; also returns the
         (2, N·T·2) matrix of F's columns it multiplied, whose numbers decide whether the samples are finite."""
-        f00, f01, f10, f11 = self.factor
+        columns = torch.stack(self.factor)  # (2, T, N, 2)
         if spread is not None:
-            f00, f01, f10, f11 = f00 * spread, f01 * spread, f10 * spread, f11 * spread
-        columns = torch.stack([torch.stack([f00, f10], -1), torch.stack([f01, f11], -1)])  # (2, T, N, 2)
+            columns = columns * spread[..., None]
         matrix = columns.transpose(1, 2).reshape(2, -1).to(path.dtype)
         samples = torch.addmm(path.reshape(1, -1), design.to(path.dtype), matrix)
         return samples.view(-1, *path.shape), matrix
 
 
-def _factor_samples(mean: torch.Tensor, factor: tuple[torch.Tensor, ...], normal: torch.Tensor) -> torch.Tensor:
-    f00, f01, f10, f11 = factor
-    z1, z2 = normal.unbind(-1)
-    return mean + torch.stack([f00 * z1 + f01 * z2, f10 * z1 + f11 * z2], dim=-1)
+def _factor_samples(mean: torch.Tensor, factor: tuple[torch.Tensor, torch.Tensor], normal: torch.Tensor) -> torch.Tensor:
+    first, second = factor
+    return mean + first * normal[..., :1] + second * normal[..., 1:]
 
 
 def heading_frame_forecast(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> HeadingFrameForecast:
     """World outputs, position means and factors of a head's outputs given in each pedestrian's heading frame, from one
     set of factor entries: the world covariance of each position is F Fᵀ = R Σₕ Rᵀ, so the world ``raw`` needs no
     rotation of its own (the deployment graph computes the three together; ``to_world`` gives the same ``raw``)."""
-    mean, (f00, f01, f10, f11) = _heading_frame_terms(raw, cos, sin)
-    world = covariance_to_raw(rotate(raw[..., :2], cos, sin), f00 * f00 + f01 * f01, f00 * f10 + f01 * f11,
-                              f10 * f10 + f11 * f11)
-    return HeadingFrameForecast(world, mean, (f00, f01, f10, f11))
+    mean, (first, second) = _heading_frame_terms(raw, cos, sin)
+    variances = first * first + second * second  # the diagonal of F Fᵀ, (..., 2)
+    covariance = (first[..., 0] * first[..., 1] + second[..., 0] * second[..., 1])
+    world = covariance_to_raw(rotate(raw[..., :2], cos, sin), variances, covariance)
+    return HeadingFrameForecast(world, mean, (first, second))
 
 
 def heading_frame_samples(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,

@@ -241,16 +241,15 @@ def observed_velocity(nodes: torch.Tensor, estimate: str = "last") -> torch.Tens
 
 def heading(velocity: torch.Tensor, min_speed: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
     """Cosine and sine (B, N) of each pedestrian's direction of travel; (1, 0), the world axes, when it stands still."""
-    speed = velocity.norm(dim=-1)
-    moving = speed > min_speed
-    unit = velocity / speed.clamp(min=min_speed)[..., None]
-    return torch.where(moving, unit[..., 0], 1.0), torch.where(moving, unit[..., 1], 0.0)
+    speed = velocity.norm(dim=-1, keepdim=True)
+    unit = torch.where(speed > min_speed, velocity / speed.clamp(min=min_speed), velocity.new_tensor([1.0, 0.0]))
+    return unit[..., 0], unit[..., 1]
 
 
 def rotate(xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate (..., 2) vectors by the angles whose cosine and sine broadcast against xy[..., 0]."""
-    x, y = xy.unbind(-1)
-    return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
+    """Rotate (..., 2) vectors by the angles whose cosine and sine broadcast against xy[..., 0]:
+    cos · (x, y) + sin · (−y, x), the same numbers as (cos x − sin y, sin x + cos y) in five ONNX nodes, not 13."""
+    return cos[..., None] * xy + sin[..., None] * (xy.flip(-1) * xy.new_tensor([-1.0, 1.0]))
 
 
 def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -266,15 +265,15 @@ def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -
     world_a = c * c * a - 2 * c * s * b + s * s * d
     world_d = s * s * a + 2 * c * s * b + c * c * d
     world_b = c * s * (a - d) + (c * c - s * s) * b
-    return covariance_to_raw(mean, world_a, world_b, world_d)
+    return covariance_to_raw(mean, torch.stack([world_a, world_d], dim=-1), world_b)
 
 
-def covariance_to_raw(mean: torch.Tensor, var_x: torch.Tensor, cov_xy: torch.Tensor, var_y: torch.Tensor) -> torch.Tensor:
-    """Raw Gaussians (..., 5) of means (..., 2) and covariance entries [[var_x, cov_xy], [cov_xy, var_y]] (...)."""
-    log_sx, log_sy = 0.5 * var_x.clamp(min=1e-30).log(), 0.5 * var_y.clamp(min=1e-30).log()
-    rho = (cov_xy * torch.exp(-log_sx - log_sy)).clamp(-1 + 1e-6, 1 - 1e-6)
+def covariance_to_raw(mean: torch.Tensor, variances: torch.Tensor, covariance: torch.Tensor) -> torch.Tensor:
+    """Raw Gaussians (..., 5) of means (..., 2), variances (..., 2) and covariances (...) of x and y."""
+    log_sigma = 0.5 * variances.clamp(min=1e-30).log()
+    rho = (covariance * torch.exp(-log_sigma.sum(dim=-1))).clamp(-1 + 1e-6, 1 - 1e-6)
     atanh_rho = 0.5 * torch.log((1 + rho) / (1 - rho))  # atanh, written out: the ONNX exporter has no atanh
-    return torch.cat([mean, torch.stack([log_sx, log_sy, atanh_rho], dim=-1)], dim=-1)
+    return torch.cat([mean, log_sigma, atanh_rho[..., None]], dim=-1)
 
 
 class AttentionalGCNN(nn.Module):
