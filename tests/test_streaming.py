@@ -148,3 +148,30 @@ def test_interpolate_is_linear_between_detections_and_nan_outside():
     assert np.allclose(out[0, :3], [[0.5, 1.0], [1.5, 3.0], [3.0, 6.0]]) and np.isnan(out[0, 3]).all()
     assert np.isnan(out[1, 0]).all() and np.allclose(out[1, 1:3], [[5.25, 5.0], [6.0, 5.0]])
     assert np.isnan(out[1, 3]).all()
+
+
+def test_shared_weight_histories_equal_the_per_track_interpolation_bit_for_bit():
+    """``_histories`` interpolates every track detected around each grid time with shared weights and sends the
+    rest (gaps, coasting, late starts) through ``_gap_histories``: on a jittered 10 Hz stream with random missed
+    detections, tracks that start late and tracks that vanish, both give the same numbers exactly."""
+    from agcnn.predictor import first_and_last
+
+    model = AttentionalGCNN(ModelConfig()).eval()
+    predictor = Predictor(model, {"time_step": 0.4}, max_gap=0.6)
+    rng = np.random.default_rng(3)
+    stamps = np.arange(120) / 10 + rng.uniform(-0.02, 0.02, 120)
+    checked = mixed = 0
+    for frame, stamp in enumerate(stamps):
+        detections = {f"t{i}": (0.9 * stamp + i, 0.1 * i * stamp) for i in range(12)
+                      if frame >= 5 * i and rng.random() > 0.15 and not (i == 3 and frame > 70)}
+        state = predictor._advance(*predictor._parse_frame(stamp, detections))
+        ready, values, coasted = predictor._histories(state, stamp)
+        grid = stamp - 0.4 * np.arange(7, -1, -1)
+        first, last = first_and_last(state.times, state.xy)
+        general = predictor._gap_histories(state.times, state.xy[ready], first[ready], last[ready], grid)
+        assert np.array_equal(values, general, equal_nan=True)
+        assert np.array_equal(coasted, last[ready] < stamp)
+        checked += len(ready)
+        mixed += bool(coasted.any()) and not coasted.all()
+        predictor._state = state
+    assert checked > 500 and mixed > 10  # many tracks, and frames with coasted and detected ones together

@@ -537,14 +537,34 @@ class Predictor:
         first, last = first_and_last(state.times, state.xy)
         ready = np.nonzero((first <= grid[0] + 1e-9) & (last > first))[0]
         xy, first, last = state.xy[ready], first[ready], last[ready]
+        # the usual frame: a track detected at the frames around every grid time is interpolated between them with
+        # the weights every such track shares (what ``interpolate`` gives it), and is not coasted
+        times = state.times
+        lo = (np.searchsorted(times, grid, side="right") - 1).clip(0)
+        hi = np.searchsorted(times, grid, side="left").clip(max=len(times) - 1)
+        span = times[hi] - times[lo]
+        weight = np.where(span > 0, (grid - times[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
+        values = (1.0 - weight) * xy[:, lo] + weight * xy[:, hi]
+        seen = ~np.isnan(values[..., 0]).any(1)
+        if seen.all():
+            return ready, values, last < timestamp
+        rest = np.flatnonzero(~seen)
+        values[rest] = self._gap_histories(times, xy[rest], first[rest], last[rest], grid)
+        return ready, values, last < timestamp
+
+    def _gap_histories(self, times: np.ndarray, xy: np.ndarray, first: np.ndarray, last: np.ndarray,
+                       grid: np.ndarray) -> np.ndarray:
+        """The (M, T_obs, 2) histories on ``grid`` of tracks with a missed detection around a grid time: a gap is
+        interpolated between the detections on either side, and past the last one the track continues at its
+        last velocity (coasted)."""
+        step, obs_len = self.time_step, self.config.obs_len
         back = np.minimum(step, last - first)
         query = np.concatenate([np.maximum(grid[None], first[:, None]), np.stack([last - back, last], axis=1)], 1)
-        values, ends = np.split(interpolate(state.times, xy, query), [obs_len], axis=1)  # clipped: float rounding
+        values, ends = np.split(interpolate(times, xy, query), [obs_len], axis=1)  # clipped: float rounding
         # past the last detection (a missed detection, at most max_gap ago): continue at the last velocity
         velocity = (ends[:, 1] - ends[:, 0]) / back[:, None]
         coast = (grid[None] - last[:, None]).clip(0)[..., None]
-        values = np.where(coast > 0, ends[:, 1:2] + coast * velocity[:, None], values)
-        return ready, values, last < timestamp
+        return np.where(coast > 0, ends[:, 1:2] + coast * velocity[:, None], values)
 
     def update(self, timestamp: float, detections: Mapping[Hashable, tuple[float, float]]) -> Forecasts:
         """Add one sensor frame {track_id: (x, y)} at ``timestamp`` (seconds) and forecast every track ready.
