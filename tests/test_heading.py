@@ -327,6 +327,36 @@ def test_recalibrated_design_model_agrees_across_backends_and_with_the_evaluator
         EndToEnd(fitted)(torch.from_numpy(history), torch.randn(20, 1, 4, 2))
 
 
+def test_design_models_check_and_file_refuse_what_they_cannot_read(tmp_path):
+    """The design graph's ``check`` (on the factors and the design, not every sample) is finite for a finite forecast
+    and not for a non-finite design point; its ONNX file takes the scene's design only, and a Predictor whose sampler
+    draws per pedestrian refuses it by name instead of an ONNX Runtime shape error."""
+    from dataclasses import replace
+
+    from agcnn.export import OnnxForecaster, export_onnx
+    from agcnn.predictor import Predictor
+
+    design = tuple((0.3 * math.cos(k), 0.2 * k - 2.0) for k in range(20))
+    fitted = AttentionalGCNN(replace(HEADING, sampler="design", sample_design=design))
+    fitted.load_state_dict(_trained_like(HEADING).state_dict())
+    fitted.eval()
+    history = torch.from_numpy((_scene(4)[0].double() + 500.0).numpy())
+    points = torch.tensor(design, dtype=torch.float32).view(20, 1, 1, 2)
+    with torch.inference_mode():
+        *_, check = EndToEnd(fitted, checked=True)(history, points)
+        broken = points.clone()
+        broken[3, 0, 0, 1] = math.inf
+        *_, broken_check = EndToEnd(fitted, checked=True)(history, broken)
+    assert math.isfinite(float(check)) and not math.isfinite(float(broken_check))
+    path = export_onnx(fitted, tmp_path / "design.onnx", 20)
+    assert OnnxForecaster(path).scene_design
+    out = Predictor(fitted, num_samples=20, backend="onnx", onnx_path=path).predict(history.numpy())
+    assert out.samples.shape == (20, 4, 12, 2)
+    with pytest.raises(ValueError, match="reads a fitted design"):
+        Predictor(fitted, num_samples=20, sampler="mc", backend="onnx", onnx_path=path)
+    assert not OnnxForecaster(export_onnx(fitted, tmp_path / "mc.onnx", 20, heading_frame=False)).scene_design
+
+
 def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the_world():
     from agcnn.forecast import heading_frame_offsets, heading_frame_samples, heading_of, scene_graph
 
@@ -375,7 +405,8 @@ def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gau
     # the deployment graph's world outputs, from the same factors (F Fᵀ), are to_world's
     forecast = heading_frame_forecast(in_frame, cos[:, None], sin[:, None])
     assert torch.allclose(forecast.raw, world, atol=1e-9)
-    assert torch.allclose(forecast.mean, mean) and torch.allclose(forecast.samples(draws), samples)
+    assert torch.allclose(forecast.mean, mean)
+    assert torch.equal(forecast.factor[0], factor[..., 0]) and torch.equal(forecast.factor[1], factor[..., 1])
     path = (forecast.mean[0].transpose(0, 1) + 100.0)  # one scene (N, T, 2) around a far origin
     design = draws[:, 0, 0, 0]  # (K, 2)
     spread = torch.linspace(0.5, 2.0, 12, dtype=torch.float64)[:, None]
@@ -384,5 +415,9 @@ def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gau
     expected = path + spread * (mean[0] + (factor[0] @ design[:, None, None, :, None])[..., 0] - mean[0]).transpose(1, 2)
     assert by_product.shape == (20, 4, 12, 2) and matrix.shape == (2, 4 * 12 * 2)
     assert torch.allclose(by_product, expected, atol=1e-12)
+    with pytest.raises(ValueError, match="one scene"):  # a batch would come out scrambled: refused
+        forecast.design_samples(design, path, spread)
+    with pytest.raises(ValueError, match=r"\(T, 1\)"):
+        one.design_samples(design, path, spread[:, 0])
     with pytest.raises(ValueError, match=r"\(B, T, N, 5\)"):
         heading_frame_offsets(world[0], cos, sin, draws)

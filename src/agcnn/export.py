@@ -36,7 +36,9 @@ class EndToEnd(nn.Module):
     ``checked=True`` (the exported file, ``Predictor``): and last ``check``, a float64 scalar that is finite
     when every number of the input and the outputs is finite and the covariance bound of ``Prediction.finite``
     holds for the whole scene: the sum of every number, which NaN and inf reach (it may also overflow from huge
-    finite numbers; the caller then tests each number), plus a log that is finite exactly when the bound holds.
+    finite numbers; the caller then tests each number), plus a log that is finite exactly when the bound holds. A
+    design model's samples are path + F z: its sum takes F and the design in their place (finite float32 factors
+    and points cannot make a float64 sample overflow).
 
     The scene is re-centred on ``scene_origin`` in float64 before anything becomes float32, and the origin is
     added back in float64: UTM-sized coordinates (10⁶ m, float32 spacing 0.5 m) keep their centimetres.
@@ -66,7 +68,7 @@ class EndToEnd(nn.Module):
         in_frame, frame = self.model.forward_in_frame(*scene_graph(self.model, local[None], None))
         last = local[:, -1][None]  # (1, N, 2)
         # draws read in each heading frame: the world outputs, the μ path and the samples from one set of factors
-        forecast = heading_frame_forecast(in_frame[0], *frame) if self.heading_frame and frame is not None else None
+        forecast = heading_frame_forecast(in_frame[0], *frame) if self.heading_frame and frame else None
         raw = self.model.to_world(in_frame, frame)[0] if forecast is None else forecast.raw  # (T, N, 5)
         local_path = (last + (raw[..., :2].cumsum(0) if forecast is None else forecast.mean)).transpose(0, 1)
         path = local_path.double() + origin
@@ -92,9 +94,9 @@ class EndToEnd(nn.Module):
             finite_terms = (outputs[1],)
         return (*outputs, self._check(positions, path, finite_terms, raw)) if self.checked else outputs
 
-    def _check(self, positions: torch.Tensor, path: torch.Tensor, samples: tuple[torch.Tensor, ...] = (),
+    def _check(self, positions: torch.Tensor, path: torch.Tensor, sample_terms: tuple[torch.Tensor, ...] = (),
                raw: torch.Tensor | None = None) -> torch.Tensor:
-        """``samples``: the samples, or the terms whose finiteness makes them finite."""
+        """``sample_terms``: the samples, or the terms whose finiteness makes them finite (a design model's)."""
         # sums kept 1-element, not 0-d: the TorchScript exporter casts 0-d float64 arithmetic to float32
         total = lambda x: x.sum(dim=tuple(range(x.dim())), keepdim=True)  # noqa: E731
         check = total(positions) + total(path)
@@ -102,7 +104,7 @@ class EndToEnd(nn.Module):
             # every pedestrian's covariance entries are at most (Σ_t max σ_t)² · scale: bound them all at once;
             # the log is finite exactly when the bound holds (NaN above it, or for a NaN spread)
             spread = total(raw[..., 2:4].amax(dim=(1, 2)).double().exp())
-            check = check + sum(total(term.double()) for term in samples) + total(raw.double())
+            check = check + sum(total(term.double()) for term in sample_terms) + total(raw.double())
             check = check + (self.spread_limit - spread).log()
         return check.reshape(())
 
@@ -176,6 +178,8 @@ class OnnxForecaster:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.probabilistic = len(self.session.get_inputs()) == 2
+        # a design model's file reads one set of K points per scene, (K, 1, 1, 2), in each heading frame
+        self.scene_design = self.probabilistic and list(self.session.get_inputs()[1].shape[1:]) == [1, 1, 2]
         self.checked = self.session.get_outputs()[-1].name == "check"  # files exported before it have none
 
     def run(self, positions: np.ndarray, normal: np.ndarray | None = None) -> list[np.ndarray]:
@@ -188,8 +192,9 @@ class OnnxForecaster:
         feeds = {"positions": _feed(positions, FLOAT64)}
         if self.probabilistic:
             if normal is None:
-                raise ValueError("the probabilistic model needs standard-normal draws 'normal' (K, T_pred, N, 2) "
-                                 "or a shape that broadcasts to it")
+                raise ValueError("the probabilistic model needs draws 'normal': its design points (K, 1, 1, 2) for a "
+                                 "design model's file, else standard normals (K, T_pred, N, 2) or a shape that "
+                                 "broadcasts to it")
             feeds["normal"] = _feed(normal, FLOAT32)
         outputs = self.session.run(None, feeds)
         return (outputs[:-1], float(outputs[-1])) if self.checked else (outputs, None)

@@ -113,10 +113,6 @@ class HeadingFrameForecast(NamedTuple):
     mean: torch.Tensor
     factor: tuple[torch.Tensor, torch.Tensor]
 
-    def samples(self, normal: torch.Tensor) -> torch.Tensor:
-        """Offsets μ + F z (K, ..., T, N, 2) of the draws ``normal`` (K, ..., T, N, 2) read in the heading frames."""
-        return _factor_samples(self.mean, self.factor, normal)
-
     def design_samples(self, design: torch.Tensor, path: torch.Tensor, spread: torch.Tensor | None = None
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Samples path + F z_k (K, N, T, 2) of one scene's (T, N) forecast for K design points ``design`` (K, 2) shared
@@ -124,6 +120,11 @@ class HeadingFrameForecast(NamedTuple):
         scales F per step (a recalibrated model). One matrix product, written in the output's layout; also returns the
         (2, N·T·2) matrix of F's columns it multiplied, whose numbers decide whether the samples are finite."""
         columns = torch.stack(self.factor)  # (2, T, N, 2)
+        if columns.dim() != 4 or tuple(path.shape) != (columns.shape[2], columns.shape[1], 2):
+            raise ValueError(f"design_samples takes one scene: factors (T, N, 2) and a path (N, T, 2), got "
+                             f"{tuple(columns.shape[1:])} and {tuple(path.shape)}")
+        if spread is not None and tuple(spread.shape) != (columns.shape[1], 1):
+            raise ValueError(f"the spread must be (T, 1) = ({columns.shape[1]}, 1), got {tuple(spread.shape)}")
         if spread is not None:
             columns = columns * spread[..., None]
         matrix = columns.transpose(1, 2).reshape(2, -1).to(path.dtype)
@@ -133,13 +134,14 @@ class HeadingFrameForecast(NamedTuple):
 
 def _factor_samples(mean: torch.Tensor, factor: tuple[torch.Tensor, torch.Tensor], normal: torch.Tensor) -> torch.Tensor:
     first, second = factor
-    return mean + first * normal[..., :1] + second * normal[..., 1:]
+    return mean + (first * normal[..., :1] + second * normal[..., 1:])
 
 
 def heading_frame_forecast(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> HeadingFrameForecast:
     """World outputs, position means and factors of a head's outputs given in each pedestrian's heading frame, from one
     set of factor entries: the world covariance of each position is F Fᵀ = R Σₕ Rᵀ, so the world ``raw`` needs no
-    rotation of its own (the deployment graph computes the three together; ``to_world`` gives the same ``raw``)."""
+    rotation of its own (the deployment graph computes the three together). ``raw`` describes the Gaussians that
+    ``to_world`` gives, within float32 rounding of their parameters (nearer float64's for nearly degenerate ones)."""
     mean, (first, second) = _heading_frame_terms(raw, cos, sin)
     variances = first * first + second * second  # the diagonal of F Fᵀ, (..., 2)
     covariance = (first[..., 0] * first[..., 1] + second[..., 0] * second[..., 1])

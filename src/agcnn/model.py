@@ -248,8 +248,9 @@ def heading(velocity: torch.Tensor, min_speed: float = 1e-4) -> tuple[torch.Tens
 
 def rotate(xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """Rotate (..., 2) vectors by the angles whose cosine and sine broadcast against xy[..., 0]:
-    cos · (x, y) + sin · (−y, x), the same numbers as (cos x − sin y, sin x + cos y) in five ONNX nodes, not 13."""
-    return cos[..., None] * xy + sin[..., None] * (xy.flip(-1) * xy.new_tensor([-1.0, 1.0]))
+    cos · (x, y) + sin · (−y, x), the same numbers as (cos x − sin y, sin x + cos y) in five ONNX nodes, not 13;
+    contiguous, whatever the layout of ``xy`` (the kernels after it then round as they did on a stacked result)."""
+    return (cos[..., None] * xy + sin[..., None] * (xy.flip(-1) * xy.new_tensor([-1.0, 1.0]))).contiguous()
 
 
 def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:

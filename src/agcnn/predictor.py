@@ -392,6 +392,10 @@ class Predictor:
                 onnx_path = Path(tempfile.mkdtemp(prefix="agcnn-")) / "model.onnx"
                 export_onnx(self.model, onnx_path, num_samples, heading_frame=sampler == "design")
             self._onnx = OnnxForecaster(onnx_path)
+            if self._onnx.scene_design and sampler not in ("design", "quantized") and self.probabilistic:
+                raise ValueError(f"{onnx_path} reads a fitted design, one set of (K, 1, 1, 2) points per scene; the "
+                                 f"{sampler!r} sampler draws for every pedestrian: use a file exported for it "
+                                 "(export_onnx(..., heading_frame=False)) or the model's own sampler")
         self._state = _Tracks()
 
     @classmethod
