@@ -407,12 +407,12 @@ def test_heading_frame_factor_is_the_rotated_cholesky_factor_of_a_correlated_gau
     assert torch.allclose(forecast.raw, world, atol=1e-9)
     assert torch.allclose(forecast.mean, mean)
     assert torch.equal(forecast.factor[0], factor[..., 0]) and torch.equal(forecast.factor[1], factor[..., 1])
-    path = (forecast.mean[0].transpose(0, 1) + 100.0)  # one scene (N, T, 2) around a far origin
+    path = forecast.mean[0].transpose(0, 1) + 100.0  # one scene (N, T, 2) around a far origin
     design = draws[:, 0, 0, 0]  # (K, 2)
     spread = torch.linspace(0.5, 2.0, 12, dtype=torch.float64)[:, None]
     one = heading_frame_forecast(in_frame[0], cos[:1], sin[:1])
     by_product, matrix = one.design_samples(design, path, spread)
-    expected = path + spread * (mean[0] + (factor[0] @ design[:, None, None, :, None])[..., 0] - mean[0]).transpose(1, 2)
+    expected = path + spread * (factor[0] @ design[:, None, None, :, None])[..., 0].transpose(1, 2)
     assert by_product.shape == (20, 4, 12, 2) and matrix.shape == (2, 4 * 12 * 2)
     assert torch.allclose(by_product, expected, atol=1e-12)
     with pytest.raises(ValueError, match="one scene"):  # a batch would come out scrambled: refused

@@ -297,11 +297,17 @@ def interpolate(times: np.ndarray, xy: np.ndarray, query: np.ndarray) -> np.ndar
     hi = np.where(at_or_after < count, np.take_along_axis(after, at_or_after.clip(max=count - 1), axis=1), count)
     inside = (lo >= 0) & (hi < count)
     lo, hi = lo.clip(0, count - 1), hi.clip(0, count - 1)
+    rows = np.arange(len(xy))[:, None]
+    return np.where(inside[..., None], _blend(times, lo, hi, query, xy[rows, lo], xy[rows, hi]), np.nan)
+
+
+def _blend(times: np.ndarray, lo: np.ndarray, hi: np.ndarray, query: np.ndarray, at_lo: np.ndarray,
+           at_hi: np.ndarray) -> np.ndarray:
+    """Linear interpolation at ``query`` between the positions ``at_lo`` and ``at_hi`` (..., 2) detected at the frames
+    ``lo`` and ``hi`` (the shape of ``query``); the earlier one where both frames are one."""
     span = times[hi] - times[lo]
     weight = np.where(span > 0, (query - times[lo]) / np.where(span > 0, span, 1.0), 0.0)[..., None]
-    rows = np.arange(len(xy))[:, None]
-    values = (1.0 - weight) * xy[rows, lo] + weight * xy[rows, hi]
-    return np.where(inside[..., None], values, np.nan)
+    return (1.0 - weight) * at_lo + weight * at_hi
 
 
 def first_and_last(times: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -546,9 +552,7 @@ class Predictor:
         times = state.times
         lo = (np.searchsorted(times, grid, side="right") - 1).clip(0)
         hi = np.searchsorted(times, grid, side="left").clip(max=len(times) - 1)
-        span = times[hi] - times[lo]
-        weight = np.where(span > 0, (grid - times[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
-        values = (1.0 - weight) * xy[:, lo] + weight * xy[:, hi]
+        values = _blend(times, lo, hi, grid, xy[:, lo], xy[:, hi])
         seen = ~np.isnan(values[..., 0]).any(1)
         if seen.all():
             return ready, values, last < timestamp
