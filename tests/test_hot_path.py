@@ -227,3 +227,29 @@ def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
     got, want = onnx.predict(large), torch_backend.predict(large)
     assert runs == [] and np.array_equal(got.point, want.point) and np.array_equal(got.samples, want.samples)
     assert _torch_calls(lambda: onnx.predict(WALKERS)) == [] and runs == [len(WALKERS)]
+
+
+def test_runtime_floor_times_both_runtimes_and_the_report_states_it():
+    from agcnn.benchmark import format_benchmark, runtime_floor
+
+    floor = runtime_floor(repeats=5)
+    assert set(floor) == {"onnxruntime_one_node", "numpy_one_op"}
+    for timing in floor.values():
+        assert 0 < timing["median_ms"] < 1e3 and 0 < timing["interleaved"]["median_ms"] < 1e3
+    text = format_benchmark({"models": {}, "peak_rss_mib": 1.0, "runtime_floor": floor})
+    one_node = floor["onnxruntime_one_node"]
+    assert (f"takes {one_node['median_ms']:.3f} ms in the tight loop and "
+            f"{one_node['interleaved']['median_ms']:.3f} ms interleaved") in text
+
+
+def test_optimised_node_count_is_what_onnx_runtime_runs(tmp_path):
+    import onnx
+
+    from agcnn.benchmark import optimised_nodes
+    from agcnn.export import export_onnx
+
+    path = export_onnx(_model(ModelConfig(head="deterministic")), tmp_path / "model.onnx", 20)
+    exported = onnx.load(str(path)).graph.node
+    count = optimised_nodes(path)
+    convs = sum(node.op_type == "Conv" for node in exported)  # ST-GCNN's and TXP-CNN's: none folds away
+    assert convs >= 7 and convs <= count < len(exported)  # fusions and folding remove nodes

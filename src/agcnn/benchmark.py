@@ -126,6 +126,54 @@ def scene_latency(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num
     return out
 
 
+def optimised_nodes(onnx_path: Path) -> int:
+    """Nodes of the graph ONNX Runtime runs for ``onnx_path`` after its optimisations (fusions, constant folding):
+    each one is a kernel dispatch per call."""
+    import onnx
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    optimised = onnx_path.with_name(onnx_path.stem + "-optimised.onnx")
+    options.optimized_model_filepath = str(optimised)
+    options.log_severity_level = 3  # not the warning that the saved file is tuned to this CPU: it is only counted
+    ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+    return len(onnx.load(str(optimised)).graph.node)
+
+
+def runtime_floor(repeats: int = 300) -> dict:
+    """What the runtimes cost before any model work, tight and ``interleaved``: an ONNX Runtime session of one
+    node (ReLU of 16 numbers, one thread) and one NumPy operation on the same 16 numbers. A forecast called
+    after other work cannot be faster than these."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    value = functools.partial(helper.make_tensor_value_info, elem_type=TensorProto.FLOAT, shape=[1, 16])
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "floor", [value("x")], [value("y")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    x = np.ones((1, 16), np.float32)
+    calls = {"onnxruntime_one_node": functools.partial(session.run, None, {"x": x}),
+             "numpy_one_op": functools.partial(np.add, x, 1.0)}
+    buffer = np.zeros(INTERLEAVE_BYTES // 8)
+    out = {}
+    for name, call in calls.items():
+        tight = _time(call, repeats)
+        interleaved = []
+        for _ in range(repeats):
+            other_work(buffer)
+            start = time.perf_counter()
+            call()
+            interleaved.append(time.perf_counter() - start)
+        out[name] = {"median_ms": tight["median_ms"], "interleaved": _summary(interleaved)}
+    return out
+
+
 def streaming_latency(model: AttentionalGCNN, onnx_path: Path, tracks: int, num_samples: int, frames: int) -> dict:
     """Median time of ``Predictor.update`` with ``tracks`` live tracks, every one predicted (ONNX backend), in a
     tight loop and (a second stream of the same frames) ``interleaved`` with ``other_work`` before every frame."""
@@ -178,11 +226,13 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
         print(f"benchmarking {name} …", flush=True)
         results["models"][name] = {
             "parameters": count_parameters(model),
+            "onnx_nodes": optimised_nodes(onnx_path),
             "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
             "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
             "streaming": streaming_latency(model, onnx_path, 20, num_samples, frames=200),
             "throughput": throughput(model, throughput_scenes, num_samples),
         }
+    results["runtime_floor"] = runtime_floor(repeats)
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["load_average"]["end"] = os.getloadavg()[0]
     results["scene_split"] = {"scenes": len(scenes)}
@@ -205,7 +255,8 @@ def format_benchmark(results: dict) -> str:
     """Markdown tables of the latency results."""
     lines = []
     for name, res in results["models"].items():
-        lines.append(f"**{name}** ({res['parameters']} parameters" +
+        nodes = f", {res['onnx_nodes']} ONNX Runtime nodes" if "onnx_nodes" in res else ""  # older files: none
+        lines.append(f"**{name}** ({res['parameters']} parameters{nodes}" +
                      (f", {res['latency'][0]['samples']} samples)" if res["latency"][0]["samples"] else ")"))
         lines.append("")
         lines.append("| N | model-only torch | model-only ORT | end-to-end torch | end-to-end ORT |")
@@ -228,6 +279,15 @@ def format_benchmark(results: dict) -> str:
         if "interleaved" in sl["onnx"]:  # files written before the interleaved timing have none
             lines.append("")
             lines.append(_interleaved_table(sl, res["streaming"]))
+        lines.append("")
+    if "runtime_floor" in results:  # files written before it have none
+        floor = results["runtime_floor"]
+        ort_floor, numpy_floor = floor["onnxruntime_one_node"], floor["numpy_one_op"]
+        lines.append(f"The runtimes' own floor, in the same run: an ONNX Runtime session of one node (ReLU of 16 "
+                     f"numbers) takes {ort_floor['median_ms']:.3f} ms in the tight loop and "
+                     f"{ort_floor['interleaved']['median_ms']:.3f} ms interleaved; one NumPy operation "
+                     f"{numpy_floor['median_ms']:.3f} and {numpy_floor['interleaved']['median_ms']:.3f} ms "
+                     f"(medians; `benchmark.runtime_floor`).")
         lines.append("")
     lines.append(f"Peak resident memory of the benchmark process: {results['peak_rss_mib']:.0f} MiB.")
     if "load_average" in results:
