@@ -253,3 +253,4 @@ def test_optimised_node_count_is_what_onnx_runtime_runs(tmp_path):
     count = optimised_nodes(path)
     convs = sum(node.op_type == "Conv" for node in exported)  # ST-GCNN's and TXP-CNN's: none folds away
     assert convs >= 7 and convs <= count < len(exported)  # fusions and folding remove nodes
+    assert [p.name for p in tmp_path.iterdir()] == ["model.onnx"]  # nothing written beside the model

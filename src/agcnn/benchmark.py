@@ -135,11 +135,12 @@ def optimised_nodes(onnx_path: Path) -> int:
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.intra_op_num_threads = options.inter_op_num_threads = 1
-    optimised = onnx_path.with_name(onnx_path.stem + "-optimised.onnx")
-    options.optimized_model_filepath = str(optimised)
     options.log_severity_level = 3  # not the warning that the saved file is tuned to this CPU: it is only counted
-    ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
-    return len(onnx.load(str(optimised)).graph.node)
+    with tempfile.TemporaryDirectory(prefix="agcnn-nodes-") as folder:  # never beside the caller's file
+        optimised = Path(folder) / "optimised.onnx"
+        options.optimized_model_filepath = str(optimised)
+        ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+        return len(onnx.load(str(optimised)).graph.node)
 
 
 def runtime_floor(repeats: int = 300) -> dict:
