@@ -15,6 +15,7 @@ import os
 import pickle
 import re
 import warnings
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ DEFAULT_MODEL = f"zara1-{DEFAULT_KIND}"
 ETH_UCY_TIME_STEP = 0.4  # seconds between the frames of the ETH/UCY splits (2.5 Hz)
 DIGEST_KEY = "weights_sha256"
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+PICKLE_START = b"\x80"  # the PROTO opcode that opens a pickle (protocol 2 or later): torch.save's old format
 
 
 class CheckpointError(ValueError):
@@ -73,6 +75,11 @@ def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    with open(path, "rb") as file:
+        start = file.read(1)
+    if start != PICKLE_START and not zipfile.is_zipfile(path):  # an ONNX file, a text file: not unsafe, just not ours
+        raise CheckpointError(f"{path}: not a readable checkpoint (not written by torch.save: neither its zip "
+                              "archive nor a pickle)")
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Detected pickle protocol")
