@@ -218,6 +218,10 @@ def test_resume_refuses_other_data(tmp_path):
     write_split(0.5)  # the same file names, other positions
     with pytest.raises(ValueError, match=r"last\.pt was trained on other data"):
         train(config, tmp_path / "data", tmp_path / "run", progress=False)
+    write_split(0.0)
+    longer = TrainConfig(split="zara1", epochs=2, batch_size=4, model=ModelConfig(width=8))
+    with pytest.raises(ValueError, match=r"another configuration \(epochs: 1 → 2, model\.width: 5 → 8\); use a new"):
+        train(longer, tmp_path / "data", tmp_path / "run", progress=False)
 
 
 def test_calibrated_and_upgraded_checkpoints_record_the_time_step(tmp_path):
@@ -231,3 +235,13 @@ def test_calibrated_and_upgraded_checkpoints_record_the_time_step(tmp_path):
     assert meta["time_step"] == 0.1 and calibrated.config.step_correlation == 0.5
     assert meta["weights_sha256"] == weights_digest(model.state_dict())  # the same weights
     assert upgrade_checkpoint(source, time_step=0.1)["time_step"] == 0.1
+
+
+def test_a_file_that_is_no_checkpoint_is_not_called_unsafe(tmp_path, capsys):
+    for name, payload in (("scene.txt", b"0 1 2.5 3.0\n"), ("model.onnx", b"\x08\x07\x12\x04test")):
+        (tmp_path / name).write_bytes(payload)
+        with pytest.raises(CheckpointError, match=r"not a readable checkpoint \(not written by torch\.save"):
+            load_checkpoint(tmp_path / name)
+        assert main(["info", "--model", str(tmp_path / name)]) == 2
+        line = _one_error_line(capsys, "info")
+        assert f"{name}: not a readable checkpoint" in line and "run code" not in line

@@ -116,6 +116,14 @@ def validation_score(model: AttentionalGCNN, batches: list[GraphBatch], nll_on: 
     return {"score": score, **metrics}
 
 
+def _changes(written: TrainConfig, config: TrainConfig) -> str:
+    """The fields in which ``config`` differs from the ``written`` one, as ``name: old → new``."""
+    before, after = written.to_dict(), config.to_dict()
+    before.update({f"model.{k}": v for k, v in before.pop("model").items()})
+    after.update({f"model.{k}": v for k, v in after.pop("model").items()})
+    return ", ".join(f"{name}: {before[name]!r} → {after[name]!r}" for name in after if before[name] != after[name])
+
+
 def _subset(scenes: SceneSet, count: int | None) -> SceneSet:
     if count is None or count >= len(scenes):
         return scenes
@@ -160,8 +168,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
 
     if resume and last_path.exists():
         state = read_checkpoint(last_path)  # weights only: a planted last.pt cannot run code
-        if TrainConfig.from_dict(state["train_config"]) != config:  # fields added since take their defaults
-            raise ValueError(f"{last_path} was written with another configuration; use a new --out or --no-resume")
+        written = TrainConfig.from_dict(state["train_config"])  # fields added since take their defaults
+        if written != config:
+            raise ValueError(f"{last_path} was written with another configuration ({_changes(written, config)}); "
+                             "use a new --out or --no-resume")
         data = {"train": train_set.fingerprint(), "val": val_set.fingerprint()}
         if state.get("data_fingerprint") != data:
             raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
