@@ -254,3 +254,15 @@ def test_optimised_node_count_is_what_onnx_runtime_runs(tmp_path):
     convs = sum(node.op_type == "Conv" for node in exported)  # ST-GCNN's and TXP-CNN's: none folds away
     assert convs >= 7 and convs <= count < len(exported)  # fusions and folding remove nodes
     assert [p.name for p in tmp_path.iterdir()] == ["model.onnx"]  # nothing written beside the model
+
+
+def test_exporting_the_default_design_model_traces_without_warnings(tmp_path):
+    import warnings
+
+    from agcnn.checkpoint import DEFAULT_MODEL, load_checkpoint
+    from agcnn.export import export_onnx
+
+    model, _ = load_checkpoint(DEFAULT_MODEL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", torch.jit.TracerWarning)  # a user reads one as a broken export
+        export_onnx(model, tmp_path / "model.onnx", 20)

@@ -120,11 +120,12 @@ class HeadingFrameForecast(NamedTuple):
         scales F per step (a recalibrated model). One matrix product, written in the output's layout; also returns the
         (2, N·T·2) matrix of F's columns it multiplied, whose numbers decide whether the samples are finite."""
         columns = torch.stack(self.factor)  # (2, T, N, 2)
-        if columns.dim() != 4 or tuple(path.shape) != (columns.shape[2], columns.shape[1], 2):
-            raise ValueError(f"design_samples takes one scene: factors (T, N, 2) and a path (N, T, 2), got "
-                             f"{tuple(columns.shape[1:])} and {tuple(path.shape)}")
-        if spread is not None and tuple(spread.shape) != (columns.shape[1], 1):
-            raise ValueError(f"the spread must be (T, 1) = ({columns.shape[1]}, 1), got {tuple(spread.shape)}")
+        if not torch.onnx.is_in_onnx_export():  # an export traces N: comparing it would warn, and decides nothing
+            if columns.dim() != 4 or tuple(path.shape) != (columns.shape[2], columns.shape[1], 2):
+                raise ValueError(f"design_samples takes one scene: factors (T, N, 2) and a path (N, T, 2), got "
+                                 f"{tuple(columns.shape[1:])} and {tuple(path.shape)}")
+            if spread is not None and tuple(spread.shape) != (columns.shape[1], 1):
+                raise ValueError(f"the spread must be (T, 1) = ({columns.shape[1]}, 1), got {tuple(spread.shape)}")
         if spread is not None:
             columns = columns * spread[..., None]
         matrix = columns.transpose(1, 2).reshape(2, -1).to(path.dtype)
