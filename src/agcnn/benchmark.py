@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .checkpoint import ETH_UCY_TIME_STEP
 from .data import SceneSet, batch_order, make_batch
 from .export import OnnxForecaster, export_network_onnx, export_onnx
 from .forecast import run_network, sample_forecast
@@ -185,13 +186,14 @@ def streaming_latency(model: AttentionalGCNN, onnx_path: Path, tracks: int, num_
         for frame in range(scene.shape[1])]
     out: dict = {"tracks": tracks}
     for mode in ("tight", "interleaved"):
-        predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)
+        predictor = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path,
+                              time_step=ETH_UCY_TIME_STEP)  # the model object carries no checkpoint metadata
         times = []
         for frame, detections in enumerate(frame_detections):
             if mode == "interleaved":
                 other_work(buffer)
             start = time.perf_counter()
-            predictor.update(frame * 0.4, detections)
+            predictor.update(frame * ETH_UCY_TIME_STEP, detections)
             if frame >= model.config.obs_len:
                 times.append(time.perf_counter() - start)
         median = float(statistics.median(times)) * 1e3
