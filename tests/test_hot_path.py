@@ -266,3 +266,32 @@ def test_exporting_the_default_design_model_traces_without_warnings(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", torch.jit.TracerWarning)  # a user reads one as a broken export
         export_onnx(model, tmp_path / "model.onnx", 20)
+
+
+def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp_path):
+    import json
+
+    import onnxruntime as ort
+
+    from agcnn.cli import main
+
+    assert main(["export", "--format", "onnx", "--out", str(tmp_path / "model.onnx")]) == 0
+    session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
+    meta = session.get_modelmeta().custom_metadata_map
+    assert float(meta["agcnn.time_step"]) == 0.4 and "design points (K, 1, 1, 2) float32" in meta["agcnn.interface"]
+    design = np.asarray(json.loads(meta["agcnn.model_config"])["sample_design"], np.float32)[:, None, None, :]
+    histories = WALKERS + np.array([333_000.0, 6_250_000.0])  # UTM-sized: the file takes float64
+    path, samples, _, check = session.run(None, {"positions": histories, "normal": design})
+    want = Predictor.from_checkpoint(backend="onnx", num_samples=len(design)).predict(histories)
+    assert np.isfinite(check) and np.array_equal(path, want.point) and np.array_equal(samples, want.samples)
+
+
+def test_a_deterministic_export_describes_its_single_output(tmp_path):
+    import onnxruntime as ort
+
+    from agcnn.export import export_onnx
+
+    export_onnx(_model(ModelConfig(head="deterministic")), tmp_path / "model.onnx")
+    meta = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"]).get_modelmeta()
+    assert meta.custom_metadata_map["agcnn.interface"].startswith("positions (N, T_obs, 2) float64 world positions -> path")
+    assert "agcnn.time_step" not in meta.custom_metadata_map  # a bare model knows no time step

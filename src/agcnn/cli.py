@@ -371,9 +371,9 @@ def cmd_export(args: argparse.Namespace) -> None:
     _require("onnx")
     out, source = Path(args.out), resolve_checkpoint(args.model)
     check_outputs([out], [source], force=args.force)
-    model, _ = load_checkpoint(source)
+    model, meta = load_checkpoint(source)
     with atomic_output(out) as tmp:
-        export_onnx(model, tmp, args.samples)
+        export_onnx(model, tmp, args.samples, time_step=meta.get("time_step"))
     print(f"wrote {out} ({model.config.head}, dynamic number of pedestrians)")
 
 

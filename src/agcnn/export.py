@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -132,11 +133,39 @@ def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: lis
     return path
 
 
+def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step: float | None) -> Path:
+    """Write into the file's metadata what a caller without agcnn needs: ``agcnn.interface`` (inputs and outputs)
+    and ``agcnn.model_config`` (JSON: the design points to feed a design model, its tail, its recalibration);
+    ``agcnn.time_step`` (seconds per step) when known. ONNX Runtime reads them as ``custom_metadata_map``."""
+    import onnx
+
+    config = model.config
+    if config.head == "deterministic":
+        interface = "positions (N, T_obs, 2) float64 world positions -> path (N, T_pred, 2) float64, check"
+    else:
+        draws = ("the scene's design points (K, 1, 1, 2) float32: agcnn.model_config's sample_design"
+                 if heading_frame else "standard normals (K, T_pred, N, 2) float32, or a shape that broadcasts")
+        interface = (f"positions (N, T_obs, 2) float64 world positions, normal = {draws} -> path (N, T_pred, 2) "
+                     "float64 mean path, samples (K, N, T_pred, 2) float64, raw (T_pred, N, 5) float32 "
+                     "(mu offsets, log sigma x, log sigma y, atanh rho), check")
+    interface += ("; check is a float64 scalar, finite when every input and output number is finite "
+                  f"(T_obs = {config.obs_len}, T_pred = {config.pred_len})")
+    proto = onnx.load(str(path))
+    props = {"agcnn.interface": interface, "agcnn.model_config": json.dumps(config.to_dict())}
+    if time_step is not None:
+        props["agcnn.time_step"] = repr(float(time_step))
+    for key, value in props.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(path))
+    return path
+
+
 def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: int = 20,
-                heading_frame: bool | None = None) -> Path:
+                heading_frame: bool | None = None, time_step: float | None = None) -> Path:
     """Write the end-to-end ONNX file, dynamic in the number of pedestrians (and of samples); ``positions`` and
     the returned paths are float64 world coordinates, the last output is ``check`` (see ``EndToEnd``;
-    ``heading_frame``: how it reads the draws, None: as the model's own sampler does)."""
+    ``heading_frame``: how it reads the draws, None: as the model's own sampler does). Its metadata describes
+    the interface and holds the model's config (``_describe``), ``time_step`` too when given."""
     config = model.config
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
     if config.head == "probabilistic":
@@ -146,10 +175,12 @@ def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: in
         normal = torch.randn(num_samples, *((1, 1) if module.heading_frame else (config.pred_len, 3)), 2)
         axes = {"positions": {0: "N"}, "normal": normal_axes, "path": {0: "N"}, "samples": {0: "K", 1: "N"},
                 "raw": {1: "N"}}
-        return _export(module, (positions, normal), path, ["positions", "normal"], ["path", "samples", "raw", "check"],
-                       axes)
+        written = _export(module, (positions, normal), path, ["positions", "normal"],
+                          ["path", "samples", "raw", "check"], axes)
+        return _describe(written, model, module.heading_frame, time_step)
     axes = {"positions": {0: "N"}, "path": {0: "N"}}
-    return _export(EndToEnd(model, checked=True), (positions,), path, ["positions"], ["path", "check"], axes)
+    written = _export(EndToEnd(model, checked=True), (positions,), path, ["positions"], ["path", "check"], axes)
+    return _describe(written, model, False, time_step)
 
 
 def export_network_onnx(model: AttentionalGCNN, path: str | os.PathLike) -> Path:
