@@ -61,7 +61,11 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
 def test_predict_demo_with_shipped_model_or_clear_error(tmp_path, capsys):
     code = main(["predict", "--model", "no-such-model", "--out", str(tmp_path / "x")])
     assert code == 2
-    assert "no shipped model named 'no-such-model'" in _one_error_line(capsys, "predict")
+    line = _one_error_line(capsys, "predict")
+    assert "no shipped model named 'no-such-model'" in line and "'agcnn models' lists all" in line
+    assert main(["info", "--model", "zara1-heading-probabilistc"]) == 2  # a typo gets the names it is near
+    line = _one_error_line(capsys, "info")
+    assert "did you mean zara1-heading-probabilistic" in line and "eth-probabilistic" not in line
 
 
 def test_bad_data_is_reported_not_raised(tmp_path, capsys):

@@ -288,3 +288,21 @@ def test_strict_frames_flag_reaches_training_data(tmp_path, monkeypatch, capsys)
     strict = load_split(tmp_path / "data", "zara1", "train", strict=True)
     assert len(strict) == 22 and len(load_split(tmp_path / "data", "zara1", "train", strict=False)) == 41
     assert meta["test"]["scenes"] == 22
+
+
+def test_the_cli_names_three_uneven_files_and_counts_the_rest(tmp_path, monkeypatch, capsys):
+    from agcnn.cli import main
+
+    rows = [(f, p, 0.04 * f + p, float(p)) for f in list(range(0, 300, 10)) + list(range(900, 1200, 10)) for p in (1, 2)]
+    for phase in PHASES:
+        for name in ("a", "b"):
+            write_rows(tmp_path / "zara1" / phase / f"{name}.txt", rows)
+    monkeypatch.delenv("AGCNN_DEBUG", raising=False)
+    assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
+    warned = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warned) == 4 and all("uneven frame ids: 1 hole(s)" in line for line in warned[:3])
+    assert warned[3] == "agcnn info: warning: 3 more files have uneven frame ids, read the same way " \
+                        "(AGCNN_DEBUG=1 lists each)"
+    monkeypatch.setenv("AGCNN_DEBUG", "1")
+    assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
+    assert capsys.readouterr().err.count("uneven frame ids: 1 hole(s)") == 6

@@ -10,6 +10,7 @@ Python object (a pickle that could run code) is refused, never executed.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import os
 import pickle
@@ -135,8 +136,10 @@ def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
         return path
     names = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
     if not _NAME.fullmatch(text) or ".." in text or text not in names:
+        close = difflib.get_close_matches(text, names, n=3, cutoff=0.6)
+        hint = f"did you mean {', '.join(close)}? " if close else ""
         raise FileNotFoundError(f"no shipped model named {text!r} (a file path needs a '/' or the .pt suffix); "
-                                f"shipped: {names}")
+                                f"{hint}'agcnn models' lists all {len(names)}")
     return PRETRAINED_DIR / f"{text}.pt"
 
 

@@ -18,7 +18,7 @@ import torch
 from . import __version__
 from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
-from .data import DATA_ENV, PHASES, SPLITS, load_split, resolve_data_root
+from .data import DATA_ENV, PHASES, SPLITS, FrameWarning, load_split, resolve_data_root
 from .files import write_text_atomic
 from .model import ModelConfig
 
@@ -757,16 +757,30 @@ def _describe(error: BaseException) -> str:
     return f"{type(error).__name__}: {message}"
 
 
+FRAME_WARNINGS_SHOWN = 3  # files with uneven frame ids named one per line; the rest are counted in one line
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
+    uneven: list[str] = []  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
+
     def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        if issubclass(category, FrameWarning) and not os.environ.get("AGCNN_DEBUG"):
+            uneven.append(str(message))
+            if len(uneven) > FRAME_WARNINGS_SHOWN:
+                return
         print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
 
     try:
         with warnings.catch_warnings():
             warnings.showwarning = one_line  # a warning is one line too, not file:line plus source
-            args.func(args)
+            try:
+                args.func(args)
+            finally:
+                if len(uneven) > FRAME_WARNINGS_SHOWN:
+                    print(f"agcnn {args.command}: warning: {len(uneven) - FRAME_WARNINGS_SHOWN} more files have "
+                          "uneven frame ids, read the same way (AGCNN_DEBUG=1 lists each)", file=sys.stderr)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
     except BrokenPipeError:  # the reader stopped (`agcnn info | head -1`): stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
