@@ -130,7 +130,14 @@ def test_bad_frames_are_refused_and_change_nothing():
            ((float("nan"), {}), "not finite"), ((True, {}), "real number"), ((2.0, [(0.0, 0.0)]), "mapping"),
            ((2.0, {1: (np.nan, 0.0)}), "track 1: position must be two finite real numbers"),
            ((2.0, {1: (1 + 2j, 0.0)}), "track 1"), ((2.0, {1: (True, False)}), "track 1"),
-           ((2.0, {1: (0.0, 0.0, 0.0)}), "track 1"), ((2.0, {2: (0.0, 0.0), 1: "ab"}), "track 1")]
+           ((2.0, {1: (0.0, 0.0, 0.0)}), "track 1"), ((2.0, {2: (0.0, 0.0), 1: "ab"}), "track 1"),
+           ((2.0, {2: (0.0, 0.0), 1: (True, 1.0)}), "track 1: position must be"),  # numpy would make True 1.0
+           ((2.0, {1: (np.True_, 2.0)}), "track 1: position must be"),
+           ((2.0, {1: (np.float32(333_000.5), np.float32(6_250_000.5))}),
+            r"track 1 came as float32: at 6250000 m from the origin its numbers are 0\.5 m apart"),
+           ((1_700_000_000_000_000_000, {}), r"not in seconds: it looks like nanoseconds \(ROS stamps"),
+           ((1.7e15, {}), "looks like microseconds"), ((1.7e12, {}), "looks like milliseconds"),
+           ((np.float32(1.7e9), {}), "came as float32, whose numbers there are 128 s apart")]
     for (stamp, frame), message in bad:
         with pytest.raises(InputError, match=message):
             predictor.update(stamp, frame)

@@ -50,6 +50,8 @@ from .model import AttentionalGCNN
 BACKENDS = ("torch", "onnx")
 NOISE = ("torch", "numpy")  # where the standard normals come from (``Predictor(noise=...)``)
 DEFAULT_TIME_STEP = 0.4  # seconds per model step of the ETH/UCY models, for checkpoints without "time_step"
+ROUNDING_LIMIT = 1e-3  # m or s: input whose float type spaced its numbers wider than this was rounded before it came
+LARGEST_SECONDS = 1e11  # a timestamp above this (the year 5138 as Unix time) is in ms, µs or ns, not seconds
 
 
 class InputError(ValueError):
@@ -60,12 +62,19 @@ class NonFiniteForecastError(ValueError):
     """The network's forecast (path, samples or covariances) is not finite for some pedestrians."""
 
 
+def _is_bool(value: object) -> bool:
+    return type(value) is bool or type(value) is np.bool_
+
+
 def real_array(value, what: str) -> np.ndarray:
-    """``value`` as a float64 array (a float64 ndarray as it is, never written to); refuses bool, complex,
-    text and ragged input."""
+    """Positions ``value`` (m) as a float64 array (a float64 ndarray as it is, never written to); refuses bool (a position
+    written as a tuple with a bool in it too), complex, text and ragged input, and positions in a narrower float
+    type that could not hold them to a millimetre (float32 world coordinates: 0.5 m apart at a UTM northing)."""
     if type(value) is not np.ndarray:
         if isinstance(value, torch.Tensor):
             value = value.detach().cpu().numpy()
+        elif type(value) in (tuple, list) and any(_is_bool(v) for v in value):  # numpy would make True 1.0
+            raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
         try:
             value = np.asarray(value)
         except (ValueError, TypeError) as error:
@@ -74,6 +83,12 @@ def real_array(value, what: str) -> np.ndarray:
         return value
     if value.dtype.kind not in "iuf":
         raise InputError(f"{what} must hold real numbers, got dtype {value.dtype}")
+    if value.dtype.kind == "f" and value.size:
+        largest = np.nanmax(np.abs(value), initial=0.0)
+        if math.isfinite(largest) and np.spacing(largest) > ROUNDING_LIMIT:
+            raise InputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its numbers "
+                             f"are {float(np.spacing(largest)):.3g} m apart, so they were rounded before they came; "
+                             "pass float64 (world coordinates such as UTM need it)")
     return value.astype(np.float64)
 
 
@@ -492,9 +507,16 @@ class Predictor:
                      ) -> tuple[float, list, np.ndarray]:
         if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating)):
             raise InputError(f"timestamp must be a real number of seconds, got {timestamp!r}")
+        if isinstance(timestamp, np.floating) and np.spacing(abs(timestamp)) > ROUNDING_LIMIT:  # float32 Unix time
+            raise InputError(f"timestamp {timestamp} came as {timestamp.dtype}, whose numbers there are "
+                             f"{float(np.spacing(abs(timestamp))):.3g} s apart: pass float64 seconds")
         timestamp = float(timestamp)
         if not math.isfinite(timestamp):
             raise InputError(f"timestamp {timestamp} is not finite")
+        if abs(timestamp) > LARGEST_SECONDS:
+            unit = "nanoseconds (ROS stamps: divide by 1e9)" if abs(timestamp) > 1e17 else \
+                "microseconds (divide by 1e6)" if abs(timestamp) > 1e14 else "milliseconds (divide by 1e3)"
+            raise InputError(f"timestamp {timestamp:.6g} is not in seconds: it looks like {unit}")
         times = self._state.times
         if len(times) and timestamp <= times[-1]:
             raise InputError(
@@ -503,15 +525,19 @@ class Predictor:
             raise InputError(f"detections must be a mapping {{track_id: (x, y)}}, got {type(detections).__name__}")
         ids = list(detections)
         try:
-            xy = real_array(list(detections.values()), "detections") if ids else np.zeros((0, 2))
-            ok = xy.shape == (len(ids), 2) and all_finite(xy)
+            positions = list(detections.values())
+            xy = real_array(positions, "detections") if ids else np.zeros((0, 2))
+            ok = xy.shape == (len(ids), 2) and all_finite(xy) and not any(
+                _is_bool(v) for p in positions if type(p) in (tuple, list) for v in p)
         except InputError:
             ok = False
         if not ok:  # name the first bad track (error path only)
             for track_id, position in detections.items():
                 try:
                     one = real_array(position, f"track {track_id!r}")
-                except InputError:
+                except InputError as error:
+                    if "came as" in str(error):  # two real numbers, rounded by a narrow float type: say so
+                        raise
                     one = np.zeros(0)
                 if one.shape != (2,) or not np.isfinite(one).all():
                     raise InputError(f"track {track_id!r}: position must be two finite real numbers, got {position!r}")
