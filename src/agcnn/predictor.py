@@ -27,6 +27,7 @@ import warnings
 from collections.abc import Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -62,8 +63,7 @@ class NonFiniteForecastError(ValueError):
     """The network's forecast (path, samples or covariances) is not finite for some pedestrians."""
 
 
-def _is_bool(value: object) -> bool:
-    return type(value) is bool or type(value) is np.bool_
+BOOLS = frozenset((bool, np.bool_))  # numbers to numpy, not to a position
 
 
 def real_array(value, what: str) -> np.ndarray:
@@ -73,7 +73,7 @@ def real_array(value, what: str) -> np.ndarray:
     if type(value) is not np.ndarray:
         if isinstance(value, torch.Tensor):
             value = value.detach().cpu().numpy()
-        elif type(value) in (tuple, list) and any(_is_bool(v) for v in value):  # numpy would make True 1.0
+        elif type(value) in (tuple, list) and BOOLS.intersection(map(type, value)):  # numpy would make True 1.0
             raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
         try:
             value = np.asarray(value)
@@ -527,8 +527,8 @@ class Predictor:
         try:
             positions = list(detections.values())
             xy = real_array(positions, "detections") if ids else np.zeros((0, 2))
-            ok = xy.shape == (len(ids), 2) and all_finite(xy) and not any(
-                _is_bool(v) for p in positions if type(p) in (tuple, list) for v in p)
+            ok = xy.shape == (len(ids), 2) and all_finite(xy) and not BOOLS.intersection(
+                map(type, chain.from_iterable(positions)))  # numpy made (True, 1.0) two floats
         except InputError:
             ok = False
         if not ok:  # name the first bad track (error path only)
