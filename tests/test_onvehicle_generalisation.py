@@ -135,3 +135,13 @@ def test_shipped_onvehicle_models_use_the_least_squares_prior(head):
     with torch.no_grad():
         path = point_forecast(run_network(model, observed, None), observed)[0]
     np.testing.assert_allclose(path.numpy(), expected, atol=1e-4)
+
+
+def test_table3_experiment_on_labels_leaves_out_the_full_view_model_before_training(two_datasets, tmp_path, capsys):
+    from agcnn.onvehicle import EXPERIMENT_MODELS, run_experiment
+
+    result = run_experiment(two_datasets, "slow", tmp_path / "runs", epochs=1, seeds=(0,))  # no slow-full folder
+    assert capsys.readouterr().out.startswith(f"no {two_datasets / 'slow-full'} (every pedestrian")
+    trained = {name for name, (source, *_) in EXPERIMENT_MODELS.items() if source == "visible"}
+    assert "probabilistic-full-view" not in result["rows"] and trained <= set(result["rows"])
+    assert not (tmp_path / "runs" / "probabilistic-full-view").exists()

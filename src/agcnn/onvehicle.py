@@ -192,7 +192,9 @@ RECALIBRATED = ("probabilistic", "probabilistic-position-nll")  # also evaluated
 
 def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed: int = 0,
                    seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
-    """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test."""
+    """Train every Table-3 model on ``<root>/<name>`` (visible) or ``<name>-full``, test all on visible test.
+    Without a ``<name>-full`` folder (``agcnn label`` writes what the vehicle saw only) the full-view model is
+    left out, said before any training."""
     from .checkpoint import load_checkpoint, save_calibrated, upgrade_checkpoint
     from .data import load_split
     from .evaluate import (
@@ -211,7 +213,12 @@ def run_experiment(root: Path, name: str, out_dir: Path, epochs: int = 150, seed
     rows: dict[str, dict] = {b: evaluate(baseline_forecaster(b, PRED_LEN), test, seeds=(0,)) for b in ("linear", "cv")}
     val = load_split(root, name, "val", OBS_LEN, PRED_LEN, min_peds=1)
     time_step = 1.0 / SensorConfig().rate_hz  # seconds per frame of the vehicle-view data, kept in every checkpoint
-    for model_name, (source, head, nll_on, overrides) in EXPERIMENT_MODELS.items():
+    models = EXPERIMENT_MODELS
+    if not (root / f"{name}-full").is_dir():
+        models = {k: v for k, v in models.items() if v[0] != "full"}
+        print(f"no {root / (name + '-full')} (every pedestrian, not only those the vehicle saw): the full-view "
+              f"model is left out", flush=True)
+    for model_name, (source, head, nll_on, overrides) in models.items():
         config = TrainConfig(split=name if source == "visible" else f"{name}-full",
                              model=ModelConfig(head=head, obs_len=OBS_LEN, pred_len=PRED_LEN, **overrides),
                              epochs=epochs, seed=seed, min_peds=1, nll_on=nll_on)
