@@ -133,3 +133,28 @@ def test_detection_outside_the_image_is_a_counted_skip(log, tmp_path):
 
     result = label_bag(rewrite(log, tmp_path / "bag", edit), config=LabelConfig(), progress=False)
     assert result.counts["rejected_outside_image"] == 30  # one per sweep (the nearest camera frame)
+
+
+def test_a_nan_detection_or_pose_is_rejected_not_fatal(log, tmp_path):
+    """A broken detector output or one lost odometry pose costs that detection or pose, not the whole log."""
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    changed = {"x": 0, "score": 0, "odom": 0}
+    with rosio.BagReader(log / "bag") as reader, rosio.BagWriter(broken / "bag") as writer:
+        for topic, t, message in reader.messages(list(reader.topics)):
+            if topic.endswith("/detections") and message.detections and changed["x"] < 2:
+                changed["x"] += 1
+                message.detections[0].bbox.center.position.x = float("nan")
+            elif topic.endswith("/detections") and message.detections and changed["score"] < 1:
+                changed["score"] += 1
+                message.detections[0].results[0].hypothesis.score = float("inf")
+            elif topic == "/odom" and changed["odom"] < 1 and t > 0:
+                changed["odom"] += 1
+                message.pose.pose.position.x = float("nan")
+            writer.write(topic, t, message)
+    assert changed == {"x": 2, "score": 1, "odom": 1}
+    out = tmp_path / "labels"
+    assert main(["label", str(broken), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"]["rejected_non_finite"] == 3 and summary["counts"]["odometry_dropped"] == 1
+    assert summary["counts"]["tracks"] >= 1

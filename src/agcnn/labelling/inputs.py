@@ -43,6 +43,7 @@ class LogInputs:
     base_from_lidar: np.ndarray  # 4x4
     lidar_frame: str
     sweeps: int
+    odometry_dropped: int = 0  # odometry messages with a non-finite pose, left out of the pose track
 
 
 def _chain(tf: dict[str, tuple[str, np.ndarray]], frame: str, base: str, where: str) -> np.ndarray:
@@ -98,6 +99,10 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         break
     if not odom:
         raise BagError(f"{reader.path}: topic {topics.odom} has no messages")
+    finite = [o for o in odom if np.isfinite([*o[1:4], *o[4]]).all()]  # a NaN pose is a lost message, not the log's end
+    if not finite:
+        raise BagError(f"{reader.path}: topic {topics.odom} has no finite pose")
+    dropped, odom = len(odom) - len(finite), finite
     base = odom[0][5]
     times = np.array([o[0] for o in odom], dtype=np.int64)
     poses = PoseTrack(times, np.array([o[1:4] for o in odom]), Rotation.from_quat([o[4] for o in odom]), topics.odom)
@@ -123,4 +128,4 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
     if lidar_frame is None:
         raise BagError(f"{reader.path}: topic {topics.lidar} has no messages")
     base_from_lidar = _chain(tf, lidar_frame, base, f"{topics.tf_static} (lidar)")
-    return LogInputs(streams, poses, base_from_lidar, lidar_frame, reader.count(topics.lidar))
+    return LogInputs(streams, poses, base_from_lidar, lidar_frame, reader.count(topics.lidar), dropped)

@@ -115,7 +115,8 @@ class Labeller:
         self.rejected: list[tuple] = []
         self.detections: list[np.ndarray] = []
         self.voxels: list[torch.Tensor] = []
-        self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "points": 0, "nan_points": 0,
+        self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "odometry_dropped": inputs.odometry_dropped,
+                       "points": 0, "nan_points": 0,
                        "camera_frames_missing": 0, "lidar_only_clusters": 0, "detector_runs": 0, "most_sweeps_waiting": 0,
                        "most_images_buffered": 0}
         self.first_ns: int | None = None
@@ -162,6 +163,7 @@ class Labeller:
         t, boxes, scores, classes = frame
         cam = stream.camera
         checks = [  # (reason, mask of boxes that fail), in order
+            ("non_finite", ~(np.isfinite(boxes).all(1) & np.isfinite(scores))),  # a broken detector output
             ("not_" + self.config.person_class, np.array([c != self.config.person_class for c in classes],
                                                           dtype=bool).reshape(-1)),
             ("bad_box_size", (boxes[:, 2] <= 0) | (boxes[:, 3] <= 0)),

@@ -194,15 +194,14 @@ def read_camera_info(message: Any, where: str = "") -> CameraModel:
 
 
 def read_detections(message: Any, where: str = "") -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """(N, 4) boxes (centre x, centre y, width, height), (N,) scores of each first hypothesis, and class ids."""
+    """(N, 4) boxes (centre x, centre y, width, height), (N,) scores of each first hypothesis, and class ids; a
+    non-finite box or score comes through as it is (the pipeline rejects that detection, not the log)."""
     boxes = np.array([[d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y]
                       for d in message.detections], dtype=np.float64).reshape(-1, 4)
     if any(not d.results for d in message.detections):
         raise BagError(f"{where}: a Detection2D without results (no class / score)")
     scores = np.array([d.results[0].hypothesis.score for d in message.detections], dtype=np.float64)
     classes = [d.results[0].hypothesis.class_id for d in message.detections]
-    if not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
-        raise BagError(f"{where}: non-finite detection box or score")
     return boxes, scores, classes
 
 
