@@ -341,3 +341,12 @@ def test_fit_tail_writes_a_tailed_model_and_refuses_what_has_no_density(tmp_path
                  "train_config": {"split": "s"}}, deterministic)
     assert main(["fit-tail", str(deterministic), "--data", str(tmp_path / "data"), "--in-place"]) == 2
     assert f"{deterministic}: a position tail needs a probabilistic model" in _one_error_line(capsys, "fit-tail")
+
+
+def test_label_takes_one_bag_and_its_usage_says_so(tmp_path, capsys):
+    assert main(["label", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "out")]) == 2
+    assert "give one bag (or log folder) to label, got 2: run agcnn label once per bag" in _one_error_line(capsys, "label")
+    with pytest.raises(SystemExit):
+        main(["label", "--help"])
+    assert capsys.readouterr().out.startswith("usage: agcnn label BAG --out DIR [options]")
+    assert not (tmp_path / "out").exists()

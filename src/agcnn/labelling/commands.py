@@ -14,7 +14,10 @@ if TYPE_CHECKING:
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("label", help="automatic labelling: a vehicle's ROS 2 bag → world-frame pedestrian tracks; "
                                      "'label train-classifier LOG...' trains the pedestrian classifier; "
-                                     "'label evaluate-image-branch DATA' compares it with and without images")
+                                     "'label evaluate-image-branch DATA' compares it with and without images",
+                       usage="agcnn label BAG --out DIR [options]  (one bag, or a log folder holding bag/)\n"
+                             "       agcnn label train-classifier LOG [LOG ...] --out FILE [options]\n"
+                             "       agcnn label evaluate-image-branch DATA --out DIR [options]")
     p.add_argument("log", nargs="+", help="a bag directory or a log folder holding bag/; or 'train-classifier' "
                                           "followed by simulated log folders (or folders of them); or "
                                           "'evaluate-image-branch' and a folder holding train/ and test/ logs "
@@ -128,7 +131,7 @@ def cmd_label(args: argparse.Namespace) -> None:
     from .output import atomic_folder, copy_bag_with_markers, forecast_tracks, track_markers, write_result
 
     if len(args.log) != 1:
-        raise ValueError("give one bag (or log folder) to label")
+        raise ValueError(f"give one bag (or log folder) to label, got {len(args.log)}: run agcnn label once per bag")
     source = Path(args.log[0])
     bag = _bag_dir(source)
     topics = load_topics(args.topics)
