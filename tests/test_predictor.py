@@ -104,9 +104,11 @@ UTM = np.array([333_000.0, 6_250_000.0])  # a UTM-like origin: float32 spacing t
 
 
 def test_float32_world_coordinates_are_refused_and_local_ones_taken():
+    from agcnn.predictor import RoundedInputError
+
     predictor = Predictor(_model())
     walk = np.stack([0.4 * np.arange(8), np.zeros(8)], -1)[None]
-    with pytest.raises(InputError, match=r"histories came as float32: at 6250000 m .* 0\.5 m apart.*pass float64"):
+    with pytest.raises(RoundedInputError, match=r"histories came as float32: at 6250000 m .* 0\.5 m apart.*pass float64"):
         predictor.predict((walk + UTM).astype(np.float32))  # forecasts 1.8 m off, before this check
     local = predictor.predict(walk.astype(np.float32))  # metres from a local origin: float32 holds them exactly enough
     assert np.allclose(local.point, predictor.predict(walk).point, atol=1e-6)

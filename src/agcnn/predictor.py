@@ -63,13 +63,17 @@ class NonFiniteForecastError(ValueError):
     """The network's forecast (path, samples or covariances) is not finite for some pedestrians."""
 
 
-BOOLS = frozenset((bool, np.bool_))  # numbers to numpy, not to a position
+class RoundedInputError(InputError):
+    """Positions or timestamps in a float type too narrow for them: they were rounded before they came."""
+
+
+BOOLS = frozenset((bool, np.bool_))  # what numpy would silently turn into 0.0 or 1.0 inside a position
 
 
 def real_array(value, what: str) -> np.ndarray:
-    """Positions ``value`` (m) as a float64 array (a float64 ndarray as it is, never written to); refuses bool (a position
-    written as a tuple with a bool in it too), complex, text and ragged input, and positions in a narrower float
-    type that could not hold them to a millimetre (float32 world coordinates: 0.5 m apart at a UTM northing)."""
+    """Positions ``value`` (m) as a float64 array (a float64 ndarray as it is, never written to); refuses bool
+    (inside a position tuple too), complex, text and ragged input, and positions in a narrower float type that
+    could not hold them to a millimetre (``RoundedInputError``: float32 is 0.5 m apart at a UTM northing)."""
     if type(value) is not np.ndarray:
         if isinstance(value, torch.Tensor):
             value = value.detach().cpu().numpy()
@@ -86,7 +90,7 @@ def real_array(value, what: str) -> np.ndarray:
     if value.dtype.kind == "f" and value.size:
         largest = np.nanmax(np.abs(value), initial=0.0)
         if math.isfinite(largest) and np.spacing(largest) > ROUNDING_LIMIT:
-            raise InputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its numbers "
+            raise RoundedInputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its numbers "
                              f"are {float(np.spacing(largest)):.3g} m apart, so they were rounded before they came; "
                              "pass float64 (world coordinates such as UTM need it)")
     return value.astype(np.float64)
@@ -508,7 +512,7 @@ class Predictor:
         if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating)):
             raise InputError(f"timestamp must be a real number of seconds, got {timestamp!r}")
         if isinstance(timestamp, np.floating) and np.spacing(abs(timestamp)) > ROUNDING_LIMIT:  # float32 Unix time
-            raise InputError(f"timestamp {timestamp} came as {timestamp.dtype}, whose numbers there are "
+            raise RoundedInputError(f"timestamp {timestamp} came as {timestamp.dtype}, whose numbers there are "
                              f"{float(np.spacing(abs(timestamp))):.3g} s apart: pass float64 seconds")
         timestamp = float(timestamp)
         if not math.isfinite(timestamp):
@@ -535,9 +539,9 @@ class Predictor:
             for track_id, position in detections.items():
                 try:
                     one = real_array(position, f"track {track_id!r}")
-                except InputError as error:
-                    if "came as" in str(error):  # two real numbers, rounded by a narrow float type: say so
-                        raise
+                except RoundedInputError:  # two real numbers, rounded by a narrow float type: say so
+                    raise
+                except InputError:
                     one = np.zeros(0)
                 if one.shape != (2,) or not np.isfinite(one).all():
                     raise InputError(f"track {track_id!r}: position must be two finite real numbers, got {position!r}")
