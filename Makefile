@@ -73,12 +73,13 @@ tails: setup       ## refit the heavy position tail of the heading models on the
 		src/agcnn/pretrained/*-heading-probabilistic.pt src/agcnn/pretrained/*-heading-stgcnn-probabilistic.pt \
 		$(SEED_MODELS)/seed*/*-heading-probabilistic.pt $(SEED_MODELS)/seed*/*-heading-stgcnn-probabilistic.pt
 
-table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json)
+table: setup       ## Table 1 with every shipped model → results/eth_ucy.json (QMC → eth_ucy_qmc.json; velocity_window.json; validation → eth_ucy_val.json)
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --json results/eth_ucy.json
 	$(BIN)/agcnn evaluate --data $(DATA) --anchors $(ANCHORS) --sampler qmc --json results/eth_ucy_qmc.json
 	for seed in 1 2; do $(BIN)/agcnn evaluate --data $(DATA) --models $(SEED_MODELS)/seed$$seed --no-baselines \
 		--json results/eth_ucy_seed$$seed.json || exit 1; done
 	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
+	$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --json results/eth_ucy_val.json
 
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling.json, sparse_graph.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json

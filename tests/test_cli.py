@@ -166,6 +166,19 @@ def test_evaluate_with_a_missing_models_folder_fails(tmp_path, data_root, capsys
     assert not (tmp_path / "t.json").exists()
 
 
+def test_evaluate_refuses_a_model_of_another_split(tmp_path, data_root, capsys):
+    import shutil
+
+    from agcnn.checkpoint import PRETRAINED_DIR
+
+    shutil.copy(PRETRAINED_DIR / "zara1-probabilistic.pt", tmp_path / "eth-probabilistic.pt")  # zara1's holds eth
+    assert main(["evaluate", "--data", str(data_root), "--splits", "eth", "--models", str(tmp_path), "--no-baselines",
+                 "--seeds", "0", "--json", str(tmp_path / "t.json")]) == 2
+    line = _one_error_line(capsys, "evaluate")
+    assert "eth-probabilistic.pt: trained on the zara1 split, scored here as eth" in line and "leak" in line
+    assert not (tmp_path / "t.json").exists()
+
+
 def test_download_offline_is_one_line(tmp_path, monkeypatch, capsys):
     def offline(*args, **kwargs):
         raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")

@@ -12,7 +12,7 @@ import numpy as np
 
 from .anchors import load_social_stgcnn
 from .checkpoint import PRETRAINED_DIR, load_checkpoint, read_checkpoint
-from .data import load_split
+from .data import SPLITS, load_split
 from .evaluate import (
     SAMPLED_BASELINES,
     baseline_forecaster,
@@ -24,6 +24,7 @@ from .evaluate import (
     with_calibration,
 )
 from .gaussian import region_probability
+from .model import AttentionalGCNN
 
 BASELINES = {"linear": "Linear", "cv": "Constant velocity",
              "cv-sampled": "Constant velocity, velocity axes scaled (σ on validation)",
@@ -68,6 +69,18 @@ def _model_files(models: str | Path, split: str) -> dict[str, Path]:
     return found
 
 
+def _split_model(path: Path, split: str) -> AttentionalGCNN:
+    """The model at ``path``, refused when it was trained on another ETH/UCY split: each split's training data
+    holds the other splits' test recordings, so its score would be a leak. Models of other datasets pass
+    (a cross-dataset test)."""
+    model, meta = load_checkpoint(path)
+    trained = meta.get("train_config", {}).get("split")
+    if trained in SPLITS and trained != split:
+        raise ValueError(f"{path}: trained on the {trained} split, scored here as {split}: its training data holds "
+                         f"{split}'s test recordings, so the score would be a leak; use the {split} model")
+    return model
+
+
 def evaluate_table(
     root: Path,
     splits: list[str],
@@ -88,7 +101,7 @@ def evaluate_table(
     Monte-Carlo samples gets a second row ``<name>-mc`` that does."""
     per_split: dict[str, dict[str, dict]] = {}
     # every model is loaded (and so checked) before any evaluation: a bad --models or file fails at once
-    loaded = {split: {name: load_checkpoint(path)[0] for name, path in _model_files(models, split).items()}
+    loaded = {split: {name: _split_model(path, split) for name, path in _model_files(models, split).items()}
               for split in splits}
     for split in splits:
         scenes = load_split(root, split, phase, stride=stride)
