@@ -273,6 +273,8 @@ def test_experiment_flags_that_do_not_apply_are_refused(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--splits", "zara", "--time-step", "0.4"]) == 2
     err = capsys.readouterr().err
     assert "no dataset folder" in err and "zara1" in err  # a typo of an ETH/UCY name, not a request for --time-step
+    assert main(["train", "--data", str(tmp_path), "--splits", "zara1", "--alpha", "0.3", "0.7"]) == 2  # was ignored
+    assert "--alpha weighs the deterministic head's L_cde" in capsys.readouterr().err
 
 
 def _one_split_folder(folder):

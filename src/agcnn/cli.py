@@ -289,11 +289,17 @@ def cmd_download(args: argparse.Namespace) -> None:
         print(f"official Social-STGCNN weights in {anchors}; use --anchors {anchors} or export AGCNN_ANCHORS={anchors}")
 
 
+DEFAULT_ALPHAS = [0.25, 0.5, 0.75, 1.0]  # the L_cde weights the deterministic head searches unless told
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     from .pipeline import train_and_ship
 
     torch.set_num_threads(args.threads)
     data_loading.STRICT_FRAMES = args.strict_frames
+    if args.alpha is not None and args.head != "deterministic":
+        raise ValueError("--alpha weighs the deterministic head's L_cde; the probabilistic head is trained on its "
+                         "NLL (use --head deterministic)")
     root = resolve_data_root(args.data)
     for split in args.splits:
         if split not in SPLITS and not (root / split).is_dir():
@@ -311,7 +317,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             variant=args.variant,
             epochs=args.epochs,
             seed=args.seed,
-            alphas=args.alpha,
+            alphas=DEFAULT_ALPHAS if args.alpha is None else args.alpha,
             alpha_epochs=args.alpha_epochs,
             out_dir=Path(args.out),
             ship=Path(args.ship_to) if args.ship_to else args.ship,
@@ -595,8 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training epochs (None: the variant's recipe, 150 as the paper; heading: 120 probabilistic, "
                         "60 deterministic, with cosine decay)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation")
-    p.add_argument("--alpha", type=PROBABILITY_CLOSED, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
-                   help="L_cde α; several values are searched on validation (deterministic head)")
+    p.add_argument("--alpha", type=PROBABILITY_CLOSED, nargs="+", default=None,
+                   help=f"L_cde α; several values are searched on validation (deterministic head only; default "
+                        f"{' '.join(map(str, DEFAULT_ALPHAS))})")
     p.add_argument("--alpha-epochs", type=POSITIVE_INT, default=30, help="epochs of each α-search run")
     p.add_argument("--out", default="runs", help="folder for run directories")
     p.add_argument("--ship", action="store_true", help="copy the final checkpoint into the package's pretrained/")
