@@ -141,3 +141,27 @@ def test_the_independent_steps_row_drops_a_tail_fitted_for_the_correlated_steps(
         evaluate(network_forecaster(plain, num_samples=0), scenes, (0,))["position_nll"])
     assert rows["both"]["position_nll"] == pytest.approx(  # the model's own row keeps its tail
         evaluate(network_forecaster(model, num_samples=0), scenes, (0,))["position_nll"])
+
+
+def test_a_malformed_results_file_is_one_error_naming_it_and_the_readme_stays(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    good = json.loads((REPO / "results" / "eth_ucy.json").read_text())
+    readme = tmp_path / "README.md"
+    readme.write_text("# table1\n<!-- BEGIN table1 -->\nstale\n<!-- END table1 -->\n")
+    no_average = {k: v for k, v in good.items() if k != "average"}
+    wrong_type = json.loads(json.dumps(good))
+    wrong_type["average"]["cv"]["ade"] = "abc"
+    for payload, message in (('{"splits": {', r"eth_ucy\.json: not a JSON results file"),
+                             ("[1, 2]", r"eth_ucy\.json: a results file holds a JSON object, this one a list"),
+                             (json.dumps(no_average), r"section 'table1' from .*eth_ucy\.json: KeyError: 'average'"),
+                             (json.dumps(wrong_type), r"section 'table1' from .*eth_ucy\.json: ValueError")):
+        (results / "eth_ucy.json").write_text(payload)
+        with pytest.raises(ValueError, match=message):
+            update_readme(readme, results)
+        assert "stale" in readme.read_text()
+    for path in (REPO / "results").glob("*.json"):  # every section, from the committed files
+        shutil.copy(path, results)
+    readme.write_text("".join(f"# {name}\n<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
+    assert set(update_readme(readme, results)) == set(SECTIONS)
+    assert update_readme(readme, results) == []  # nothing changed the second time: nothing reported

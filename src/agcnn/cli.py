@@ -422,8 +422,11 @@ def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from .report import update_readme
 
-    for name in update_readme(Path(args.readme), Path(args.results)):
+    changed = update_readme(Path(args.readme), Path(args.results))
+    for name in changed:
         print(f"updated section {name!r} of {args.readme}")
+    if not changed:
+        print(f"{args.readme}: every generated section is up to date")
 
 
 def cmd_vehicle_view(args: argparse.Namespace) -> None:
