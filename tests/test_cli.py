@@ -323,6 +323,12 @@ def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, cap
     link.symlink_to(source)
     assert main(["fit-design", str(link), "--data", str(tmp_path / "data"), "--in-place"]) == 2
     assert "symbolic link" in _one_error_line(capsys, "fit-design")
+    run = tmp_path / "runs" / "s-heading-probabilistic" / "final.pt"  # a run's checkpoint: named after its run folder
+    run.parent.mkdir(parents=True)
+    run.write_bytes(source.read_bytes())
+    assert main(["fit-design", str(run), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out3")]) == 0
+    assert "the quantized design → the fitted one" in capsys.readouterr().out
+    assert [p.name for p in (tmp_path / "out3").iterdir()] == ["s-heading-probabilistic.pt"]  # what --models finds
 
 
 def test_fit_tail_writes_a_tailed_model_and_refuses_what_has_no_density(tmp_path, capsys):

@@ -194,7 +194,9 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
         raise ValueError("give --out DIR (new files) or --in-place (rewrite the checkpoints you trust)")
     root = resolve_data_root(args.data)
     sources = [resolve_checkpoint(name) for name in args.models]
-    outs = sources if args.in_place else [Path(args.out) / source.name for source in sources]
+    # a run's final.pt is written as <split>-<name>.pt (its run folder's name): what evaluate --models finds
+    outs = sources if args.in_place else [
+        Path(args.out) / (f"{source.parent.name}.pt" if source.name == "final.pt" else source.name) for source in sources]
     if len({out.resolve() for out in outs}) < len(outs):
         raise OutputError("two models would write the same file; fit them into separate --out folders")
     if args.in_place:
@@ -245,7 +247,8 @@ def cmd_fit_design(args: argparse.Namespace) -> None:
         before, after = (evaluate(network_forecaster(m), val, seeds=(0, 1, 2)) for m in (base, fitted))
         record = {"fit": record, "val_quantized": {k: before[k] for k in keys}, "val_design": {k: after[k] for k in keys}}
         save_calibrated(fitted, source, out, design_fit=record, test=evaluate(network_forecaster(fitted), load("test")))
-        return record, (f"validation best of 20 per pedestrian {before['bon_ped_ade']:.3f}/{before['bon_ped_fde']:.3f} "
+        return record, (f"validation best of 20, the quantized design → the fitted one: per pedestrian "
+                        f"{before['bon_ped_ade']:.3f}/{before['bon_ped_fde']:.3f} "
                         f"→ {after['bon_ped_ade']:.3f}/{after['bon_ped_fde']:.3f}, per scene {before['bon_scene_ade']:.3f}/"
                         f"{before['bon_scene_fde']:.3f} → {after['bon_scene_ade']:.3f}/{after['bon_scene_fde']:.3f}")
 

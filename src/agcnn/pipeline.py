@@ -150,14 +150,15 @@ def train_and_ship(
         design, fit = fit_sample_design(model, train_set)
         model = with_calibration(model, sampler="design", sample_design=design)
         design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
-        print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE "
-              f"{fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
+        print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE of its "
+              f"sample, quantized → fitted: {fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
     if head == "probabilistic" and variant in TAIL_VARIANTS:
         tail, fit = fit_position_tail(model, train_set)
         model = with_calibration(model, position_tail=tail)
         tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
         print(f"{split}/{name}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
-              f"position NLL {fit['train_position_nll_before']:.3f} → {fit['train_position_nll_after']:.3f})")
+              f"position NLL of its sample, Gaussian → tail: {fit['train_position_nll_before']:.3f} → "
+              f"{fit['train_position_nll_after']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
