@@ -779,6 +779,8 @@ def main(argv: list[str] | None = None) -> int:
     uneven: list[str] = []  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
 
     def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        if os.environ.get("RANK", "0") != "0":  # the other ranks of a torchrun launch read the same data: rank 0 says it
+            return
         if issubclass(category, FrameWarning) and not os.environ.get("AGCNN_DEBUG"):
             uneven.append(str(message))
             if len(uneven) > FRAME_WARNINGS_SHOWN:
