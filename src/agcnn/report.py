@@ -415,7 +415,8 @@ def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) 
         if "position_nll" not in val and fit:  # older checkpoints: the NLL with the fitted step correlation
             val["position_nll"] = fit["val_position_nll"][f"{fit['chosen']:g}"]
         rows.setdefault(name, []).append(val)
-    lines = ["| validation, five-split average (best epoch) | ADE/FDE of the single path | NLL of the positions |",
+    lines = ["| validation, five-split average (best epoch) | ADE/FDE of the single path | "
+             "NLL of the positions (the network's Gaussians, before any fitted tail) |",
              "|---|---|---|"]
     cv = [velocity_window["splits"][s]["val"]["1"] for s in SPLIT_LABELS]
     lines.append(f"| {LABELS['cv']} | {statistics.fmean(v['ade'] for v in cv):.3f}/"
