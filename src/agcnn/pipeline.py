@@ -182,8 +182,8 @@ def train_and_ship(
     summary = f"test ADE/FDE {test['ade']:.3f}/{test['fde']:.3f}"
     if "bon_ped_ade" in test:
         summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
-    print(f"{split}/{name}: best on validation after epoch {blob['epoch'] + 1} of {config.epochs}, {summary}, "
-          f"{train_seconds:.0f}s → {final_path}")
+    print(f"{split}/{name}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
+          f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s → {final_path}")
     if ship:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
         ship_dir = PRETRAINED_DIR if ship is True else Path(ship)
         ship_dir.mkdir(parents=True, exist_ok=True)
