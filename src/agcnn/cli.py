@@ -776,14 +776,15 @@ FRAME_WARNINGS_SHOWN = 3  # files with uneven frame ids named one per line; the 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
-    uneven: list[str] = []  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
+    uneven = 0  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
 
     def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        nonlocal uneven
         if os.environ.get("RANK", "0") != "0":  # the other ranks of a torchrun launch read the same data: rank 0 says it
             return
         if issubclass(category, FrameWarning) and not os.environ.get("AGCNN_DEBUG"):
-            uneven.append(str(message))
-            if len(uneven) > FRAME_WARNINGS_SHOWN:
+            uneven += 1
+            if uneven > FRAME_WARNINGS_SHOWN:
                 return
         print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
 
@@ -793,8 +794,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 args.func(args)
             finally:
-                if len(uneven) > FRAME_WARNINGS_SHOWN:
-                    print(f"agcnn {args.command}: warning: {len(uneven) - FRAME_WARNINGS_SHOWN} more files have "
+                if uneven > FRAME_WARNINGS_SHOWN:
+                    print(f"agcnn {args.command}: warning: {uneven - FRAME_WARNINGS_SHOWN} more files have "
                           "uneven frame ids, read the same way (AGCNN_DEBUG=1 lists each)", file=sys.stderr)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
     except BrokenPipeError:  # the reader stopped (`agcnn info | head -1`): stop quietly, as Unix tools do
