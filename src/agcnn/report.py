@@ -74,7 +74,8 @@ def _split_model(path: Path, split: str) -> AttentionalGCNN:
     holds the other splits' test recordings, so its score would be a leak. Models of other datasets pass
     (a cross-dataset test)."""
     model, meta = load_checkpoint(path)
-    trained = meta.get("train_config", {}).get("split")
+    recipe = meta.get("train_config")
+    trained = recipe.get("split") if isinstance(recipe, dict) else None
     if trained in SPLITS and trained != split:
         raise ValueError(f"{path}: trained on the {trained} split, scored here as {split}: its training data holds "
                          f"{split}'s test recordings, so the score would be a leak; use the {split} model")
