@@ -151,3 +151,15 @@ def test_train_config_rejects_bad_fields():
         TrainConfig(alpha=1.5)
     with pytest.raises(ValueError, match="augment_scale must be at least 1"):
         TrainConfig(augment_scale=0.5)
+
+
+def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path):
+    from conftest import write_rows
+
+    from agcnn.data import DataError
+
+    write_rows(tmp_path / "data" / "zara1" / "train" / "a.txt",
+               [(10 * f, p, 0.4 * f, float(p)) for f in range(30) for p in (1, 2)])
+    with pytest.raises(DataError, match=r"missing split folder .*zara1/val"):
+        train(TrainConfig(split="zara1", epochs=1), tmp_path / "data", tmp_path / "runs" / "main", progress=False)
+    assert not (tmp_path / "runs").exists()

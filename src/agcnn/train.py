@@ -144,7 +144,6 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     Returns the path of the best checkpoint.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     last_path, best_path, log_path = out_dir / "last.pt", out_dir / "best.pt", out_dir / "log.jsonl"
     mc = config.model
     prepare_start = time.perf_counter()
@@ -158,6 +157,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     train_data = PreparedScenes(train_set, kernel, normalisation, graph=not rescaled)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
     val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)]
+    out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
     prepare_seconds = time.perf_counter() - prepare_start
 
     torch.manual_seed(config.seed)
