@@ -88,7 +88,7 @@ def real_array(value, what: str) -> np.ndarray:
     if value.dtype.kind not in "iuf":
         raise InputError(f"{what} must hold real numbers, got dtype {value.dtype}")
     if value.dtype.kind == "f" and value.size:
-        largest = np.nanmax(np.abs(value), initial=0.0)
+        largest = np.maximum(value.max(), -value.min())  # NaN if any is NaN: the finiteness checks say that
         if math.isfinite(largest) and np.spacing(largest) > ROUNDING_LIMIT:
             raise RoundedInputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its numbers "
                              f"are {float(np.spacing(largest)):.3g} m apart, so they were rounded before they came; "
