@@ -306,6 +306,9 @@ def test_the_cli_names_three_uneven_files_and_counts_the_rest(tmp_path, monkeypa
     monkeypatch.setenv("AGCNN_DEBUG", "1")
     assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
     assert capsys.readouterr().err.count("uneven frame ids: 1 hole(s)") == 6
-    monkeypatch.setenv("RANK", "1")  # another rank of a torchrun launch: rank 0 prints the same warnings
+    monkeypatch.setenv("RANK", "1")  # RANK alone is no torchrun launch (distributed.setup needs WORLD_SIZE > 1)
+    assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
+    assert capsys.readouterr().err.count("uneven frame ids: 1 hole(s)") == 6
+    monkeypatch.setenv("WORLD_SIZE", "2")  # another rank of a launch: rank 0 prints the same warnings
     assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
     assert "warning" not in capsys.readouterr().err

@@ -295,3 +295,13 @@ def test_a_deterministic_export_describes_its_single_output(tmp_path):
     meta = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"]).get_modelmeta()
     assert meta.custom_metadata_map["agcnn.interface"].startswith("positions (N, T_obs, 2) float64 world positions -> path")
     assert "agcnn.time_step" not in meta.custom_metadata_map  # a bare model knows no time step
+
+
+def test_a_quantized_export_says_how_predictor_draws_for_it(tmp_path):
+    import onnxruntime as ort
+
+    from agcnn.export import export_onnx
+
+    export_onnx(_model(HEADING), tmp_path / "model.onnx")
+    meta = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"]).get_modelmeta()
+    assert "feeds this sampler 'quantized' the K k-means centres" in meta.custom_metadata_map["agcnn.interface"]

@@ -112,6 +112,13 @@ def test_float32_world_coordinates_are_refused_and_local_ones_taken():
         predictor.predict((walk + UTM).astype(np.float32))  # forecasts 1.8 m off, before this check
     local = predictor.predict(walk.astype(np.float32))  # metres from a local origin: float32 holds them exactly enough
     assert np.allclose(local.point, predictor.predict(walk).point, atol=1e-6)
+    predictor.predict((walk + [20_000.0, 0.0]).astype(np.float32))  # 2 mm apart at 20 km: taken
+    with pytest.raises(RoundedInputError, match="histories came as float32"):  # one float32 scene among float64 ones
+        predictor.predict([walk[0] + UTM, (walk[0] + UTM).astype(np.float32)])
+    nested = walk[0].tolist()
+    nested[3][0] = True  # numpy would read 1.0
+    with pytest.raises(InputError, match="histories must hold real numbers, got a bool"):
+        predictor.predict([nested])
 
 
 @pytest.mark.parametrize("backend", ["torch", "onnx"])

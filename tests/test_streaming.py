@@ -134,9 +134,11 @@ def test_bad_frames_are_refused_and_change_nothing():
            ((2.0, {2: (0.0, 0.0), 1: (True, 1.0)}), "track 1: position must be"),  # numpy would make True 1.0
            ((2.0, {1: (np.True_, 2.0)}), "track 1: position must be"),
            ((2.0, {1: (np.float32(333_000.5), np.float32(6_250_000.5))}),
-            r"track 1 came as float32: at 6250000 m from the origin its numbers are 0\.5 m apart"),
-           ((1_700_000_000_000_000_000, {}), r"not in seconds: it looks like nanoseconds \(ROS stamps"),
-           ((1.7e15, {}), "looks like microseconds"), ((1.7e12, {}), "looks like milliseconds"),
+            r"track 1 came as float32: at 333000 m from the origin its numbers are 0\.0312 m apart"),
+           ((2.0, {2: (333_000.0, 6_250_000.0), 1: (np.float32(333_000.5), np.float32(6_250_000.5))}),
+            "track 1 came as float32"),  # numpy would promote the whole frame to float64 without a trace
+           ((1_700_000_000_000_000_000, {}), r"not in seconds .* nanoseconds \(ROS stamps\) by 1e9"),
+           ((1.7e15, {}), "not in seconds"), ((1.7e12, {}), "not in seconds"), ((9.6e11, {}), "not in seconds"),
            ((np.float32(1.7e9), {}), "came as float32, whose numbers there are 128 s apart")]
     for (stamp, frame), message in bad:
         with pytest.raises(InputError, match=message):
@@ -144,6 +146,9 @@ def test_bad_frames_are_refused_and_change_nothing():
     assert predictor.tracks == {1: 1}
     predictor.update(2.0, {1: (0.1, 0.0)})
     assert predictor.tracks == {1: 2}
+    # float32 only where it has rounded by more than a centimetre: seconds since start for 5.5 hours, 20 km positions
+    predictor.update(np.float32(20_000.0), {1: (np.float32(20_000.5), np.float32(-3.25))})
+    assert predictor.tracks == {1: 1}  # the long gap reset the track; the frame was taken
 
 
 def test_interpolate_is_linear_between_detections_and_nan_outside():

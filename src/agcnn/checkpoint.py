@@ -80,7 +80,7 @@ def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
         start = file.read(1)
     if start != PICKLE_START and not zipfile.is_zipfile(path):  # an ONNX file, a text file: not unsafe, just not ours
         raise CheckpointError(f"{path}: not a readable checkpoint (not written by torch.save: neither its zip "
-                              "archive nor a pickle)")
+                              "archive nor a pickle of protocol 2 or later)")
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Detected pickle protocol")

@@ -780,8 +780,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def one_line(message, category, filename, lineno, file=None, line=None) -> None:
         nonlocal uneven
-        if os.environ.get("RANK", "0") != "0":  # the other ranks of a torchrun launch read the same data: rank 0 says it
-            return
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1 and os.environ.get("RANK", "0") != "0":  # as distributed.setup
+            return  # the other ranks of a torchrun launch read the same data: rank 0 says it
         if issubclass(category, FrameWarning) and not os.environ.get("AGCNN_DEBUG"):
             uneven += 1
             if uneven > FRAME_WARNINGS_SHOWN:

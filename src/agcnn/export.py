@@ -144,7 +144,10 @@ def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step
         interface = "positions (N, T_obs, 2) float64 world positions -> path (N, T_pred, 2) float64, check"
     else:
         draws = ("the scene's design points (K, 1, 1, 2) float32: agcnn.model_config's sample_design"
-                 if heading_frame else "standard normals (K, T_pred, N, 2) float32, or a shape that broadcasts")
+                 if heading_frame else "standard normals (K, T_pred, N, 2) float32, or a shape that broadcasts"
+                 + ("; agcnn's Predictor feeds this sampler 'quantized' the K k-means centres of the 2-D standard "
+                    "normal, turned by one random angle per scene, as (K, 1, 1, 2)" if config.sampler == "quantized"
+                    else ""))
         interface = (f"positions (N, T_obs, 2) float64 world positions, normal = {draws} -> path (N, T_pred, 2) "
                      "float64 mean path, samples (K, N, T_pred, 2) float64, raw (T_pred, N, 5) float32 "
                      "(mu offsets, log sigma x, log sigma y, atanh rho), check")

@@ -28,6 +28,7 @@ from collections.abc import Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from itertools import chain
+from operator import attrgetter
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +52,9 @@ from .model import AttentionalGCNN
 BACKENDS = ("torch", "onnx")
 NOISE = ("torch", "numpy")  # where the standard normals come from (``Predictor(noise=...)``)
 DEFAULT_TIME_STEP = 0.4  # seconds per model step of the ETH/UCY models, for checkpoints without "time_step"
-ROUNDING_LIMIT = 1e-3  # m or s: input whose float type spaced its numbers wider than this was rounded before it came
+# m or s: input whose float type spaces its numbers wider than this was rounded before it came (float32: beyond
+# 131 km or 36 h; a UTM northing is 0.5 m apart, Unix time 128 s)
+ROUNDING_LIMIT = 1e-2
 LARGEST_SECONDS = 1e11  # a timestamp above this (the year 5138 as Unix time) is in ms, µs or ns, not seconds
 
 
@@ -68,17 +71,52 @@ class RoundedInputError(InputError):
 
 
 BOOLS = frozenset((bool, np.bool_))  # what numpy would silently turn into 0.0 or 1.0 inside a position
+PLAIN = frozenset((float, int))  # Python numbers: exact in float64
+SEQUENCES = frozenset((tuple, list))
+ARRAYS, FLOAT64_ONLY, DTYPE = frozenset((np.ndarray,)), frozenset((FLOAT64,)), attrgetter("dtype")
+
+
+def _check_rounding(value: np.ndarray, what: str) -> None:
+    """Refuse positions in a float type narrower than float64 that spaces them wider than ``ROUNDING_LIMIT``."""
+    if value.dtype.kind == "f" and value.dtype.itemsize < 8 and value.size:
+        largest = np.maximum(value.max(), -value.min())  # NaN if any is NaN: the finiteness checks say that
+        if math.isfinite(largest) and np.spacing(largest) > ROUNDING_LIMIT:
+            raise RoundedInputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its "
+                                    f"numbers are {float(np.spacing(largest)):.3g} m apart, so they were rounded "
+                                    "before they came; pass float64 (world coordinates such as UTM need it)")
+
+
+def _check_numbers(value: list | tuple, what: str) -> None:
+    """Refuse a bool, or a rounded narrow float, anywhere in nested tuples and lists: numpy would turn True into
+    1.0, and a float32 among float64 numbers into float64 without a trace. Python numbers pass in two C-level
+    set builds (the usual frame of (x, y) tuples)."""
+    containers = set(map(type, value))
+    if containers <= PLAIN or (containers <= SEQUENCES and set(map(type, chain.from_iterable(value))) <= PLAIN):
+        return
+    if containers == ARRAYS and set(map(DTYPE, value)) == FLOAT64_ONLY:  # rows of float64 arrays
+        return
+    for item in value:
+        kind = type(item)
+        if kind in BOOLS:
+            raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
+        if kind in SEQUENCES:
+            _check_numbers(item, what)
+        elif kind is np.ndarray or isinstance(item, np.floating):
+            item = np.asarray(item)
+            if item.dtype.kind == "b":
+                raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
+            _check_rounding(item, what)
 
 
 def real_array(value, what: str) -> np.ndarray:
     """Positions ``value`` (m) as a float64 array (a float64 ndarray as it is, never written to); refuses bool
-    (inside a position tuple too), complex, text and ragged input, and positions in a narrower float type that
-    could not hold them to a millimetre (``RoundedInputError``: float32 is 0.5 m apart at a UTM northing)."""
+    (anywhere inside nested tuples and lists too), complex, text and ragged input, and positions in a narrower
+    float type that spaces them wider than 1 cm (``RoundedInputError``: float32 is 0.5 m apart at a UTM northing)."""
     if type(value) is not np.ndarray:
         if isinstance(value, torch.Tensor):
             value = value.detach().cpu().numpy()
-        elif type(value) in (tuple, list) and BOOLS.intersection(map(type, value)):  # numpy would make True 1.0
-            raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
+        elif type(value) in SEQUENCES:
+            _check_numbers(value, what)
         try:
             value = np.asarray(value)
         except (ValueError, TypeError) as error:
@@ -87,12 +125,7 @@ def real_array(value, what: str) -> np.ndarray:
         return value
     if value.dtype.kind not in "iuf":
         raise InputError(f"{what} must hold real numbers, got dtype {value.dtype}")
-    if value.dtype.kind == "f" and value.size:
-        largest = np.maximum(value.max(), -value.min())  # NaN if any is NaN: the finiteness checks say that
-        if math.isfinite(largest) and np.spacing(largest) > ROUNDING_LIMIT:
-            raise RoundedInputError(f"{what} came as {value.dtype}: at {float(largest):.0f} m from the origin its numbers "
-                             f"are {float(np.spacing(largest)):.3g} m apart, so they were rounded before they came; "
-                             "pass float64 (world coordinates such as UTM need it)")
+    _check_rounding(value, what)
     return value.astype(np.float64)
 
 
@@ -517,10 +550,10 @@ class Predictor:
         timestamp = float(timestamp)
         if not math.isfinite(timestamp):
             raise InputError(f"timestamp {timestamp} is not finite")
-        if abs(timestamp) > LARGEST_SECONDS:
-            unit = "nanoseconds (ROS stamps: divide by 1e9)" if abs(timestamp) > 1e17 else \
-                "microseconds (divide by 1e6)" if abs(timestamp) > 1e14 else "milliseconds (divide by 1e3)"
-            raise InputError(f"timestamp {timestamp:.6g} is not in seconds: it looks like {unit}")
+        if abs(timestamp) > LARGEST_SECONDS:  # a Unix time in ms, µs or ns, or a clock since boot in ns past 100 s
+            raise InputError(f"timestamp {timestamp:.6g} is not in seconds (it would be after the year 5000 as Unix "
+                             "time): pass seconds, dividing milliseconds by 1e3, microseconds by 1e6 or nanoseconds "
+                             "(ROS stamps) by 1e9")
         times = self._state.times
         if len(times) and timestamp <= times[-1]:
             raise InputError(
@@ -531,8 +564,7 @@ class Predictor:
         try:
             positions = list(detections.values())
             xy = real_array(positions, "detections") if ids else np.zeros((0, 2))
-            ok = xy.shape == (len(ids), 2) and all_finite(xy) and not BOOLS.intersection(
-                map(type, chain.from_iterable(positions)))  # numpy made (True, 1.0) two floats
+            ok = xy.shape == (len(ids), 2) and all_finite(xy)
         except InputError:
             ok = False
         if not ok:  # name the first bad track (error path only)
