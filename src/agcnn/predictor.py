@@ -546,7 +546,7 @@ class Predictor:
             raise InputError(f"timestamp must be a real number of seconds, got {timestamp!r}")
         if isinstance(timestamp, np.floating) and np.spacing(abs(timestamp)) > ROUNDING_LIMIT:  # float32 Unix time
             raise RoundedInputError(f"timestamp {timestamp} came as {timestamp.dtype}, whose numbers there are "
-                             f"{float(np.spacing(abs(timestamp))):.3g} s apart: pass float64 seconds")
+                                    f"{float(np.spacing(abs(timestamp))):.3g} s apart: pass float64 seconds")
         timestamp = float(timestamp)
         if not math.isfinite(timestamp):
             raise InputError(f"timestamp {timestamp} is not finite")
@@ -562,8 +562,7 @@ class Predictor:
             raise InputError(f"detections must be a mapping {{track_id: (x, y)}}, got {type(detections).__name__}")
         ids = list(detections)
         try:
-            positions = list(detections.values())
-            xy = real_array(positions, "detections") if ids else np.zeros((0, 2))
+            xy = real_array(list(detections.values()), "detections") if ids else np.zeros((0, 2))
             ok = xy.shape == (len(ids), 2) and all_finite(xy)
         except InputError:
             ok = False
