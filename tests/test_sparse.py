@@ -87,15 +87,23 @@ def test_sparse_cost_grows_linearly():
     assert large / small < 8  # 4× the pedestrians: linear 4×, the dense graph's quadratic cost 16×
 
 
-def test_sparse_graph_has_finite_gradients_where_pedestrians_coincide():
+def test_sparse_graph_trains_with_finite_gradients_where_pedestrians_coincide():
     # two pedestrians on one spot, and a lone one padded: distance 0 on real and on unused slots
     positions = torch.zeros(2, 3, 8, 2)
     positions[0, 2] = 1.0
+    positions[0, :, :, 0] += torch.arange(8) * 0.4  # walking, so the displacements are not all zero
     positions.requires_grad_(True)
     mask = torch.tensor([[True, True, True], [True, False, False]])
-    _, sparse = build_sparse_graph(positions, mask, 2, "npa", "symmetric")
-    (sparse.weight.sum() + sparse.self_weight.sum()).backward()
-    assert positions.grad is not None and torch.isfinite(positions.grad).all()
+    nodes, sparse = build_sparse_graph(positions, mask, 2, "npa", "symmetric")
+    # the edge weights are data (computed in place, no gradient); the positions keep theirs through the nodes
+    assert not sparse.weight.requires_grad and not sparse.self_weight.requires_grad
+    assert torch.isfinite(sparse.weight).all() and torch.isfinite(sparse.self_weight).all()
+    torch.manual_seed(0)
+    model = AttentionalGCNN(ModelConfig(equivariant=True, normalisation="symmetric"))
+    model(nodes, sparse, mask).square().sum().backward()
+    assert positions.grad is not None and torch.isfinite(positions.grad).all() and positions.grad.abs().sum() > 0
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
 def test_nearest_candidates_never_list_a_pedestrian_as_its_own_neighbour_when_others_coincide():

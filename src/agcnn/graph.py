@@ -179,28 +179,37 @@ def neighbour_rows(values: torch.Tensor, neighbour: torch.Tensor) -> torch.Tenso
 def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours: int,
                  normalisation: str = "symmetric") -> SparseAdjacency:
     """NPA over the ``neighbours`` nearest pedestrians of each one (at the last observed step), normalised
-    as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1. ``positions`` (B, N, T, 2)."""
+    as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1. ``positions`` (B, N, T, 2).
+
+    An NPA row sums to 1, so every pedestrian with a neighbour has degree 1 + 1 = 2 at every step and
+    D̃^-1/2 (A + I) D̃^-1/2 = (A + I) / 2 (a pedestrian alone: degree 1, Â = [1]). The weights are computed in place,
+    one (B, N, K, T) block at a time (10 MB each at N = 10,000: fresh blocks cost page faults), so they carry no
+    gradient to the positions: they are data to the network, whose parameters and node features (displacements)
+    keep theirs. The dense graph keeps the weights' gradient too."""
     count = positions.shape[1]
     candidates, edge = nearest_candidates(positions, mask, min(neighbours, max(count - 1, 1)))
-    x, y = positions[..., 0].contiguous(), positions[..., 1].contiguous()  # (B, N, T) each: contiguous gathers
-    dx, dy = neighbour_rows(x, candidates) - x[:, :, None], neighbour_rows(y, candidates) - y[:, :, None]
-    # (B, N, K, T); the floor (1e-15 m) keeps the gradient finite where two pedestrians, or an unused slot and
-    # its pedestrian, coincide
-    dist = (dx * dx + dy * dy).clamp(min=1e-30).sqrt()
-    if bool(edge.all()):  # every slot an edge (more pedestrians than slots, no padding): no masking
-        weight = torch.softmax(-dist, dim=2)
-    else:
-        edge = edge[..., None]
-        weight = torch.softmax((-dist).masked_fill(~edge, _NO_EDGE), dim=2).masked_fill(~edge, 0.0)
-    degree = 1.0 + weight.sum(dim=2)  # the self-loop and the NPA row, (B, N, T)
-    real = torch.ones_like(degree[..., :1]) if mask is None else mask[..., None].to(degree.dtype)  # (B, N, 1)
-    inv_sqrt = degree.rsqrt() * real  # zero on padding
-    edge_weight = inv_sqrt[:, :, None] * weight * neighbour_rows(inv_sqrt, candidates)
-    self_weight = inv_sqrt**2
+    with torch.no_grad():
+        x, y = positions[..., 0].contiguous(), positions[..., 1].contiguous()  # (B, N, T) each: contiguous gathers
+        dx = neighbour_rows(x, candidates).sub_(x[:, :, None])
+        # (B, N, K, T); the floor (1e-15 m) keeps a distance of coincident pedestrians positive
+        dist = neighbour_rows(y, candidates).sub_(y[:, :, None]).square_().addcmul_(dx, dx).clamp_(min=1e-30).sqrt_()
+        every_slot = bool(edge.all())  # more pedestrians than slots, no padding: no masking
+        if not every_slot:
+            dist.masked_fill_(~edge[..., None], -_NO_EDGE)
+        # softmax over the slots of −d, shifted by the nearest slot's distance (every exp ≤ 1, the nearest's = 1):
+        # the numbers of torch.softmax, which over the middle dimension of this layout is several times slower
+        weight = torch.sub(dist.amin(dim=2, keepdim=True), dist).exp_()
+        if not every_slot:
+            weight.masked_fill_(~edge[..., None], 0.0)
+        weight.mul_(0.5 / weight.sum(dim=2, keepdim=True).clamp_(min=1.0))  # a lone row sums to 0 and stays 0
+        has_edge = edge.any(dim=2)  # (B, N)
+        real = torch.ones_like(has_edge) if mask is None else mask
+        self_weight = (real.to(weight.dtype) / (1.0 + has_edge.to(weight.dtype)))[..., None]
+        self_weight = self_weight.expand(*edge.shape[:2], positions.shape[2])
     if normalisation == "symmetric":
-        return SparseAdjacency(candidates, edge_weight, self_weight)
+        return SparseAdjacency(candidates, weight, self_weight)
     if normalisation == "laplacian":
-        return SparseAdjacency(candidates, -edge_weight, real - self_weight)
+        return SparseAdjacency(candidates, weight.neg_(), real[..., None].to(weight.dtype) - self_weight)
     raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
 
 
