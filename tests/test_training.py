@@ -4,7 +4,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from agcnn.batching import PreparedScenes, random_similarities, transformed, validation_metrics
+from agcnn.batching import PreparedScenes, jittered, random_similarities, transformed, validation_metrics, with_graph
 from agcnn.checkpoint import load_checkpoint, save_atomic
 from agcnn.data import load_split, make_batch
 from agcnn.evaluate import evaluate, network_forecaster
@@ -66,7 +66,7 @@ def test_augmentation_is_a_per_scene_similarity(data_root):
     real = (batch.mask[:, :, None] & torch.ones_like(_positions(batch)[..., 0], dtype=torch.bool)).flatten(1)
     real_pairs = real[:, :, None] & real[:, None, :] & (before > 1e-3)
 
-    rotated = transformed(batch, random_similarities(len(batch.mask), generator), "npa", "laplacian")
+    rotated = with_graph(transformed(batch, random_similarities(len(batch.mask), generator)), "npa", "laplacian")
     assert torch.allclose(pairwise(_positions(rotated)), before, atol=1e-3)  # rotation only: a rigid motion
     assert not torch.allclose(rotated.positions, batch.positions)
     assert rotated.adjacency is batch.adjacency  # rotation-invariant: kept
@@ -75,7 +75,8 @@ def test_augmentation_is_a_per_scene_similarity(data_root):
     assert torch.allclose(rebuilt, batch.adjacency, atol=1e-5)
 
     unbuilt = PreparedScenes(scenes, "npa", "laplacian", graph=False).batch(torch.arange(40))
-    scaled = transformed(unbuilt, random_similarities(len(batch.mask), generator, scale=2.0), "npa", "laplacian")
+    scaled = with_graph(transformed(unbuilt, random_similarities(len(batch.mask), generator, scale=2.0)), "npa",
+                        "laplacian")
     ratio = torch.where(real_pairs, pairwise(_positions(scaled)) / before.clamp(min=1e-3), float("nan"))
     per_scene = ratio.flatten(1).nanmean(1)
     # one factor per scene, within [1/2, 2], and different between scenes
@@ -87,6 +88,27 @@ def test_augmentation_is_a_per_scene_similarity(data_root):
     assert scaled.adjacency is not None and torch.allclose(scaled.adjacency, expected)
     assert not torch.allclose(scaled.adjacency, batch.adjacency, atol=1e-3)
     assert torch.equal(scaled.mask, batch.mask)
+
+
+def test_observation_noise_moves_only_the_observed_positions_of_real_pedestrians(data_root):
+    scenes = load_split(data_root, "zara1", "test")
+    batch = PreparedScenes(scenes, "npa", "laplacian").batch(torch.arange(40))
+    noise = 0.05 * torch.randn(len(batch.mask), 2, 8, batch.mask.shape[1], generator=torch.Generator().manual_seed(0))
+    noisy = jittered(batch, noise)
+    moved = noisy.positions - batch.positions
+    real = batch.mask[:, None, None, :].expand_as(moved[:, :, :8])
+    assert torch.allclose(moved[:, :, :8][real], noise[real], atol=1e-6)  # the observed steps of real pedestrians
+    assert torch.equal(moved[:, :, :8][~real], torch.zeros_like(moved[:, :, :8][~real]))  # padding stays zero
+    assert torch.equal(noisy.positions[:, :, 8:], batch.positions[:, :, 8:])  # the future as recorded
+    # the targets are the recorded future seen from the noisy last observation
+    assert torch.allclose(noisy.future_steps[:, 0], batch.future_steps[:, 0] - noise[:, :, -1].transpose(1, 2)
+                          * batch.mask[..., None], atol=1e-6)
+    assert noisy.adjacency is None  # the distances moved: the graph is built again, from the noisy positions
+    built = with_graph(noisy, "npa", "laplacian")
+    expected = build_graph(_positions(noisy)[:, :, :8], batch.mask, "npa", "laplacian")[1]
+    assert built.adjacency is not None and torch.equal(built.adjacency, expected)
+    assert not torch.allclose(built.adjacency, batch.adjacency, atol=1e-4)
+    assert with_graph(batch, "npa", "laplacian") is batch  # a batch with its graph is kept
 
 
 @pytest.mark.parametrize("kernel", ["npa", "stgcnn"])
@@ -151,6 +173,8 @@ def test_train_config_rejects_bad_fields():
         TrainConfig(alpha=1.5)
     with pytest.raises(ValueError, match="augment_scale must be at least 1"):
         TrainConfig(augment_scale=0.5)
+    with pytest.raises(ValueError, match="augment_noise is a σ in meters"):
+        TrainConfig(augment_noise=-0.01)
 
 
 def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path):

@@ -3,7 +3,8 @@
 Augmentation rotates whole scenes, and every edge kernel (NPA's distances, Social-STGCNN's
 displacement differences) is rotation-invariant, so each scene's adjacency is built once,
 before training; an epoch only rotates the positions (nodes and targets alike).
-Only ``augment_scale`` (NPA is not scale-invariant) rebuilds the graph per batch.
+Only ``augment_scale`` (NPA is not scale-invariant) and ``augment_noise`` (noisy positions move the
+distances) rebuild the graph per batch.
 
 Scenes are stored grouped by size, unpadded; a batch gathers its scenes group by group and
 pads them to its largest one. An epoch's batches come from a random order sorted by size
@@ -121,15 +122,29 @@ def random_similarities(count: int, generator: torch.Generator, scale: float | N
     return torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
 
 
-def transformed(batch: GraphBatch, matrices: torch.Tensor, kernel: str, normalisation: str) -> GraphBatch:
+def transformed(batch: GraphBatch, matrices: torch.Tensor) -> GraphBatch:
     """The batch with every scene's positions multiplied by its (2, 2) matrix; the adjacency is kept (rotation
-    invariant) or, when the batch carries none, built from the transformed positions."""
+    invariant; None stays None, for ``with_graph``)."""
     positions = torch.bmm(matrices, batch.positions.flatten(2)).view_as(batch.positions)
-    adjacency = batch.adjacency
-    if adjacency is None:
-        observed = positions[:, :, : batch.obs_len].permute(0, 3, 2, 1)  # (B, N, T_obs, 2)
-        adjacency = build_graph(observed, batch.mask, kernel, normalisation)[1]
-    return GraphBatch(positions, adjacency, batch.mask, batch.obs_len)
+    return GraphBatch(positions, batch.adjacency, batch.mask, batch.obs_len)
+
+
+def jittered(batch: GraphBatch, noise: torch.Tensor) -> GraphBatch:
+    """The batch with ``noise`` (B, 2, T_obs, N) added to the observed positions of its real pedestrians, and no
+    adjacency (``with_graph`` builds it from the noisy positions). The future stays as recorded: the targets are
+    where each pedestrian went, seen from where the noisy sensor put it (sensor noise at training time)."""
+    observed = batch.positions[:, :, : batch.obs_len] + noise * batch.mask[:, None, None, :].to(noise.dtype)
+    positions = torch.cat([observed, batch.positions[:, :, batch.obs_len :]], dim=2)
+    return GraphBatch(positions, None, batch.mask, batch.obs_len)
+
+
+def with_graph(batch: GraphBatch, kernel: str, normalisation: str) -> GraphBatch:
+    """The batch itself if it carries its adjacency, else with the adjacency built from its observed positions."""
+    if batch.adjacency is not None:
+        return batch
+    observed = batch.positions[:, :, : batch.obs_len].permute(0, 3, 2, 1)  # (B, N, T_obs, 2)
+    adjacency = build_graph(observed, batch.mask, kernel, normalisation)[1]
+    return GraphBatch(batch.positions, adjacency, batch.mask, batch.obs_len)
 
 
 def validation_metrics(model: AttentionalGCNN, batches: list[GraphBatch]) -> dict[str, float]:

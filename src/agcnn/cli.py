@@ -328,6 +328,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             limit_scenes=args.limit_scenes,
             augment=args.augment,
             augment_scale=args.augment_scale,
+            augment_noise=args.augment_noise,
             nll_on=args.nll_on,
             fit_correlation=args.fit_step_correlation,
             overrides={"normalisation": args.normalisation, "layout": args.layout,
@@ -598,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random rotation of each training scene (--no-augment is the paper's recipe)")
     p.add_argument("--augment-scale", type=_number(float, 1.0), default=None, metavar="S",
                    help="with --augment, also scale each training scene by a log-uniform factor in [1/S, S]")
+    p.add_argument("--augment-noise", type=NONNEGATIVE, default=None, metavar="SIGMA",
+                   help="ablation: Gaussian noise of σ SIGMA m on every observed training position, drawn each batch "
+                        "(the graph is rebuilt from the noisy positions; the future stays as recorded)")
     p.add_argument("--fit-step-correlation", action=argparse.BooleanOptionalAction, default=True,
                    help="probabilistic head: fit the AR(1) correlation of the steps' sampling noise on validation "
                         "(--no-fit-step-correlation samples independent steps, as Social-STGCNN)")

@@ -103,6 +103,7 @@ def train_and_ship(
     limit_scenes: int | None = None,
     augment: bool = True,
     augment_scale: float | None = None,
+    augment_noise: float | None = None,
     nll_on: str = "steps",
     fit_correlation: bool = True,
     overrides: dict | None = None,
@@ -119,7 +120,8 @@ def train_and_ship(
     if epochs is not None:
         recipe["epochs"] = epochs
     config = TrainConfig(split=split, model=model_config(head, variant, **(overrides or {})), seed=seed,
-                         limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale, nll_on=nll_on,
+                         limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale,
+                         augment_noise=augment_noise, nll_on=nll_on,
                          min_peds=min_peds, **recipe)
     search = None
     alphas = alphas or [config.alpha]

@@ -12,7 +12,15 @@ import torch
 from tqdm import tqdm
 
 from . import __version__, distributed
-from .batching import GraphBatch, PreparedScenes, random_similarities, transformed, validation_metrics
+from .batching import (
+    GraphBatch,
+    PreparedScenes,
+    jittered,
+    random_similarities,
+    transformed,
+    validation_metrics,
+    with_graph,
+)
 from .checkpoint import read_checkpoint, save_atomic
 from .data import SceneSet, load_split
 from .losses import (
@@ -44,6 +52,7 @@ class TrainConfig:
     clip_grad: float | None = 10.0
     augment: bool = True  # rotate each training scene by a random angle (not in the paper; see README)
     augment_scale: float | None = None  # with augment: also scale each scene by a log-uniform factor in [1/s, s]
+    augment_noise: float | None = None  # Gaussian noise σ (m) on every observed training position, each batch
     limit_scenes: int | None = None  # train/val on the first scenes only (smoke tests)
     min_peds: int = 2  # scenes with fewer pedestrians are skipped (2: the standard ETH/UCY loader)
 
@@ -58,6 +67,8 @@ class TrainConfig:
             raise ValueError(f"alpha must lie in [0, 1], got {self.alpha}")
         if self.augment_scale is not None and self.augment_scale < 1.0:
             raise ValueError(f"augment_scale must be at least 1 (factors in [1/s, s]), got {self.augment_scale}")
+        if self.augment_noise is not None and not self.augment_noise >= 0.0:
+            raise ValueError(f"augment_noise is a σ in meters, at least 0, got {self.augment_noise}")
 
     @property
     def learning_rate(self) -> float:
@@ -153,8 +164,9 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         for phase in ("train", "val")
     )
     kernel, normalisation = mc.graph_kernel, mc.normalisation
-    rescaled = config.augment and config.augment_scale is not None  # NPA is not scale-invariant: graph per batch
-    train_data = PreparedScenes(train_set, kernel, normalisation, graph=not rescaled)
+    # NPA is not scale-invariant, and noise moves the distances: the graph is then built per batch
+    per_batch_graph = (config.augment and config.augment_scale is not None) or bool(config.augment_noise)
+    train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
     val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)]
     out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
@@ -203,10 +215,17 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         for index, scenes in enumerate(train_data.epoch_order(config.batch_size, generator)):
             # every rank draws the whole batch's augmentation (one random stream) and takes its shard
             similarities = random_similarities(len(scenes), generator, config.augment_scale) if config.augment else None
+            noise = None
+            if config.augment_noise:  # drawn at the global batch's width; each shard takes its scenes' columns
+                width = int(train_data.sizes[scenes].max())
+                noise = config.augment_noise * torch.randn(len(scenes), 2, mc.obs_len, width, generator=generator)
             part = distributed.shard(scenes, context)
             batch = train_data.batch(scenes[part]).to(context.device)
             if similarities is not None:
-                batch = transformed(batch, similarities[part].to(context.device), kernel, normalisation)
+                batch = transformed(batch, similarities[part].to(context.device))
+            if noise is not None:  # after any scaling: the sensor's noise does not grow with the scene
+                batch = jittered(batch, noise[part][..., : batch.mask.shape[1]].to(context.device))
+            batch = with_graph(batch, kernel, normalisation)
             loss = batch_loss(network, batch, config)
             share = len(batch.mask) / len(scenes)  # this rank's part of the global batch's mean
             if not torch.isfinite(loss):
