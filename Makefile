@@ -12,7 +12,7 @@ ALPHAS   = --alpha 0.25 0.5 1.0 --alpha-epochs 20
 HEADING_ALPHAS = --alpha 0.25 0.5 1.0 --alpha-epochs 10
 SEED_MODELS = results/seed-models
 
-.PHONY: setup demo test lint table benchmark pretrained heading seeds designs tails on-vehicle on-vehicle-cross report labelling labelling-images
+.PHONY: setup demo test lint table benchmark pretrained heading seeds single-path-ablations designs tails on-vehicle on-vehicle-cross report labelling labelling-images
 
 # TrackEval (HOTA in experiment labelling) goes in without its declared dependencies: they ask for
 # opencv-python, which clashes with opencv-python-headless; its HOTA code needs numpy and scipy only
@@ -60,6 +60,21 @@ seeds: setup       ## the heading-frame variants with training seeds 1 and 2 →
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
 		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+	done
+
+# each split's L_cde α as the shipped heading-deterministic model chose it on validation (agcnn info <split>-heading-deterministic)
+SHIPPED_ALPHA = eth:1.0 hotel:0.5 univ:1.0 zara1:1.0 zara2:1.0
+
+single-path-ablations: setup  ## the single path's validation ablations (README table): wider, longer, noisy training (~25 min)
+	for run in "width32 --width 32" "120_epochs --epochs 120" "noise_0.02 --augment-noise 0.02" \
+			"noise_0.05 --augment-noise 0.05"; do \
+		set -- $$run; name=$$1; shift; \
+		for pair in $(SHIPPED_ALPHA); do \
+			$(BIN)/agcnn train --data $(DATA) --splits $${pair%%:*} --head deterministic --variant heading \
+				--alpha $${pair##*:} --out runs/ablation-$$name "$$@" || exit 1; \
+		done; \
+		$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --threads 1 --models runs/ablation-$$name \
+			--json results/ablation_heading_deterministic_$${name}_val.json || exit 1; \
 	done
 
 designs: setup     ## refit the heading models' sampling designs on their training splits (network frozen), in place

@@ -8,7 +8,7 @@ from agcnn.report import format_table, update_readme
 
 SECTIONS = ("table1", "tail", "pace_tail", "permutation", "calibration", "qmc", "velocity_window", "deploy",
             "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds",
-            "scaling", "labelling", "design")
+            "scaling", "labelling", "design", "single_path_ablations")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
@@ -120,6 +120,26 @@ def test_pace_tail_table_averages_splits_per_stride_and_keeps_the_worst_gap():
     # (split b's +8.5 in the first row, split a's −6.5 in the second)
     assert lines == ["| `heading-probabilistic`, Gaussian | 2.000, 2.000 | 4.000, 4.000 | 3.000, 3.000 | +8.5 |",
                      "| `heading-probabilistic`, fitted tail | 1.000, 2.000 | 2.000, 4.000 | 1.500, 3.000 | -6.5 |"]
+
+
+def test_single_path_ablation_table_gives_the_change_and_applies_the_one_percent_rule():
+    from agcnn.report import SINGLE_PATH_ABLATIONS, SPLIT_LABELS, format_single_path_ablations
+
+    def results(ade: float, fde: float) -> dict:  # every split the same, so the average is (ade, fde)
+        row = {"ade": ade, "fde": fde}
+        return {"average": {"heading-deterministic": row},
+                "splits": {s: {"heading-deterministic": row} for s in SPLIT_LABELS}}
+
+    velocity_window = {"splits": {s: {"val": {"1": {"ade": 0.5, "fde": 1.1}}} for s in SPLIT_LABELS}}
+    # shipped ADE + FDE 1.5; the four ablations: 0.99 × (1 % lower: adopted), 0.995 ×, 1.0 ×, 1.1 ×
+    ablations = [results(0.495, 0.99), results(0.4975, 0.995), results(0.5, 1.0), results(0.55, 1.1)]
+    assert len(ablations) == len(SINGLE_PATH_ABLATIONS)
+    lines = format_single_path_ablations(velocity_window, results(0.5, 1.0), *ablations).splitlines()[2:]
+    assert lines[0] == "| Constant velocity | 0.500/1.100 | +6.7 % | " + "1.100 | " * 5 + "– |"
+    assert lines[1].endswith("| 0.500/1.000 | +0.0 % | " + "1.000 | " * 5 + "– |")
+    verdicts = [line.rsplit("|", 2)[1].strip() for line in lines[2:]]
+    assert verdicts == ["yes", "no", "no", "no"]
+    assert "| -1.0 % |" in lines[2] and "| +10.0 % |" in lines[5]
 
 
 def test_the_independent_steps_row_drops_a_tail_fitted_for_the_correlated_steps(tmp_path, data_root):

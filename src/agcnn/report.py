@@ -432,6 +432,45 @@ def format_validation(velocity_window: dict, models_dir: Path = PRETRAINED_DIR) 
     return "\n".join(lines)
 
 
+SINGLE_PATH_ABLATIONS = (  # (validation results file, what it changes in the shipped heading-deterministic recipe)
+    ("ablation_heading_deterministic_width32_val.json", "32 ST-GCNN channels (`--width 32`)"),
+    ("ablation_heading_deterministic_120_epochs_val.json", "120 epochs (`--epochs 120`)"),
+    ("ablation_heading_deterministic_noise_0.02_val.json", "observation noise σ 0.02 m in training (`--augment-noise 0.02`)"),
+    ("ablation_heading_deterministic_noise_0.05_val.json", "observation noise σ 0.05 m in training (`--augment-noise 0.05`)"),
+)
+ADOPTION_GAIN = 0.01  # the rule fixed before the runs: at least 1 % lower five-split ADE + FDE
+
+
+def format_single_path_ablations(velocity_window: dict, shipped: dict, *ablations: dict) -> str:
+    """What was tried on validation for the single path: the five-split average and per-split FDE of each
+    ablation's ``heading-deterministic`` (``agcnn evaluate --phase val``) against the shipped one's and constant
+    velocity's, and the rule's verdict (``ADOPTION_GAIN``)."""
+    name = "heading-deterministic"
+    splits = list(SPLIT_LABELS)
+    lines = ["| validation, `heading-deterministic`, seed 0 | ADE/FDE, five-split average | ADE + FDE vs shipped | "
+             + " | ".join(f"FDE {SPLIT_LABELS[s]}" for s in splits) + " | adopted (≥ 1 % lower) |",
+             "|---|---|---|" + "---|" * len(splits) + "---|"]
+    cv = {s: velocity_window["splits"][s]["val"]["1"] for s in splits}
+    base = shipped["average"][name]
+    base_sum = base["ade"] + base["fde"]
+
+    def row(label: str, average: dict, per_split: dict, verdict: str) -> str:
+        change = (average["ade"] + average["fde"]) / base_sum - 1
+        return (f"| {label} | {average['ade']:.3f}/{average['fde']:.3f} | {100 * change:+.1f} % | "
+                + " | ".join(f"{per_split[s]['fde']:.3f}" for s in splits) + f" | {verdict} |")
+
+    cv_average = {k: statistics.fmean(cv[s][k] for s in splits) for k in ("ade", "fde")}
+    lines.append(row(LABELS["cv"], cv_average, cv, "–"))
+    lines.append(row("shipped recipe (`results/eth_ucy_val.json`)", base,
+                     {s: shipped["splits"][s][name] for s in splits}, "–"))
+    for (_, label), results in zip(SINGLE_PATH_ABLATIONS, ablations, strict=True):
+        average = results["average"][name]
+        gain = 1 - (average["ade"] + average["fde"]) / base_sum
+        lines.append(row(label, average, {s: results["splits"][s][name] for s in splits},
+                         "yes" if gain >= ADOPTION_GAIN else "no"))
+    return "\n".join(lines)
+
+
 DESIGN_METRICS = (("best of 20 per pedestrian", "bon_ped_ade", "bon_ped_fde"),
                   ("best of 20 per scene", "bon_scene_ade", "bon_scene_fde"))
 
@@ -535,6 +574,8 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("calibration", ["eth_ucy.json"], format_calibration),
         ("qmc", ["eth_ucy.json", "eth_ucy_qmc.json"], format_qmc),
         ("velocity_window", ["velocity_window.json", "eth_ucy.json"], format_velocity_window),
+        ("single_path_ablations", ["velocity_window.json", "eth_ucy_val.json", *(f for f, _ in SINGLE_PATH_ABLATIONS)],
+         format_single_path_ablations),
         ("deploy", ["benchmark.json"], format_benchmark),
         ("scaling", ["benchmark_scaling.json", "sparse_graph.json"], format_scaling),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
