@@ -276,7 +276,8 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
     from agcnn.cli import main
 
     assert main(["export", "--format", "onnx", "--out", str(tmp_path / "model.onnx")]) == 0
-    session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"],
+                                   disabled_optimizers=["NchwcTransformer"])  # the README's snippet
     meta = session.get_modelmeta().custom_metadata_map
     assert float(meta["agcnn.time_step"]) == 0.4 and "design points (K, 1, 1, 2) float32" in meta["agcnn.interface"]
     design = np.asarray(json.loads(meta["agcnn.model_config"])["sample_design"], np.float32)[:, None, None, :]
@@ -284,6 +285,9 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
     path, samples, _, check = session.run(None, {"positions": histories, "normal": design})
     want = Predictor.from_checkpoint(backend="onnx", num_samples=len(design)).predict(histories)
     assert np.isfinite(check) and np.array_equal(path, want.point) and np.array_equal(samples, want.samples)
+    default = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
+    other_path, other_samples, _, _ = default.run(None, {"positions": histories, "normal": design})
+    assert np.abs(other_path - want.point).max() < 1e-5 and np.abs(other_samples - want.samples).max() < 1e-5
 
 
 def test_a_deterministic_export_describes_its_single_output(tmp_path):

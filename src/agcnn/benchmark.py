@@ -27,7 +27,7 @@ import torch
 
 from .checkpoint import ETH_UCY_TIME_STEP
 from .data import SceneSet, batch_order, make_batch
-from .export import OnnxForecaster, export_network_onnx, export_onnx
+from .export import OnnxForecaster, export_network_onnx, export_onnx, open_session
 from .forecast import run_network, sample_forecast
 from .graph import build_graph
 from .model import AttentionalGCNN, count_parameters
@@ -127,20 +127,54 @@ def scene_latency(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num
     return out
 
 
-def optimised_nodes(onnx_path: Path) -> int:
-    """Nodes of the graph ONNX Runtime runs for ``onnx_path`` after its optimisations (fusions, constant folding):
-    each one is a kernel dispatch per call."""
-    import onnx
+def layout_comparison(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num_samples: int) -> dict:
+    """ONNX Runtime's default CPU session (every optimisation, with the blocked NCHWc convolution layout) against
+    ``Predictor``'s (``export.open_session``: NCHWc off), on every scene of a split, one thread each. The two run
+    in turn on each scene, each call right after ``other_work`` (interleaved) and once more at once (tight), so a
+    drift of the machine's speed reaches both alike."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.intra_op_num_threads = options.inter_op_num_threads = 1
-    options.log_severity_level = 3  # not the warning that the saved file is tuned to this CPU: it is only counted
+    sessions = {"default": ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"]),
+                "predictor": open_session(onnx_path)}
+    rng = np.random.default_rng(0)
+    feeds = []
+    for i in range(len(scenes)):
+        positions = np.ascontiguousarray(scenes.scene(i)[:, : scenes.obs_len].double().numpy())
+        feed = {"positions": positions}
+        if model.config.head == "probabilistic":
+            design = model.config.sample_design
+            normal = (np.asarray(design)[:, None, None, :] if model.config.sampler == "design" and design else
+                      rng.standard_normal((num_samples, model.config.pred_len, len(positions), 2)))
+            feed["normal"] = normal.astype(np.float32)
+        feeds.append(feed)
+    buffer = np.zeros(INTERLEAVE_BYTES // 8)
+    tight: dict[str, list[float]] = {name: [] for name in sessions}
+    interleaved: dict[str, list[float]] = {name: [] for name in sessions}
+    for feed in feeds[:20]:
+        for session in sessions.values():
+            session.run(None, feed)
+    for feed in feeds:
+        for name, session in sessions.items():
+            other_work(buffer)
+            start = time.perf_counter()
+            session.run(None, feed)
+            interleaved[name].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            session.run(None, feed)
+            tight[name].append(time.perf_counter() - start)
+    return {name: {**_summary(tight[name]), "interleaved": _summary(interleaved[name])} for name in sessions}
+
+
+def optimised_nodes(onnx_path: Path) -> int:
+    """Nodes of the graph ONNX Runtime runs for ``onnx_path`` after its optimisations (fusions, constant folding),
+    with ``Predictor``'s session options: each one is a kernel dispatch per call."""
+    import onnx
+
     with tempfile.TemporaryDirectory(prefix="agcnn-nodes-") as folder:  # never beside the caller's file
         optimised = Path(folder) / "optimised.onnx"
-        options.optimized_model_filepath = str(optimised)
-        ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+        open_session(onnx_path, optimised_copy=optimised)
         return len(onnx.load(str(optimised)).graph.node)
 
 
@@ -232,6 +266,7 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
             "onnx_nodes": optimised_nodes(onnx_path),
             "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
             "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
+            "ort_layout": layout_comparison(model, onnx_path, scenes, num_samples),
             "streaming": streaming_latency(model, onnx_path, 20, num_samples, frames=200),
             "throughput": throughput(model, throughput_scenes, num_samples),
         }
@@ -282,6 +317,14 @@ def format_benchmark(results: dict) -> str:
         if "interleaved" in sl["onnx"]:  # files written before the interleaved timing have none
             lines.append("")
             lines.append(_interleaved_table(sl, res["streaming"]))
+        if "ort_layout" in res:  # files written before the comparison have none
+            layout = res["ort_layout"]
+            default, ours = layout["default"], layout["predictor"]
+            lines.append("")
+            lines.append(f"ONNX Runtime's default session (blocked NCHWc convolutions) against `Predictor`'s (NCHWc off), "
+                         f"the same zara1 scenes in turn, medians: tight {default['median_ms']:.3f} against "
+                         f"{ours['median_ms']:.3f} ms, interleaved {default['interleaved']['median_ms']:.3f} against "
+                         f"{ours['interleaved']['median_ms']:.3f} ms (`benchmark.layout_comparison`).")
         lines.append("")
     if "runtime_floor" in results:  # files written before it have none
         floor = results["runtime_floor"]

@@ -200,17 +200,32 @@ def _feed(array: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return np.ascontiguousarray(array, dtype=dtype)
 
 
+# ONNX Runtime's blocked (NCHWc) convolution layout: on these tensors (12 channels, a few dozen pedestrians) its
+# layout conversions, one node each, cost more than the blocked kernels save (``agcnn benchmark``'s ``ort_layout``)
+DISABLED_OPTIMIZERS = ("NchwcTransformer",)
+
+
+def open_session(path: str | os.PathLike, threads: int = 1, optimised_copy: str | os.PathLike | None = None):
+    """An ONNX Runtime CPU session as ``Predictor`` runs it: every graph optimisation but ``DISABLED_OPTIMIZERS``,
+    ``threads`` intra-op threads; ``optimised_copy``: where ONNX Runtime also writes the graph it runs."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if optimised_copy is not None:
+        options.optimized_model_filepath = str(optimised_copy)
+        options.log_severity_level = 3  # not the warning that the saved file is tuned to this CPU
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+                                disabled_optimizers=list(DISABLED_OPTIMIZERS))
+
+
 class OnnxForecaster:
-    """ONNX Runtime session for an exported model, single-threaded by default."""
+    """ONNX Runtime session for an exported model (``open_session``), single-threaded by default."""
 
     def __init__(self, path: str | os.PathLike, threads: int = 1):
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.session = open_session(path, threads)
         self.probabilistic = len(self.session.get_inputs()) == 2
         # a design model's file reads one set of K points per scene, (K, 1, 1, 2), in each heading frame
         self.scene_design = self.probabilistic and list(self.session.get_inputs()[1].shape[1:]) == [1, 1, 2]
