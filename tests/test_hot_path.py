@@ -290,6 +290,20 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
     assert np.abs(other_path - want.point).max() < 1e-5 and np.abs(other_samples - want.samples).max() < 1e-5
 
 
+def test_predictor_sessions_run_without_the_nchwc_layout(tmp_path):
+    """ONNX Runtime ignores an unknown name in disabled_optimizers: check the graph it runs has no NCHWc reorders."""
+    import onnx
+
+    from agcnn.checkpoint import DEFAULT_MODEL, load_checkpoint
+    from agcnn.export import export_onnx, open_session
+
+    model, _ = load_checkpoint(DEFAULT_MODEL)
+    path = export_onnx(model, tmp_path / "model.onnx", 20)
+    open_session(path, optimised_copy=tmp_path / "ours.onnx")
+    ours = {node.op_type for node in onnx.load(str(tmp_path / "ours.onnx")).graph.node}
+    assert "Conv" in ours and not {"ReorderInput", "ReorderOutput"} & ours
+
+
 def test_a_deterministic_export_describes_its_single_output(tmp_path):
     import onnxruntime as ort
 

@@ -54,6 +54,15 @@ def test_sparse_keeps_the_k_nearest_with_npa_weights_among_them():
     assert dense[0, 2] == pytest.approx(0.5 * math.exp(-10) / (math.exp(-1) + math.exp(-10)), rel=1e-4)
 
 
+def test_a_sparse_graph_of_no_neighbours_keeps_only_the_self_loops():
+    positions, mask = _scenes(3, 9)
+    _, sparse = build_sparse_graph(positions, mask, 0, "npa", "symmetric")
+    assert sparse.neighbour.shape == (3, 9, 0) and sparse.weight.shape == (3, 9, 0, 8)
+    assert torch.equal(sparse.self_weight, mask[..., None].float().expand(3, 9, 8))  # Â = I on real nodes
+    features = torch.randn(3, 5, 8, 9)
+    assert torch.equal(aggregate(features, sparse), features * mask[:, None, None, :])
+
+
 def test_run_network_switches_to_the_sparse_graph_above_the_threshold():
     assert graph_neighbours(SPARSE_ABOVE, "npa") is None
     assert graph_neighbours(SPARSE_ABOVE + 1, "npa") == SPARSE_NEIGHBOURS

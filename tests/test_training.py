@@ -173,8 +173,9 @@ def test_train_config_rejects_bad_fields():
         TrainConfig(alpha=1.5)
     with pytest.raises(ValueError, match="augment_scale must be at least 1"):
         TrainConfig(augment_scale=0.5)
-    with pytest.raises(ValueError, match="augment_noise is a σ in meters"):
-        TrainConfig(augment_noise=-0.01)
+    for bad in (-0.01, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="augment_noise is a σ in meters"):
+            TrainConfig(augment_noise=bad)
 
 
 def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path):

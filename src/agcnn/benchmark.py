@@ -155,8 +155,9 @@ def layout_comparison(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet,
     for feed in feeds[:20]:
         for session in sessions.values():
             session.run(None, feed)
-    for feed in feeds:
-        for name, session in sessions.items():
+    for index, feed in enumerate(feeds):
+        for name in (("default", "predictor") if index % 2 == 0 else ("predictor", "default")):  # neither always first
+            session = sessions[name]
             other_work(buffer)
             start = time.perf_counter()
             session.run(None, feed)

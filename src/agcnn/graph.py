@@ -25,7 +25,7 @@ exp(−d), so the dropped far neighbours weigh little (``results/sparse_graph.js
 adjacency is then one neighbour list (B, N, k) for every step, with weights (B, N, k, T) and self weights
 (B, N, T), and the graph convolution gathers neighbour rows: memory and time linear in N. ``run_network``
 uses it by default above ``SPARSE_ABOVE`` pedestrians (``graph_neighbours``); with k ≥ N − 1 it is
-the dense graph exactly. The ONNX export keeps the dense graph (the k-d tree has no ONNX form).
+the dense graph within float32 rounding. The ONNX export keeps the dense graph (the k-d tree has no ONNX form).
 
 Edge cases, all finite: a pedestrian alone has Â = [1] (``symmetric``) or [0]
 (``laplacian``); coincident pedestrians have distance 0 and share attention
@@ -198,7 +198,8 @@ def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours:
             dist.masked_fill_(~edge[..., None], -_NO_EDGE)
         # softmax over the slots of −d, shifted by the nearest slot's distance (every exp ≤ 1, the nearest's = 1):
         # the numbers of torch.softmax, which over the middle dimension of this layout is several times slower
-        weight = torch.sub(dist.amin(dim=2, keepdim=True), dist).exp_()
+        nearest = dist.amin(dim=2, keepdim=True) if dist.shape[2] else dist  # k = 0: no slot, a self-only graph
+        weight = torch.sub(nearest, dist).exp_()
         if not every_slot:
             weight.masked_fill_(~edge[..., None], 0.0)
         weight.mul_(0.5 / weight.sum(dim=2, keepdim=True).clamp_(min=1.0))  # a lone row sums to 0 and stays 0

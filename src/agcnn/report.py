@@ -456,7 +456,7 @@ def format_single_path_ablations(velocity_window: dict, shipped: dict, *ablation
 
     def row(label: str, average: dict, per_split: dict, verdict: str) -> str:
         change = (average["ade"] + average["fde"]) / base_sum - 1
-        return (f"| {label} | {average['ade']:.3f}/{average['fde']:.3f} | {100 * change:+.1f} % | "
+        return (f"| {label} | {average['ade']:.3f}/{average['fde']:.3f} | {100 * change:+.2f} % | "
                 + " | ".join(f"{per_split[s]['fde']:.3f}" for s in splits) + f" | {verdict} |")
 
     cv_average = {k: statistics.fmean(cv[s][k] for s in splits) for k in ("ade", "fde")}
@@ -467,7 +467,7 @@ def format_single_path_ablations(velocity_window: dict, shipped: dict, *ablation
         average = results["average"][name]
         gain = 1 - (average["ade"] + average["fde"]) / base_sum
         lines.append(row(label, average, {s: results["splits"][s][name] for s in splits},
-                         "yes" if gain >= ADOPTION_GAIN else "no"))
+                         "yes" if gain >= ADOPTION_GAIN - 1e-12 else "no"))  # 1 % exactly, rounding aside
     return "\n".join(lines)
 
 

@@ -67,8 +67,8 @@ class TrainConfig:
             raise ValueError(f"alpha must lie in [0, 1], got {self.alpha}")
         if self.augment_scale is not None and self.augment_scale < 1.0:
             raise ValueError(f"augment_scale must be at least 1 (factors in [1/s, s]), got {self.augment_scale}")
-        if self.augment_noise is not None and not self.augment_noise >= 0.0:
-            raise ValueError(f"augment_noise is a σ in meters, at least 0, got {self.augment_noise}")
+        if self.augment_noise is not None and not 0.0 <= self.augment_noise < math.inf:
+            raise ValueError(f"augment_noise is a σ in meters, finite and at least 0, got {self.augment_noise}")
 
     @property
     def learning_rate(self) -> float:
