@@ -168,7 +168,9 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     per_batch_graph = (config.augment and config.augment_scale is not None) or bool(config.augment_noise)
     train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
-    val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=512)]
+    # batches of 128 scenes sorted by size: a batch of 512 pads most of its scenes to the largest one's width (zara1:
+    # 73 ms per validation, 31 ms in batches of 128)
+    val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=128)]
     out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
     prepare_seconds = time.perf_counter() - prepare_start
 
