@@ -77,7 +77,9 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
             rows.append({"graph": graph, "backend": backend, "pedestrians": count, **timing,
                          "peak_rss_mib": _peak_mib()})
     return {"threads": 1, "samples": num_samples, "density_per_m2": DENSITY, "neighbours": SPARSE_NEIGHBOURS,
-            "sparse_above": SPARSE_ABOVE, "rows": rows, "load_average": {**load, "end": os.getloadavg()[0]}}
+            "sparse_above": SPARSE_ABOVE, "rows": rows, "load_average": {**load, "end": os.getloadavg()[0]},
+            # glibc's allocator settings (MALLOC_MMAP_THRESHOLD_ ...): large crowds' latency depends on them
+            "malloc_environment": {k: v for k, v in sorted(os.environ.items()) if k.startswith("MALLOC_")}}
 
 
 def plot_latency(results: dict, path: Path) -> None:
@@ -134,8 +136,9 @@ def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_n
     return out
 
 
-def format_scaling(scaling: dict, change: dict) -> str:
-    """README section: latency / memory versus N and the sparse graph's forecast change."""
+def format_scaling(scaling: dict, change: dict, tuned: dict | None = None) -> str:
+    """README section: latency / memory versus N and the sparse graph's forecast change; ``tuned``: the same
+    study run with other glibc allocator settings (its ``malloc_environment``), compared at N ≥ 1,000."""
     sizes = sorted({r["pedestrians"] for r in scaling["rows"]})
     runs = sorted({(r["graph"], r["backend"]) for r in scaling["rows"]}, reverse=True)
     cell = {(r["graph"], r["backend"], r["pedestrians"]): r for r in scaling["rows"]}
@@ -150,6 +153,21 @@ def format_scaling(scaling: dict, change: dict) -> str:
         lines.append(f"| {graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} | " + " | ".join(values) + " |")
     load = scaling["load_average"]
     lines += ["", f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end."]
+    malloc = scaling.get("malloc_environment")  # files written before it have none
+    if malloc is not None:
+        lines[-1] += (" glibc allocator settings: " + ", ".join(f"`{k}={v}`" for k, v in malloc.items()) + "."
+                      if malloc else " glibc allocator: its defaults.")
+    if tuned is not None:
+        other = {(r["graph"], r["backend"], r["pedestrians"]): r for r in tuned["rows"]}
+        pairs = []
+        for (graph, backend, n), row in cell.items():
+            if n >= 1000 and (graph, backend, n) in other:
+                mine = other[graph, backend, n]
+                pairs.append(f"{graph} {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} N = {n:,}: "
+                             f"{mine['cpu_median_ms']:.1f} against {row['cpu_median_ms']:.1f} ms (peak RSS so far "
+                             f"{mine['peak_rss_mib']:.0f} against {row['peak_rss_mib']:.0f} MiB)")
+        settings = ", ".join(f"`{k}={v}`" for k, v in tuned.get("malloc_environment", {}).items()) or "the defaults"
+        lines += ["", f"The same study with the glibc allocator settings {settings}: " + "; ".join(pairs) + "."]
     ks = change["neighbours"]
     lines += ["", f"| μ-path change, sparse vs dense, m (`{change['model']}`) | "
               + " | ".join(f"k={k} mean / max" for k in ks) + " |", "|---|" + "---|" * len(ks)]
