@@ -96,9 +96,11 @@ table: setup       ## Table 1 with every shipped model → results/eth_ucy.json 
 	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
 	$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --json results/eth_ucy_val.json
 
-benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling.json, sparse_graph.json
+benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling{,_malloc}.json, sparse_graph.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
 	$(BIN)/agcnn benchmark --data $(DATA) --sparse-accuracy results/sparse_graph.json --scaling results/benchmark_scaling.json
+	MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=536870912 \
+		$(BIN)/agcnn benchmark --data $(DATA) --scaling results/benchmark_scaling_malloc.json
 
 on-vehicle: setup  ## the paper's on-vehicle setting from CITR (and ETH/UCY) → results/on_vehicle*.{json,png}
 	$(BIN)/agcnn vehicle-view --citr $(CITR) --eth-ucy $(DATA)/raw/all_data --out data/onvehicle

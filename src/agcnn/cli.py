@@ -417,7 +417,7 @@ def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
     if args.scaling:
         scaling = {"model": DEFAULT_MODEL, **latency_vs_n(load_checkpoint(DEFAULT_MODEL)[0])}
         _write_json(scaling, Path(args.scaling))
-        plot_latency(scaling, Path(args.scaling).with_name("latency_vs_n.png"))
+        plot_latency(scaling, Path(args.scaling).with_suffix(".png"))  # named after the JSON: runs never overwrite
         for row in scaling["rows"]:
             print(f"{row['graph']:>6} {row['backend']:>5} N={row['pedestrians']:>6}: {row['median_ms']:8.2f} ms, "
                   f"peak {row['peak_rss_mib']:.0f} MiB")
@@ -687,7 +687,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=POSITIVE_INT, default=500, help="timed calls per measurement")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--scaling", metavar="JSON", help="instead: latency and memory versus N, dense and sparse graph, "
-                   "into JSON (results/benchmark_scaling.json) and latency_vs_n.png beside it")
+                   "into JSON (results/benchmark_scaling.json) and a plot of the same name (.png)")
     p.add_argument("--sparse-accuracy", metavar="JSON", help="instead: the sparse graph's forecast change against "
                    "the dense one on every test split, into JSON (results/sparse_graph.json)")
     p.set_defaults(func=cmd_benchmark)

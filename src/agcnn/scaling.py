@@ -174,4 +174,4 @@ def format_scaling(scaling: dict, change: dict, tuned: dict | None = None) -> st
     for split, by_k in change["splits"].items():
         lines.append(f"| {split} | " + " | ".join(f"{by_k[str(k)]['mean_m']:.1e} / {by_k[str(k)]['max_m']:.1e}"
                                                    for k in ks) + " |")
-    return "\n".join(lines) + "\n\n![latency versus N](results/latency_vs_n.png)\n"
+    return "\n".join(lines) + "\n\n![latency versus N](results/benchmark_scaling.png)\n"
