@@ -61,6 +61,15 @@ def _summary(seconds: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
 
 
+def _seconds(call: Callable[[], object], buffer: np.ndarray | None = None) -> float:
+    """Seconds of one ``call``; with a ``buffer``, right after ``other_work`` on it (caches cold)."""
+    if buffer is not None:
+        other_work(buffer)
+    start = time.perf_counter()
+    call()
+    return time.perf_counter() - start
+
+
 def synthetic_scene(count: int, obs_len: int, seed: int = 0) -> np.ndarray:
     """``count`` walkers spread over a 20 m square, 0.4 m steps in random directions: (N, T_obs, 2)."""
     rng = np.random.default_rng(seed)
@@ -113,16 +122,8 @@ def scene_latency(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet, num
                               onnx_path=onnx_path if backend == "onnx" else None)
         for history in histories[:20]:
             predictor.predict(history)
-        tight, interleaved = [], []
-        for history in histories:
-            start = time.perf_counter()
-            predictor.predict(history)
-            tight.append(time.perf_counter() - start)
-        for history in histories:
-            other_work(buffer)
-            start = time.perf_counter()
-            predictor.predict(history)
-            interleaved.append(time.perf_counter() - start)
+        tight = [_seconds(functools.partial(predictor.predict, history)) for history in histories]
+        interleaved = [_seconds(functools.partial(predictor.predict, history), buffer) for history in histories]
         out[backend] = {**_summary(tight), "scenes": len(scenes), "interleaved": _summary(interleaved)}
     return out
 
@@ -157,14 +158,9 @@ def layout_comparison(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet,
             session.run(None, feed)
     for index, feed in enumerate(feeds):
         for name in (("default", "predictor") if index % 2 == 0 else ("predictor", "default")):  # neither always first
-            session = sessions[name]
-            other_work(buffer)
-            start = time.perf_counter()
-            session.run(None, feed)
-            interleaved[name].append(time.perf_counter() - start)
-            start = time.perf_counter()
-            session.run(None, feed)
-            tight[name].append(time.perf_counter() - start)
+            call = functools.partial(sessions[name].run, None, feed)
+            interleaved[name].append(_seconds(call, buffer))
+            tight[name].append(_seconds(call))
     return {name: {**_summary(tight[name]), "interleaved": _summary(interleaved[name])} for name in sessions}
 
 
@@ -201,12 +197,7 @@ def runtime_floor(repeats: int = 300) -> dict:
     out = {}
     for name, call in calls.items():
         tight = _time(call, repeats)
-        interleaved = []
-        for _ in range(repeats):
-            other_work(buffer)
-            start = time.perf_counter()
-            call()
-            interleaved.append(time.perf_counter() - start)
+        interleaved = [_seconds(call, buffer) for _ in range(repeats)]
         out[name] = {"median_ms": tight["median_ms"], "interleaved": _summary(interleaved)}
     return out
 
