@@ -8,7 +8,8 @@ from agcnn.report import format_table, update_readme
 
 SECTIONS = ("table1", "tail", "pace_tail", "permutation", "calibration", "qmc", "velocity_window", "deploy",
             "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds",
-            "scaling", "labelling", "design", "single_path_ablations")
+            "scaling", "labelling", "design", "single_path_ablations",
+            "scaling_allocator")
 
 
 def test_readme_sections_are_generated_from_the_committed_results(tmp_path):

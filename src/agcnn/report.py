@@ -560,7 +560,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
     """Fill the README's generated sections from whichever result files exist; returns the sections whose text
     changed. A malformed result file is an error naming it and the section, and the README is left as it was."""
     from .benchmark import format_benchmark
-    from .scaling import format_scaling
+    from .scaling import format_allocator_comparison, format_scaling
 
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),
@@ -577,7 +577,8 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("single_path_ablations", ["velocity_window.json", "eth_ucy_val.json", *(f for f, _ in SINGLE_PATH_ABLATIONS)],
          format_single_path_ablations),
         ("deploy", ["benchmark.json"], format_benchmark),
-        ("scaling", ["benchmark_scaling.json", "sparse_graph.json", "benchmark_scaling_malloc.json"], format_scaling),
+        ("scaling", ["benchmark_scaling.json", "sparse_graph.json"], format_scaling),
+        ("scaling_allocator", ["benchmark_scaling.json", "benchmark_scaling_malloc.json"], format_allocator_comparison),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
         ("onvehicle_seeds", ["on_vehicle.json", "on_vehicle_seed1.json", "on_vehicle_seed2.json"], format_seed_check),

@@ -78,8 +78,34 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
                          "peak_rss_mib": _peak_mib()})
     return {"threads": 1, "samples": num_samples, "density_per_m2": DENSITY, "neighbours": SPARSE_NEIGHBOURS,
             "sparse_above": SPARSE_ABOVE, "rows": rows, "load_average": {**load, "end": os.getloadavg()[0]},
-            # glibc's allocator settings (MALLOC_MMAP_THRESHOLD_ ...): large crowds' latency depends on them
-            "malloc_environment": {k: v for k, v in sorted(os.environ.items()) if k.startswith("MALLOC_")}}
+            "allocator_environment": allocator_environment()}
+
+
+def allocator_environment() -> dict[str, str]:
+    """The environment that sets this process's memory allocator (glibc's ``MALLOC_*`` and ``GLIBC_TUNABLES``, a
+    preloaded allocator): large crowds' latency depends on it."""
+    return {k: v for k, v in sorted(os.environ.items())
+            if k.startswith("MALLOC_") or k in ("GLIBC_TUNABLES", "LD_PRELOAD")}
+
+
+def _allocator(results: dict) -> str:
+    settings = results.get("allocator_environment", {})
+    return ", ".join(f"`{k}={v}`" for k, v in settings.items()) or "glibc's defaults"
+
+
+def format_allocator_comparison(plain: dict, tuned: dict) -> str:
+    """README section: the rows of two scaling studies, run one after the other in fresh processes with different
+    allocator settings, from N = 1,000 on (where the blocks reach tens of MB)."""
+    other = {(r["graph"], r["backend"], r["pedestrians"]): r for r in tuned["rows"]}
+    lines = [f"| from N = 1,000: CPU ms (process peak RSS so far, MiB) | {_allocator(plain)} | {_allocator(tuned)} |",
+             "|---|---|---|"]
+    for row in plain["rows"]:
+        key = (row["graph"], row["backend"], row["pedestrians"])
+        if row["pedestrians"] >= 1000 and key in other:
+            lines.append(f"| {row['graph']} graph, {'ONNX Runtime' if row['backend'] == 'onnx' else 'PyTorch'}, "
+                         f"N = {row['pedestrians']:,} | {row['cpu_median_ms']:.1f} ({row['peak_rss_mib']:.0f}) | "
+                         f"{other[key]['cpu_median_ms']:.1f} ({other[key]['peak_rss_mib']:.0f}) |")
+    return "\n".join(lines)
 
 
 def plot_latency(results: dict, path: Path) -> None:
@@ -97,7 +123,9 @@ def plot_latency(results: dict, path: Path) -> None:
                   label=f"{graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'}", markersize=3)
     ax.set_xlabel("pedestrians N")
     ax.set_ylabel(f"Predictor.predict, CPU ms ({results['samples']} samples)")
-    ax.set_title(f"end-to-end latency, one thread (sparse k = {results['neighbours']})", fontsize=9)
+    allocator = _allocator(results).replace("`", "")
+    ax.set_title(f"end-to-end latency, one thread (sparse k = {results['neighbours']})\nallocator: {allocator}",
+                 fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -136,9 +164,8 @@ def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_n
     return out
 
 
-def format_scaling(scaling: dict, change: dict, tuned: dict | None = None) -> str:
-    """README section: latency / memory versus N and the sparse graph's forecast change; ``tuned``: the same
-    study run with other glibc allocator settings (its ``malloc_environment``), compared at N ≥ 1,000."""
+def format_scaling(scaling: dict, change: dict) -> str:
+    """README section: latency / memory versus N and the sparse graph's forecast change."""
     sizes = sorted({r["pedestrians"] for r in scaling["rows"]})
     runs = sorted({(r["graph"], r["backend"]) for r in scaling["rows"]}, reverse=True)
     cell = {(r["graph"], r["backend"], r["pedestrians"]): r for r in scaling["rows"]}
@@ -153,21 +180,8 @@ def format_scaling(scaling: dict, change: dict, tuned: dict | None = None) -> st
         lines.append(f"| {graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} | " + " | ".join(values) + " |")
     load = scaling["load_average"]
     lines += ["", f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end."]
-    malloc = scaling.get("malloc_environment")  # files written before it have none
-    if malloc is not None:
-        lines[-1] += (" glibc allocator settings: " + ", ".join(f"`{k}={v}`" for k, v in malloc.items()) + "."
-                      if malloc else " glibc allocator: its defaults.")
-    if tuned is not None:
-        other = {(r["graph"], r["backend"], r["pedestrians"]): r for r in tuned["rows"]}
-        pairs = []
-        for (graph, backend, n), row in cell.items():
-            if n >= 1000 and (graph, backend, n) in other:
-                mine = other[graph, backend, n]
-                pairs.append(f"{graph} {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} N = {n:,}: "
-                             f"{mine['cpu_median_ms']:.1f} against {row['cpu_median_ms']:.1f} ms (peak RSS so far "
-                             f"{mine['peak_rss_mib']:.0f} against {row['peak_rss_mib']:.0f} MiB)")
-        settings = ", ".join(f"`{k}={v}`" for k, v in tuned.get("malloc_environment", {}).items()) or "the defaults"
-        lines += ["", f"The same study with the glibc allocator settings {settings}: " + "; ".join(pairs) + "."]
+    if "allocator_environment" in scaling:  # files written before it have none
+        lines[-1] += f" Allocator: {_allocator(scaling)}."
     ks = change["neighbours"]
     lines += ["", f"| μ-path change, sparse vs dense, m (`{change['model']}`) | "
               + " | ".join(f"k={k} mean / max" for k in ks) + " |", "|---|" + "---|" * len(ks)]
