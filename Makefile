@@ -96,10 +96,10 @@ table: setup       ## Table 1 with every shipped model → results/eth_ucy.json 
 	$(BIN)/agcnn experiment velocity-window --data $(DATA) --json results/velocity_window.json
 	$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --json results/eth_ucy_val.json
 
+# the two scaling runs come one after the other, each in a fresh process (an allocator's state carries over)
 benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling{,_malloc}.json, sparse_graph.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
 	$(BIN)/agcnn benchmark --data $(DATA) --sparse-accuracy results/sparse_graph.json
-	# the two scaling runs one after the other, each in a fresh process (an allocator's state carries over)
 	$(BIN)/agcnn benchmark --data $(DATA) --scaling results/benchmark_scaling.json
 	MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=536870912 \
 		$(BIN)/agcnn benchmark --data $(DATA) --scaling results/benchmark_scaling_malloc.json
