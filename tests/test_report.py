@@ -146,6 +146,27 @@ def test_single_path_ablation_table_gives_the_change_and_applies_the_one_percent
     assert "| -1.00 % |" in lines[2] and "| -0.50 % |" in lines[3] and "| +10.00 % |" in lines[5]
 
 
+def test_allocator_comparison_pairs_the_rows_from_a_thousand_pedestrians_and_names_each_allocator():
+    from agcnn.scaling import format_allocator_comparison
+
+    def study(ms: float, environment: dict) -> dict:
+        rows = [{"graph": graph, "backend": backend, "pedestrians": n, "cpu_median_ms": ms * n / 1000,
+                 "peak_rss_mib": 300 + n / 100}
+                for graph, backend, sizes in (("sparse", "torch", (300, 1000, 10000)), ("dense", "onnx", (1000,)))
+                for n in sizes]
+        return {"rows": rows, "allocator_environment": environment}
+
+    tuned = study(5.0, {"MALLOC_MMAP_THRESHOLD_": "268435456"})
+    lines = format_allocator_comparison(study(10.0, {}), tuned).splitlines()
+    assert lines[0] == "| from N = 1,000: CPU ms (process peak RSS so far, MiB) | glibc's defaults | " \
+                       "`MALLOC_MMAP_THRESHOLD_=268435456` |"
+    assert lines[2:] == ["| sparse graph, PyTorch, N = 1,000 | 10.0 (310) | 5.0 (310) |",  # N = 300 left out
+                         "| sparse graph, PyTorch, N = 10,000 | 100.0 (400) | 50.0 (400) |",
+                         "| dense graph, ONNX Runtime, N = 1,000 | 10.0 (310) | 5.0 (310) |"]
+    tuned["rows"] = tuned["rows"][:2]  # a row the tuned run lacks is left out, not invented
+    assert len(format_allocator_comparison(study(10.0, {}), tuned).splitlines()) == 3
+
+
 def test_the_independent_steps_row_drops_a_tail_fitted_for_the_correlated_steps(tmp_path, data_root):
     import torch
 
