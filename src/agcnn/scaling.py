@@ -81,6 +81,11 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
             "allocator_environment": allocator_environment()}
 
 
+def _run_label(graph: str, backend: str) -> str:
+    """How a (graph, backend) row of the study is named in the README and the plot."""
+    return f"{graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'}"
+
+
 def allocator_environment() -> dict[str, str]:
     """The environment that sets this process's memory allocator (glibc's ``MALLOC_*`` and ``GLIBC_TUNABLES``, a
     preloaded allocator): large crowds' latency depends on it."""
@@ -102,8 +107,8 @@ def format_allocator_comparison(plain: dict, tuned: dict) -> str:
     for row in plain["rows"]:
         key = (row["graph"], row["backend"], row["pedestrians"])
         if row["pedestrians"] >= 1000 and key in other:
-            lines.append(f"| {row['graph']} graph, {'ONNX Runtime' if row['backend'] == 'onnx' else 'PyTorch'}, "
-                         f"N = {row['pedestrians']:,} | {row['cpu_median_ms']:.1f} ({row['peak_rss_mib']:.0f}) | "
+            lines.append(f"| {_run_label(row['graph'], row['backend'])}, N = {row['pedestrians']:,} | "
+                         f"{row['cpu_median_ms']:.1f} ({row['peak_rss_mib']:.0f}) | "
                          f"{other[key]['cpu_median_ms']:.1f} ({other[key]['peak_rss_mib']:.0f}) |")
     return "\n".join(lines)
 
@@ -120,7 +125,7 @@ def plot_latency(results: dict, path: Path) -> None:
     for graph, backend in sorted({(r["graph"], r["backend"]) for r in results["rows"]}):
         rows = [r for r in results["rows"] if (r["graph"], r["backend"]) == (graph, backend)]
         ax.loglog([r["pedestrians"] for r in rows], [r["cpu_median_ms"] for r in rows], "o-" if graph == "sparse" else "s--",
-                  label=f"{graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'}", markersize=3)
+                  label=_run_label(graph, backend), markersize=3)
     ax.set_xlabel("pedestrians N")
     ax.set_ylabel(f"Predictor.predict, CPU ms ({results['samples']} samples)")
     allocator = _allocator(results).replace("`", "")
@@ -177,7 +182,7 @@ def format_scaling(scaling: dict, change: dict) -> str:
         values = [f"{cell[graph, backend, n]['cpu_median_ms']:.1f} / {cell[graph, backend, n]['median_ms']:.1f} "
                   f"({cell[graph, backend, n]['peak_rss_mib']:.0f})"
                   if (graph, backend, n) in cell else "–" for n in sizes]
-        lines.append(f"| {graph} graph, {'ONNX Runtime' if backend == 'onnx' else 'PyTorch'} | " + " | ".join(values) + " |")
+        lines.append(f"| {_run_label(graph, backend)} | " + " | ".join(values) + " |")
     load = scaling["load_average"]
     lines += ["", f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end."]
     if "allocator_environment" in scaling:  # files written before it have none
