@@ -36,19 +36,35 @@ lint: setup        ## ruff and mypy (what CI runs before the tests)
 	$(BIN)/ruff check src tests
 	$(BIN)/mypy
 
-pretrained: setup  ## retrain every shipped model (2-5 min each on 2 cores; run two of these lines in parallel)
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic $(ALPHAS) --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant stgcnn --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant equivariant $(ALPHAS) --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant equivariant --nll-on positions --ship
+# `make pretrained` and `make heading` run their trainings JOBS at a time with JOB_THREADS PyTorch threads each: on
+# 2 cores two one-thread runs side by side train 1.5x the epochs per second of one two-thread run (README, "Training").
+# The numbers depend on the thread count (reproducible for a seed and thread count; each checkpoint records it).
+JOBS ?= 2
+JOB_THREADS ?= 1
+# longest first (the α searches), so the last run to start is a short one
+PRETRAINED = deterministic equivariant-deterministic probabilistic equivariant-probabilistic stgcnn-probabilistic \
+	equivariant-probabilistic-position-nll
+HEADING = heading-deterministic heading-probabilistic heading-stgcnn-probabilistic heading-speed-probabilistic
+train.deterministic = --head deterministic $(ALPHAS)
+train.equivariant-deterministic = --head deterministic --variant equivariant $(ALPHAS)
+train.probabilistic = --head probabilistic
+train.equivariant-probabilistic = --head probabilistic --variant equivariant
+train.stgcnn-probabilistic = --head probabilistic --variant stgcnn
+train.equivariant-probabilistic-position-nll = --head probabilistic --variant equivariant --nll-on positions
+train.heading-deterministic = --head deterministic --variant heading $(HEADING_ALPHAS)
+train.heading-probabilistic = --head probabilistic --variant heading
+train.heading-stgcnn-probabilistic = --head probabilistic --variant heading-stgcnn
+train.heading-speed-probabilistic = --head probabilistic --variant heading-speed
+
+pretrained: setup  ## retrain the paper's and the equivariant shipped models, all five splits, two runs at a time
+	$(MAKE) --no-print-directory -j$(JOBS) $(addprefix train-,$(PRETRAINED))
 
 heading: setup     ## the heading-frame variants (README, "A forecaster worth learning"), training seed 0, shipped
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant heading $(HEADING_ALPHAS) --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --ship
-	$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --ship
+	$(MAKE) --no-print-directory -j$(JOBS) $(addprefix train-,$(HEADING))
+
+.PHONY: $(addprefix train-,$(PRETRAINED) $(HEADING))
+$(addprefix train-,$(PRETRAINED) $(HEADING)): train-%: setup
+	$(BIN)/agcnn train --data $(DATA) --splits all --threads $(JOB_THREADS) $(train.$*) --ship
 
 seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
 	for seed in 1 2; do \

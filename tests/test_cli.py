@@ -16,11 +16,13 @@ from agcnn.cli import build_parser, main
 def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     runs = tmp_path / "runs"
     assert main(["train", "--data", str(data_root), "--splits", "zara1", "--head", "deterministic", "--epochs", "2",
-                 "--alpha", "0.5", "1.0", "--alpha-epochs", "1", "--limit-scenes", "64", "--out", str(runs)]) == 0
+                 "--alpha", "0.5", "1.0", "--alpha-epochs", "1", "--limit-scenes", "64", "--out", str(runs),
+                 "--threads", "1"]) == 0
     final = runs / "zara1-deterministic" / "final.pt"
     assert final.exists()
     meta = torch.load(final, weights_only=True)
     assert meta["time_step"] == 0.4 and len(meta["weights_sha256"]) == 64  # what streaming and loading rely on
+    assert meta["threads"] == 1  # the numbers depend on it: a rerun needs the same count
     capsys.readouterr()
     assert main(["info", "--model", str(final)]) == 0
     out = capsys.readouterr().out

@@ -298,7 +298,8 @@ DEFAULT_ALPHAS = [0.25, 0.5, 0.75, 1.0]  # the L_cde weights the deterministic h
 def cmd_train(args: argparse.Namespace) -> None:
     from .pipeline import train_and_ship
 
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     data_loading.STRICT_FRAMES = args.strict_frames
     if args.alpha is not None and args.head != "deterministic":
         raise ValueError("--alpha weighs the deterministic head's L_cde; the probabilistic head is trained on its "
@@ -621,7 +622,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(e.g. the models of other training seeds, results/seed-models/)")
     p.add_argument("--no-resume", action="store_true", help="start over even if a run directory exists")
     p.add_argument("--limit-scenes", type=POSITIVE_INT, help="use only the first scenes (smoke tests)")
-    p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
+    p.add_argument("--threads", type=POSITIVE_INT,
+                   help="PyTorch CPU threads (default: PyTorch's, one per core); a run is reproducible for a given "
+                        "seed and thread count, which the checkpoint records")
     p.add_argument("--strict-frames", action="store_true",
                    help="cut windows at holes and uneven frame ids (default: the standard windowing, with a warning)")
     p.set_defaults(func=cmd_train)

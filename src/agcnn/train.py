@@ -204,6 +204,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         "library_version": __version__,
         "data_fingerprint": {"train": train_set.fingerprint(), "val": val_set.fingerprint()},
         "prepare_seconds": prepare_seconds,
+        "threads": torch.get_num_threads(),  # the numbers depend on it: reproducible for a seed and thread count
     }
     network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
     bar = tqdm(range(start_epoch, config.epochs), desc=f"{config.split}/{mc.head}",
