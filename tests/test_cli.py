@@ -23,7 +23,9 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     meta = torch.load(final, weights_only=True)
     assert meta["time_step"] == 0.4 and len(meta["weights_sha256"]) == 64  # what streaming and loading rely on
     assert meta["threads"] == 1  # the numbers depend on it: a rerun needs the same count
-    capsys.readouterr()
+    printed = capsys.readouterr()  # runs side by side (make pretrained) print and draw bars that name their model
+    assert re.search(r"^zara1/deterministic: α=0\.5: val ADE/FDE \d", printed.out, re.M)
+    assert "zara1/deterministic α=1:" in printed.err and "zara1/deterministic:" in printed.err
     assert main(["info", "--model", str(final)]) == 0
     out = capsys.readouterr().out
     assert re.search(r"^parameters +7563$", out, re.M) and re.search(r"^time_step +0\.4$", out, re.M)

@@ -69,16 +69,17 @@ def model_config(head: str, variant: str = "agcnn", **overrides) -> ModelConfig:
 
 
 def search_alpha(
-    root: Path, config: TrainConfig, alphas: list[float], epochs: int, out_dir: Path, resume: bool
+    root: Path, config: TrainConfig, alphas: list[float], epochs: int, out_dir: Path, resume: bool, label: str
 ) -> tuple[float, list[dict]]:
-    """Short runs per α; the α with the lowest validation ADE + FDE wins."""
+    """Short runs per α; the α with the lowest validation ADE + FDE wins. ``label`` (``split/name``) prefixes
+    what they print."""
     trials = []
     for alpha in alphas:
         trial = replace(config, alpha=alpha, epochs=epochs)
-        best_path = train(trial, root, out_dir / f"alpha-{alpha:g}", resume=resume)
+        best_path = train(trial, root, out_dir / f"alpha-{alpha:g}", resume=resume, label=f"{label} α={alpha:g}")
         val = read_checkpoint(best_path)["val"]
         trials.append({"alpha": alpha, "epochs": epochs, "val_ade": val["ade"], "val_fde": val["fde"]})
-        print(f"  α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
+        print(f"{label}: α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
     best = min(trials, key=lambda t: t["val_ade"] + t["val_fde"])
     return best["alpha"], trials
 
@@ -128,11 +129,11 @@ def train_and_ship(
     if head == "deterministic":
         if len(alphas) > 1:
             print(f"{split}/{name}: searching α over {alphas} ({alpha_epochs} epochs each)")
-            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume)
+            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, f"{split}/{name}")
         else:
             alpha = alphas[0]
         config = replace(config, alpha=alpha)
-    best_path = train(config, root, run_dir / "main", resume=resume)
+    best_path = train(config, root, run_dir / "main", resume=resume, label=f"{split}/{name}")
     if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
         return best_path
     model, blob = load_checkpoint(best_path)

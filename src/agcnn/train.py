@@ -149,8 +149,10 @@ def _subset(scenes: SceneSet, count: int | None) -> SceneSet:
     )
 
 
-def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resume: bool = True, progress: bool = True) -> Path:
+def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resume: bool = True, progress: bool = True,
+          label: str | None = None) -> Path:
     """Train one model; writes ``last.pt`` (resumable), ``best.pt`` and ``log.jsonl`` into ``out_dir``.
+    ``label`` names the run on its progress bar (default ``split/head``: runs side by side need more).
 
     Returns the path of the best checkpoint.
     """
@@ -207,7 +209,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         "threads": torch.get_num_threads(),  # the numbers depend on it: reproducible for a seed and thread count
     }
     network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
-    bar = tqdm(range(start_epoch, config.epochs), desc=f"{config.split}/{mc.head}",
+    bar = tqdm(range(start_epoch, config.epochs), desc=label or f"{config.split}/{mc.head}",
                disable=not (progress and context.is_main), initial=start_epoch, total=config.epochs)
     for epoch in bar:
         epoch_start = time.perf_counter()
