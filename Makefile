@@ -36,11 +36,12 @@ lint: setup        ## ruff and mypy (what CI runs before the tests)
 	$(BIN)/ruff check src tests
 	$(BIN)/mypy
 
-# `make pretrained` and `make heading` run their trainings JOBS at a time with JOB_THREADS PyTorch threads each: on
-# 2 cores two one-thread runs side by side train 1.5x the epochs per second of one two-thread run (README, "Training").
-# The numbers depend on the thread count (reproducible for a seed and thread count; each checkpoint records it).
+# Every training here runs on TRAIN_THREADS PyTorch threads, as the committed models and results were trained: the
+# numbers depend on the thread count (reproducible for a seed and thread count; each checkpoint records it).
+# `make pretrained` and `make heading` run their trainings JOBS at a time: on 2 cores two one-thread runs side by
+# side train 1.5x the epochs per second of one two-thread run (README, "Commands").
 JOBS ?= 2
-JOB_THREADS ?= 1
+TRAIN_THREADS ?= 1
 # longest first (the α searches), so the last run to start is a short one
 PRETRAINED = deterministic equivariant-deterministic probabilistic equivariant-probabilistic stgcnn-probabilistic \
 	equivariant-probabilistic-position-nll
@@ -64,17 +65,17 @@ heading: setup     ## the heading-frame variants (README, "A forecaster worth le
 
 .PHONY: $(addprefix train-,$(PRETRAINED) $(HEADING))
 $(addprefix train-,$(PRETRAINED) $(HEADING)): train-%: setup
-	$(BIN)/agcnn train --data $(DATA) --splits all --threads $(JOB_THREADS) $(train.$*) --ship
+	$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) $(train.$*) --ship
 
 seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
 	for seed in 1 2; do \
-		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading --seed $$seed \
+		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --head deterministic --variant heading $(HEADING_ALPHAS) \
+		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head deterministic --variant heading $(HEADING_ALPHAS) \
 			--seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-stgcnn --seed $$seed \
+		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading-stgcnn --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --head probabilistic --variant heading-speed --seed $$seed \
+		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading-speed --seed $$seed \
 			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
 	done
 
@@ -86,7 +87,7 @@ single-path-ablations: setup  ## the single path's validation ablations (README 
 			"noise_0.05 --augment-noise 0.05"; do \
 		set -- $$run; name=$$1; shift; \
 		for pair in $(SHIPPED_ALPHA); do \
-			$(BIN)/agcnn train --data $(DATA) --splits $${pair%%:*} --head deterministic --variant heading \
+			$(BIN)/agcnn train --data $(DATA) --splits $${pair%%:*} --threads $(TRAIN_THREADS) --head deterministic --variant heading \
 				--alpha $${pair##*:} --out runs/ablation-$$name "$$@" || exit 1; \
 		done; \
 		$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --threads 1 --models runs/ablation-$$name \
