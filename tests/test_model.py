@@ -6,7 +6,7 @@ from agcnn.data import load_split, make_batch
 from agcnn.evaluate import evaluate, network_forecaster, with_calibration
 from agcnn.forecast import run_network
 from agcnn.graph import aggregate, build_graph, build_sparse_graph
-from agcnn.model import AttentionalGCNN, ModelConfig, count_parameters
+from agcnn.model import AttentionalGCNN, MaskedBatchNorm, ModelConfig, count_parameters
 
 
 def _trained_like(config: ModelConfig) -> AttentionalGCNN:
@@ -59,6 +59,37 @@ def test_masked_batch_norm_ignores_padding_in_training():
     padded = torch.cat([pos, torch.full((2, 4, 8, 2), 50.0)], 1)
     out_padded = run_network(model, padded, torch.cat([mask, torch.zeros(2, 4, dtype=torch.bool)], 1))
     assert torch.allclose(out, out_padded[:, :, :3], atol=1e-5)
+
+
+@pytest.mark.parametrize("padded", [False, True])
+def test_masked_batch_norm_is_torch_batch_norm_of_the_real_entries(padded):
+    """Output, gradients and running statistics against nn.BatchNorm2d fed only the real pedestrians' columns,
+    with one channel whose mean is 10 standard deviations (where a one-pass variance loses digits first)."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 4, 8, 5, generator=gen) * torch.tensor([1.0, 0.1, 2.0, 1.0])[:, None, None]
+    x[:, 3] += 10.0
+    real = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0], [1, 1, 1, 1, 0]], dtype=torch.bool)
+    if not padded:
+        real = torch.ones_like(real)
+    ours, reference = MaskedBatchNorm(4), torch.nn.BatchNorm2d(4)
+    with torch.no_grad():
+        for bn in (ours, reference):
+            bn.weight.copy_(torch.tensor([0.5, 1.5, -1.0, 2.0]))
+            bn.bias.copy_(torch.tensor([0.1, -0.2, 0.3, 0.0]))
+    ours.train(), reference.train()
+    x_ours, x_ref = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out = ours(x_ours, real[:, None, None, :].float() if padded else None)
+    columns = x_ref.permute(0, 3, 1, 2)[real]  # (R, C, T): the real pedestrians' columns
+    expected = reference(columns[..., None])[..., 0]
+    assert torch.allclose(out.permute(0, 3, 1, 2)[real], expected, atol=1e-5)
+    assert torch.allclose(ours.running_mean, reference.running_mean, atol=1e-6)
+    assert torch.allclose(ours.running_var, reference.running_var, rtol=1e-5)
+    upstream = torch.randn(out.shape, generator=gen) * real[:, None, None, :]  # the model zeros padded outputs
+    (out * upstream).sum().backward()
+    (expected * upstream.permute(0, 3, 1, 2)[real]).sum().backward()
+    assert torch.allclose(x_ours.grad.permute(0, 3, 1, 2)[real], x_ref.grad.permute(0, 3, 1, 2)[real], atol=1e-4)
+    assert torch.allclose(ours.weight.grad, reference.weight.grad, atol=1e-4)
+    assert torch.allclose(ours.bias.grad, reference.bias.grad, atol=1e-4)
 
 
 def test_equivariant_variant_is_exactly_permutation_equivariant():
