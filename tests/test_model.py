@@ -64,10 +64,12 @@ def test_masked_batch_norm_ignores_padding_in_training():
 @pytest.mark.parametrize("padded", [False, True])
 def test_masked_batch_norm_is_torch_batch_norm_of_the_real_entries(padded):
     """Output, gradients and running statistics against nn.BatchNorm2d fed only the real pedestrians' columns,
-    with one channel whose mean is 10 standard deviations (where a one-pass variance loses digits first)."""
+    with one channel whose mean is 100 standard deviations: a heading model's residual batch norm sees the walking
+    speed, whose running mean is up to 54 standard deviations in the shipped models (a one-pass E[x²] − mean² in
+    float32 then loses three or four digits of the variance)."""
     gen = torch.Generator().manual_seed(0)
-    x = torch.randn(3, 4, 8, 5, generator=gen) * torch.tensor([1.0, 0.1, 2.0, 1.0])[:, None, None]
-    x[:, 3] += 10.0
+    x = torch.randn(3, 4, 8, 5, generator=gen) * torch.tensor([1.0, 0.1, 2.0, 0.01])[:, None, None]
+    x[:, 3] += 1.0
     real = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0], [1, 1, 1, 1, 0]], dtype=torch.bool)
     if not padded:
         real = torch.ones_like(real)

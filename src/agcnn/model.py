@@ -138,10 +138,7 @@ def _masked(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
 class MaskedBatchNorm(nn.Module):
     """BatchNorm2d over (B, C, T, N) whose statistics ignore padded pedestrians.
 
-    Parameter and buffer names match ``nn.BatchNorm2d`` so state dicts load. Training takes the count, Σx and
-    Σx² of the real entries in one pass (one reduction over the ranks under torchrun) and applies the result as
-    one affine map: about half the work of the two-pass form (variance of x − mean), whose only gain is
-    precision where |mean| ≫ std, which these activations do not reach.
+    Parameter and buffer names match ``nn.BatchNorm2d`` so state dicts load.
     """
 
     def __init__(self, channels: int, momentum: float = 0.1, eps: float = 1e-5):
@@ -166,22 +163,17 @@ class MaskedBatchNorm(nn.Module):
         if not self.training:  # plain batch norm: exporters emit one op that fuses into the preceding conv
             return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                             training=False, eps=self.eps)
-        if mask is None:
-            real, count = x, x.new_tensor([x[:, 0].numel()])
-        else:
-            weight = mask.to(x.dtype)
-            real, count = x * weight, weight.expand_as(x[:, :1]).sum().view(1)
-        channels = x.shape[1]
-        sums = self.reduce(torch.cat([count, real.sum(dim=(0, 2, 3)), (real * x).sum(dim=(0, 2, 3))]))
+        weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
+        sums = self.reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
         count = sums[0].clamp(min=2.0)
-        mean = sums[1 : 1 + channels] / count
-        var = (sums[1 + channels :] / count - mean * mean).clamp(min=0.0)  # a rounding below 0 is a variance of 0
+        mean = sums[1:] / count
+        var = self.reduce((((x - mean.view(shape)) ** 2) * weight).sum(dim=(0, 2, 3))) / count
         with torch.no_grad():
             self.num_batches_tracked += 1
             self.running_mean.lerp_(mean, self.momentum)
             self.running_var.lerp_(var * count / (count - 1), self.momentum)
         scale = self.weight * (var + self.eps).rsqrt()
-        return torch.addcmul((self.bias - mean * scale).view(shape), x, scale.view(shape))
+        return (x - mean.view(shape)) * scale.view(shape) + self.bias.view(shape)
 
 
 class STGCNN(nn.Module):
