@@ -38,9 +38,9 @@ lint: setup        ## ruff and mypy (what CI runs before the tests)
 
 # Every training here runs on TRAIN_THREADS PyTorch threads, as the committed models and results were trained: the
 # numbers depend on the thread count (reproducible for a seed and thread count; each checkpoint records it).
-# `make pretrained` and `make heading` run their trainings JOBS at a time: on 2 cores two one-thread runs side by
-# side train 1.5x the epochs per second of one two-thread run (README, "Commands").
-JOBS ?= 2
+# `make pretrained` and `make heading` run their trainings JOBS at a time (one per core): on 2 cores two one-thread
+# runs side by side train 1.5x the epochs per second of one two-thread run (README, "Commands").
+JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 TRAIN_THREADS ?= 1
 # longest first (the α searches), so the last run to start is a short one
 PRETRAINED = deterministic equivariant-deterministic probabilistic equivariant-probabilistic stgcnn-probabilistic \

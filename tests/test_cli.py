@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import write_rows
 
-from agcnn.cli import build_parser, main
+from agcnn.cli import TORCH_THREADS, build_parser, main
 
 
 def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
@@ -257,8 +257,10 @@ def test_evaluate_on_the_validation_split_scores_what_selection_sees(tmp_path, d
     from agcnn.evaluate import evaluate, network_forecaster
 
     runs = tmp_path / "runs"
+    torch.set_num_threads(TORCH_THREADS + 1)  # what an earlier command of this process may have left
     assert main(["train", "--data", str(data_root), "--splits", "zara1", "--head", "deterministic", "--epochs", "1",
                  "--alpha", "0.5", "--limit-scenes", "32", "--out", str(runs)]) == 0
+    assert torch.load(runs / "zara1-deterministic" / "final.pt", weights_only=True)["threads"] == TORCH_THREADS
     table = tmp_path / "val.json"
     assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(runs), "--seeds", "0",
                  "--no-baselines", "--phase", "val", "--json", str(table)]) == 0

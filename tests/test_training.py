@@ -34,6 +34,24 @@ def test_training_is_seeded_and_resumable(tmp_path, data_root):
     assert full.exists() and resumed.exists()
 
 
+def test_a_run_resumed_on_another_thread_count_says_so_and_logs_each_epochs_count(tmp_path, data_root):
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        train(_config(epochs=1), data_root, tmp_path, progress=False)
+        last = torch.load(tmp_path / "last.pt", weights_only=False)
+        assert last["threads"] == 1
+        last["train_config"]["epochs"] = 2  # the same run, continued
+        save_atomic(last, tmp_path / "last.pt")
+        torch.set_num_threads(2)
+        with pytest.warns(UserWarning, match=r"trained on 1 thread\(s\) and continues on 2: .*--threads 1"):
+            train(_config(), data_root, tmp_path, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [(r["epoch"], r["threads"]) for r in log] == [(0, 1), (1, 2)]
+
+
 def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, data_root):
     best = train(_config(model=ModelConfig(head="deterministic"), epochs=1), data_root, tmp_path, progress=False)
     model, meta = load_checkpoint(best)

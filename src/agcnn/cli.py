@@ -293,13 +293,14 @@ def cmd_download(args: argparse.Namespace) -> None:
 
 
 DEFAULT_ALPHAS = [0.25, 0.5, 0.75, 1.0]  # the L_cde weights the deterministic head searches unless told
+# train's default: PyTorch's own thread count, taken before any command of this process sets another
+TORCH_THREADS = torch.get_num_threads()
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     from .pipeline import train_and_ship
 
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(TORCH_THREADS if args.threads is None else args.threads)
     data_loading.STRICT_FRAMES = args.strict_frames
     if args.alpha is not None and args.head != "deterministic":
         raise ValueError("--alpha weighs the deterministic head's L_cde; the probabilistic head is trained on its "

@@ -426,7 +426,7 @@ def ship_model(model, blob: dict, path: Path, results: dict, test, source: str) 
 
     head = model.config.head
     save_atomic({**{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val",
-                                         "threads", "data_fingerprint", "model")},
+                                         "data_fingerprint", "model")}, "threads": blob.get("threads"),
                  "model_config": model.config.to_dict(), "name": path.stem, "time_step": 1.0 / SensorConfig().rate_hz,
                  "datasets": results["datasets"], "selection": results["selection"][head][source],
                  "test": evaluate(network_forecaster(model), test, seeds=(0, 1, 2)),

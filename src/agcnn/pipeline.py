@@ -165,7 +165,8 @@ def train_and_ship(
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
     final = {
-        **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val", "threads")},
+        **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
+        "threads": blob.get("threads"),  # None: a run begun before checkpoints recorded it
         "model_config": model.config.to_dict(),
         "step_correlation_fit": correlation_fit,
         "design_fit": design_fit,
@@ -186,7 +187,7 @@ def train_and_ship(
     if "bon_ped_ade" in test:
         summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
     print(f"{split}/{name}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
-          f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob['threads']} thread(s) → {final_path}")
+          f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob.get('threads', '?')} thread(s) → {final_path}")
     if ship:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
         ship_dir = PRETRAINED_DIR if ship is True else Path(ship)
         ship_dir.mkdir(parents=True, exist_ok=True)

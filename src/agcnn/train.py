@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -192,6 +193,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         if state.get("data_fingerprint") != data:
             raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
                              f"now {data}); use a new --out or --no-resume")
+        if state.get("threads") not in (None, torch.get_num_threads()):
+            warnings.warn(f"{last_path} was trained on {state['threads']} thread(s) and continues on "
+                          f"{torch.get_num_threads()}: the result will differ in rounding from an uninterrupted run "
+                          f"(--threads {state['threads']} keeps it)", stacklevel=2)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
@@ -251,7 +256,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
         record = {"epoch": epoch, "train_loss": train_loss,
                   **{f"val_{k}": v for k, v in val.items()}, "best_epoch": best["epoch"],
-                  "seconds": time.perf_counter() - epoch_start}
+                  "seconds": time.perf_counter() - epoch_start, "threads": base["threads"]}
         with open(log_path, "a", encoding="utf-8") as log:
             log.write(json.dumps(record) + "\n")
         save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
