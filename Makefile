@@ -42,6 +42,7 @@ lint: setup        ## ruff and mypy (what CI runs before the tests)
 # runs side by side train 1.5x the epochs per second of one two-thread run (README, "Commands").
 JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 TRAIN_THREADS ?= 1
+TRAIN = $(BIN)/agcnn train --data $(DATA) --threads $(TRAIN_THREADS)
 # longest first (the α searches), so the last run to start is a short one
 PRETRAINED = deterministic equivariant-deterministic probabilistic equivariant-probabilistic stgcnn-probabilistic \
 	equivariant-probabilistic-position-nll
@@ -65,18 +66,11 @@ heading: setup     ## the heading-frame variants (README, "A forecaster worth le
 
 .PHONY: $(addprefix train-,$(PRETRAINED) $(HEADING))
 $(addprefix train-,$(PRETRAINED) $(HEADING)): train-%: setup
-	$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) $(train.$*) --ship
+	$(TRAIN) --splits all $(train.$*) --ship
 
 seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
 	for seed in 1 2; do \
-		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading --seed $$seed \
-			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head deterministic --variant heading $(HEADING_ALPHAS) \
-			--seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading-stgcnn --seed $$seed \
-			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
-		$(BIN)/agcnn train --data $(DATA) --splits all --threads $(TRAIN_THREADS) --head probabilistic --variant heading-speed --seed $$seed \
-			--out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1; \
+		$(foreach name,$(HEADING),$(TRAIN) --splits all $(train.$(name)) --seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1;) \
 	done
 
 # each split's L_cde α as the shipped heading-deterministic model chose it on validation (agcnn info <split>-heading-deterministic)
@@ -87,7 +81,7 @@ single-path-ablations: setup  ## the single path's validation ablations (README 
 			"noise_0.05 --augment-noise 0.05"; do \
 		set -- $$run; name=$$1; shift; \
 		for pair in $(SHIPPED_ALPHA); do \
-			$(BIN)/agcnn train --data $(DATA) --splits $${pair%%:*} --threads $(TRAIN_THREADS) --head deterministic --variant heading \
+			$(TRAIN) --splits $${pair%%:*} --head deterministic --variant heading \
 				--alpha $${pair##*:} --out runs/ablation-$$name "$$@" || exit 1; \
 		done; \
 		$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --threads 1 --models runs/ablation-$$name \

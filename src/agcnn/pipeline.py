@@ -116,7 +116,7 @@ def train_and_ship(
     ``epochs`` None: the variant's recipe (``TRAINING``), else the paper's 150. ``time_step``: seconds per frame
     of the data (None: ETH/UCY's 0.4 s), kept in the checkpoint."""
     name = model_name(head, variant, nll_on)
-    run_dir = out_dir / f"{split}-{name}"
+    run_dir, label = out_dir / f"{split}-{name}", f"{split}/{name}"  # label: what its bars and lines say
     recipe: dict[str, Any] = {"epochs": 150, **TRAINING.get(variant, {}).get(head, {})}
     if epochs is not None:
         recipe["epochs"] = epochs
@@ -128,12 +128,12 @@ def train_and_ship(
     alphas = alphas or [config.alpha]
     if head == "deterministic":
         if len(alphas) > 1:
-            print(f"{split}/{name}: searching α over {alphas} ({alpha_epochs} epochs each)")
-            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, f"{split}/{name}")
+            print(f"{label}: searching α over {alphas} ({alpha_epochs} epochs each)")
+            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, label)
         else:
             alpha = alphas[0]
         config = replace(config, alpha=alpha)
-    best_path = train(config, root, run_dir / "main", resume=resume, label=f"{split}/{name}")
+    best_path = train(config, root, run_dir / "main", resume=resume, label=label)
     if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
         return best_path
     model, blob = load_checkpoint(best_path)
@@ -144,7 +144,7 @@ def train_and_ship(
         correlation, scores = fit_step_correlation(model, val_set)
         correlation_fit = {"chosen": correlation, "val_position_nll": scores}
         model = with_calibration(model, step_correlation=correlation)
-        print(f"{split}/{name}: step correlation {correlation:g} (validation position NLL "
+        print(f"{label}: step correlation {correlation:g} (validation position NLL "
               f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
     design_fit = tail_fit = None
     if head == "probabilistic" and variant in DESIGN_VARIANTS + TAIL_VARIANTS:  # both fits read the training split
@@ -153,13 +153,13 @@ def train_and_ship(
         design, fit = fit_sample_design(model, train_set)
         model = with_calibration(model, sampler="design", sample_design=design)
         design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
-        print(f"{split}/{name}: sampling design fitted on the training split (best of 20 per pedestrian ADE of its "
+        print(f"{label}: sampling design fitted on the training split (best of 20 per pedestrian ADE of its "
               f"sample, quantized → fitted: {fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
     if head == "probabilistic" and variant in TAIL_VARIANTS:
         tail, fit = fit_position_tail(model, train_set)
         model = with_calibration(model, position_tail=tail)
         tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
-        print(f"{split}/{name}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
+        print(f"{label}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
               f"position NLL of its sample, Gaussian → tail: {fit['train_position_nll_before']:.3f} → "
               f"{fit['train_position_nll_after']:.3f})")
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
@@ -186,7 +186,7 @@ def train_and_ship(
     summary = f"test ADE/FDE {test['ade']:.3f}/{test['fde']:.3f}"
     if "bon_ped_ade" in test:
         summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
-    print(f"{split}/{name}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
+    print(f"{label}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
           f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob.get('threads', '?')} thread(s) → {final_path}")
     if ship:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
         ship_dir = PRETRAINED_DIR if ship is True else Path(ship)
