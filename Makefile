@@ -38,7 +38,7 @@ lint: setup        ## ruff and mypy (what CI runs before the tests)
 
 # Every training here runs on TRAIN_THREADS PyTorch threads, as the committed models and results were trained: the
 # numbers depend on the thread count (reproducible for a seed and thread count; each checkpoint records it).
-# `make pretrained` and `make heading` run their trainings JOBS at a time (one per core): on 2 cores two one-thread
+# `make pretrained`, `make heading` and `make seeds` run their trainings JOBS at a time (one per core): on 2 cores two one-thread
 # runs side by side train 1.5x the epochs per second of one two-thread run (README, "Commands").
 JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 TRAIN_THREADS ?= 1
@@ -68,10 +68,17 @@ heading: setup     ## the heading-frame variants (README, "A forecaster worth le
 $(addprefix train-,$(PRETRAINED) $(HEADING)): train-%: setup
 	$(TRAIN) --splits all $(train.$*) --ship
 
+# seed<s>-<name>: the heading line <name> with training seed <s> (seed_of and line_of split the stem <s>-<name>)
+SEED_RUNS = $(foreach seed,1 2,$(addprefix seed$(seed)-,$(HEADING)))
+seed_of = $(firstword $(subst -, ,$1))
+line_of = $(patsubst $(call seed_of,$1)-%,%,$1)
 seeds: setup       ## the heading-frame variants with training seeds 1 and 2 → $(SEED_MODELS)/seed{1,2} (seed spread)
-	for seed in 1 2; do \
-		$(foreach name,$(HEADING),$(TRAIN) --splits all $(train.$(name)) --seed $$seed --out runs/seed$$seed --ship-to $(SEED_MODELS)/seed$$seed || exit 1;) \
-	done
+	$(MAKE) --no-print-directory -j$(JOBS) $(SEED_RUNS)
+
+.PHONY: $(SEED_RUNS)
+$(SEED_RUNS): seed%: setup
+	$(TRAIN) --splits all $(train.$(call line_of,$*)) --seed $(call seed_of,$*) --out runs/seed$(call seed_of,$*) \
+		--ship-to $(SEED_MODELS)/seed$(call seed_of,$*)
 
 # each split's L_cde α as the shipped heading-deterministic model chose it on validation (agcnn info <split>-heading-deterministic)
 SHIPPED_ALPHA = eth:1.0 hotel:0.5 univ:1.0 zara1:1.0 zara2:1.0
