@@ -139,16 +139,13 @@ def layout_comparison(model: AttentionalGCNN, onnx_path: Path, scenes: SceneSet,
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     sessions = {"default": ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"]),
                 "predictor": open_session(onnx_path)}
-    rng = np.random.default_rng(0)
+    draws = Predictor(model, num_samples=num_samples, backend="onnx", onnx_path=onnx_path)  # the draws predict feeds
     feeds = []
     for i in range(len(scenes)):
         positions = np.ascontiguousarray(scenes.scene(i)[:, : scenes.obs_len].double().numpy())
         feed = {"positions": positions}
-        if model.config.head == "probabilistic":
-            design = model.config.sample_design
-            normal = (np.asarray(design)[:, None, None, :] if model.config.sampler == "design" and design else
-                      rng.standard_normal((num_samples, model.config.pred_len, len(positions), 2)))
-            feed["normal"] = normal.astype(np.float32)
+        if draws.probabilistic:
+            feed["normal"] = np.asarray(draws.draw_normal(len(positions)), dtype=np.float32)
         feeds.append(feed)
     buffer = np.zeros(INTERLEAVE_BYTES // 8)
     tight: dict[str, list[float]] = {name: [] for name in sessions}

@@ -475,8 +475,9 @@ class Predictor:
             self._time_step = DEFAULT_TIME_STEP
         return float(self._time_step)
 
-    def _normal(self, count: int) -> np.ndarray | torch.Tensor:
-        """The standard normals of one scene of ``count`` pedestrians, broadcastable to (K, T_pred, N, 2)."""
+    def draw_normal(self, count: int) -> np.ndarray | torch.Tensor:
+        """The standard normals of one scene of ``count`` pedestrians, broadcastable to (K, T_pred, N, 2): what
+        ``predict`` feeds the network for it (the next draw of this predictor's generator)."""
         if isinstance(self.generator, NumpyGenerator):
             return numpy_normal(self.generator.rng, self.num_samples, (self._normal_steps, count, 2), self.sampler,
                                 self._design)
@@ -495,7 +496,7 @@ class Predictor:
     def _forecast(self, histories: np.ndarray) -> tuple[Prediction, bool]:
         """The forecast of float64 histories (N, T_obs, 2), and whether the graph's ``check`` shows every number
         of them and of the forecast finite (False: not shown; the caller tests each number)."""
-        normal = self._normal(len(histories)) if self.probabilistic else None
+        normal = self.draw_normal(len(histories)) if self.probabilistic else None
         session = self._onnx_for(len(histories))
         if session is not None:
             outputs, check = session.run_checked(histories, None if normal is None else np.asarray(normal))
