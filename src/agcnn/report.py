@@ -454,20 +454,17 @@ def format_single_path_ablations(velocity_window: dict, shipped: dict, *ablation
     base = shipped["average"][name]
     base_sum = base["ade"] + base["fde"]
 
-    def row(label: str, average: dict, per_split: dict, verdict: str) -> str:
+    def row(label: str, average: dict, per_split: dict, judged: bool = False) -> str:
         change = (average["ade"] + average["fde"]) / base_sum - 1
+        verdict = ("yes" if -change >= ADOPTION_GAIN - 1e-12 else "no") if judged else "–"  # 1 % exactly, rounding aside
         return (f"| {label} | {average['ade']:.3f}/{average['fde']:.3f} | {100 * change:+.2f} % | "
                 + " | ".join(f"{per_split[s]['fde']:.3f}" for s in splits) + f" | {verdict} |")
 
     cv_average = {k: statistics.fmean(cv[s][k] for s in splits) for k in ("ade", "fde")}
-    lines.append(row(LABELS["cv"], cv_average, cv, "–"))
-    lines.append(row("shipped recipe (`results/eth_ucy_val.json`)", base,
-                     {s: shipped["splits"][s][name] for s in splits}, "–"))
+    lines.append(row(LABELS["cv"], cv_average, cv))
+    lines.append(row("shipped recipe (`results/eth_ucy_val.json`)", base, {s: shipped["splits"][s][name] for s in splits}))
     for (_, label), results in zip(SINGLE_PATH_ABLATIONS, ablations, strict=True):
-        average = results["average"][name]
-        gain = 1 - (average["ade"] + average["fde"]) / base_sum
-        lines.append(row(label, average, {s: results["splits"][s][name] for s in splits},
-                         "yes" if gain >= ADOPTION_GAIN - 1e-12 else "no"))  # 1 % exactly, rounding aside
+        lines.append(row(label, results["average"][name], {s: results["splits"][s][name] for s in splits}, judged=True))
     return "\n".join(lines)
 
 
