@@ -6,7 +6,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from agcnn.distributed import Context, shard
+from agcnn.distributed import Context, SyncMaskedBatchNorm, shard
 from agcnn.train import TrainConfig, train
 
 CONFIG = TrainConfig(split="zara1", epochs=2, batch_size=32, limit_scenes=64)
@@ -48,3 +48,17 @@ def test_shards_cover_a_batch_once():
     parts = [indices[shard(indices, Context(rank, 3))] for rank in range(3)]
     assert [len(p) for p in parts] == [2, 3, 2]
     assert torch.equal(torch.cat(parts), indices)
+
+
+def test_synchronised_batch_norm_shares_its_statistics_without_padding_too():
+    """A rank whose shard has no padding (mask None) must still sum its statistics over the ranks, not take the
+    one-process fused kernel."""
+    class Counting(SyncMaskedBatchNorm):
+        calls = 0
+
+        def reduce(self, total: torch.Tensor) -> torch.Tensor:
+            Counting.calls += 1
+            return total
+
+    Counting(3).train()(torch.randn(2, 3, 4, 5), None)
+    assert Counting.calls == 2  # the count and sums, then the squared deviations

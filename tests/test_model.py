@@ -32,8 +32,10 @@ def load_social_stgcnn_config():
     return AttentionalGCNN(ANCHOR_CONFIG)
 
 
-@pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(head="deterministic", graph_kernel="stgcnn")])
+@pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(head="deterministic", graph_kernel="stgcnn"),
+                                    ModelConfig(equivariant=True, frame="heading")])
 def test_scene_in_padded_batch_equals_scene_alone(data_root, config):
+    """Also for the equivariant TXP-CNN, which re-zeros padded slots only at its output."""
     scenes = load_split(data_root, "zara1", "val")
     model = _trained_like(config)
     indices = torch.tensor([0, 5, 17, 40, 41])
@@ -86,12 +88,34 @@ def test_masked_batch_norm_is_torch_batch_norm_of_the_real_entries(padded):
     assert torch.allclose(out.permute(0, 3, 1, 2)[real], expected, atol=1e-5)
     assert torch.allclose(ours.running_mean, reference.running_mean, atol=1e-6)
     assert torch.allclose(ours.running_var, reference.running_var, rtol=1e-5)
+    assert ours.num_batches_tracked == reference.num_batches_tracked == 1
     upstream = torch.randn(out.shape, generator=gen) * real[:, None, None, :]  # the model zeros padded outputs
     (out * upstream).sum().backward()
     (expected * upstream.permute(0, 3, 1, 2)[real]).sum().backward()
     assert torch.allclose(x_ours.grad.permute(0, 3, 1, 2)[real], x_ref.grad.permute(0, 3, 1, 2)[real], atol=1e-4)
     assert torch.allclose(ours.weight.grad, reference.weight.grad, atol=1e-4)
     assert torch.allclose(ours.bias.grad, reference.bias.grad, atol=1e-4)
+
+
+def test_a_batch_without_padding_trains_as_its_all_real_mask_does():
+    """No mask (the fused batch norm, no re-zeroing) against a mask of ones (the masked path): same outputs,
+    gradients and running statistics, for both TXP-CNN kinds."""
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.randn(4, 5, 8, 2, generator=gen).cumsum(2)
+    nodes = torch.cat([torch.zeros(4, 5, 1, 2), pos.diff(dim=2)], dim=2).permute(0, 3, 2, 1)
+    adjacency = build_graph(pos, None, "npa", "laplacian")[1]
+    for config in (ModelConfig(), ModelConfig(equivariant=True, frame="heading")):
+        runs = []
+        for mask in (None, torch.ones(4, 5, dtype=torch.bool)):
+            torch.manual_seed(0)
+            model = AttentionalGCNN(config).train()
+            out = model(nodes, adjacency, mask)
+            (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+            runs.append((out.detach(), [p.grad for p in model.parameters()], model.state_dict()))
+        (out_a, grads_a, state_a), (out_b, grads_b, state_b) = runs
+        assert torch.allclose(out_a, out_b, atol=1e-5)
+        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(grads_a, grads_b, strict=True))
+        assert all(torch.allclose(state_a[k].double(), state_b[k].double(), atol=1e-6) for k in state_a)
 
 
 def test_equivariant_variant_is_exactly_permutation_equivariant():

@@ -17,7 +17,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-from torch.nn.functional import pad
 
 from .data import SceneSet, make_batch
 from .forecast import position_moments
@@ -39,6 +38,11 @@ class GraphBatch:
     def to(self, device: torch.device) -> GraphBatch:
         adjacency = None if self.adjacency is None else self.adjacency.to(device)
         return GraphBatch(self.positions.to(device), adjacency, self.mask.to(device), self.obs_len)
+
+    @property
+    def network_mask(self) -> torch.Tensor | None:
+        """The mask to hand the network: None when no slot is padding (its layers then skip the masking work)."""
+        return None if bool(self.mask.all()) else self.mask
 
     @property
     def steps(self) -> torch.Tensor:
@@ -80,21 +84,24 @@ class PreparedScenes:
         return len(self.sizes)
 
     def batch(self, indices: torch.Tensor) -> GraphBatch:
-        """The scenes ``indices`` padded into one batch (grouped by size: their order within it changes)."""
-        groups, rows = self.group_of[indices], self.row_of[indices]
-        width = int(self.sizes[indices].max())
-        positions, adjacency, sizes = [], [], []
-        for group in groups.unique().tolist():
+        """The scenes ``indices`` padded into one batch (grouped by size: their order within it changes).
+        Each group is copied once, straight into the padded batch."""
+        groups, rows, sizes = self.group_of[indices], self.row_of[indices], self.sizes[indices]
+        width = int(sizes.max())
+        template = self.positions[0]
+        positions = template.new_zeros(len(indices), *template.shape[1:-1], width)
+        adjacency = None if self.adjacency[0] is None else template.new_zeros(len(indices), self.obs_len, width, width)
+        start = 0
+        for group in groups.unique().tolist():  # ascending size
             chosen = rows[groups == group]
-            group_positions = self.positions[group][chosen]
-            missing = width - group_positions.shape[-1]
-            positions.append(pad(group_positions, (0, missing)))
-            sizes.append(torch.full((len(chosen),), group_positions.shape[-1]))
+            end, size = start + len(chosen), self.positions[group].shape[-1]
+            positions[start:end, ..., :size] = self.positions[group][chosen]
             group_adjacency = self.adjacency[group]
-            if group_adjacency is not None:
-                adjacency.append(pad(group_adjacency[chosen], (0, missing, 0, missing)))
-        mask = torch.arange(width)[None, :] < torch.cat(sizes)[:, None]
-        return GraphBatch(torch.cat(positions), torch.cat(adjacency) if adjacency else None, mask, self.obs_len)
+            if adjacency is not None and group_adjacency is not None:
+                adjacency[start:end, :, :size, :size] = group_adjacency[chosen]
+            start = end
+        mask = torch.arange(width)[None, :] < sizes.sort().values[:, None]
+        return GraphBatch(positions, adjacency, mask, self.obs_len)
 
     def epoch_order(self, batch_size: int, generator: torch.Generator) -> list[torch.Tensor]:
         """One epoch's batches of scene indices: a random order, sorted by size, cut into ⌈S / batch_size⌉
@@ -105,10 +112,19 @@ class PreparedScenes:
         chunks = order.tensor_split(math.ceil(len(self) / batch_size))
         return [chunks[i] for i in torch.randperm(len(chunks), generator=generator)]
 
-    def fixed(self, batch_size: int) -> list[GraphBatch]:
-        """Every scene once, sorted by size (validation)."""
+    def fixed(self, batch_size: int, slots: int | None = None) -> list[GraphBatch]:
+        """Every scene once, sorted by size (validation), in batches of at most ``batch_size`` scenes and, with
+        ``slots``, at most ``slots`` padded pedestrian slots (scenes × width) unless a scene alone is wider: the
+        few crowded scenes then pad no batch of small ones to their width."""
         order = torch.argsort(self.sizes, stable=True)
-        return [self.batch(chunk) for chunk in order.tensor_split(math.ceil(len(self) / batch_size))]
+        if slots is None:
+            return [self.batch(chunk) for chunk in order.tensor_split(math.ceil(len(self) / batch_size))]
+        cuts, start = [], 0
+        for end, size in enumerate(self.sizes[order].tolist()):  # ascending: the newest scene sets the width
+            if end - start == batch_size or (end - start + 1) * size > slots:
+                cuts.append(end)
+                start = end
+        return [self.batch(chunk) for chunk in order.tensor_split(cuts) if len(chunk)]
 
 
 def random_similarities(count: int, generator: torch.Generator, scale: float | None = None) -> torch.Tensor:
@@ -157,7 +173,7 @@ def validation_metrics(model: AttentionalGCNN, batches: list[GraphBatch]) -> dic
     pedestrians = 0
     with torch.inference_mode():
         for batch in batches:
-            raw = model(batch.nodes, batch.adjacency, batch.mask)
+            raw = model(batch.nodes, batch.adjacency, batch.network_mask)
             truth = batch.future_steps.cumsum(dim=1)  # offsets from the last observation
             errors = (raw[..., :2].cumsum(dim=1) - truth).norm(dim=-1)  # (B, T, N)
             weights = batch.mask[:, None, :].to(errors.dtype)

@@ -89,6 +89,8 @@ def all_reduce(values: torch.Tensor) -> torch.Tensor:
 class SyncMaskedBatchNorm(MaskedBatchNorm):
     """``MaskedBatchNorm`` whose training statistics cover the real pedestrians of every rank."""
 
+    shared_over_processes = True
+
     def reduce(self, total: torch.Tensor) -> torch.Tensor:
         if dist.is_initialized() and dist.get_world_size() > 1:
             return all_reduce(total)

@@ -1,9 +1,10 @@
 """Attentional-GCNN: one ST-GCNN layer embeds the scene graph, TXP-CNN extrapolates in time.
 
 Tensors are batched scenes padded to N pedestrians: features (B, C, T, N), adjacency
-(B, T, N, N) and a (B, N) mask. Every layer re-zeros padded slots, and batch norm
-takes its statistics over real pedestrians only, so a scene gives the same output
-alone or inside a padded batch.
+(B, T, N, N) and a (B, N) mask. Padded slots are re-zeroed wherever a layer could mix
+them into a real one, and batch norm takes its statistics over real pedestrians only,
+so a scene gives the same output alone or inside a padded batch. A batch without
+padding passes no mask and skips that work.
 
 Parameter names and shapes follow the Social-STGCNN reference so its published
 weights load (see ``anchors.py``). Between the stages TXP-CNN needs time as its
@@ -153,6 +154,8 @@ class MaskedBatchNorm(nn.Module):
         self.running_var: torch.Tensor
         self.num_batches_tracked: torch.Tensor
 
+    shared_over_processes = False  # ``distributed.SyncMaskedBatchNorm``: the statistics span every rank
+
     def reduce(self, total: torch.Tensor) -> torch.Tensor:
         """The sum of ``total`` over every process whose pedestrians share these statistics: this one alone
         (``distributed.SyncMaskedBatchNorm`` sums over the ranks)."""
@@ -163,6 +166,10 @@ class MaskedBatchNorm(nn.Module):
         if not self.training:  # plain batch norm: exporters emit one op that fuses into the preceding conv
             return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                             training=False, eps=self.eps)
+        if mask is None and not self.shared_over_processes:  # no padding: torch's fused kernel, same statistics
+            self.num_batches_tracked += 1
+            return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
+                                            training=True, momentum=self.momentum, eps=self.eps)
         weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
         sums = self.reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
         count = sums[0].clamp(min=2.0)
@@ -219,11 +226,15 @@ class TXPCNN(nn.Module):
         self.convs = nn.ModuleList(nn.Conv2d(a, b, kernel, padding=padding) for a, b in pairwise(steps))
         self.acts = nn.ModuleList(nn.PReLU() for _ in self.convs)
         self.output = nn.Conv2d(config.pred_len, config.pred_len, kernel, padding=padding)
+        self.mixes_pedestrians = not config.equivariant  # (k, k) kernels reach the neighbouring pedestrian slots
 
     def forward(self, u: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        u = _masked(self.acts[0](self.convs[0](u)), mask)
+        # (k, 1) kernels keep every pedestrian slot to itself: padding cannot reach a real slot, so only the output
+        # needs re-zeroing
+        inner = mask if self.mixes_pedestrians else None
+        u = _masked(self.acts[0](self.convs[0](u)), inner)
         for conv, act in zip(self.convs[1:], self.acts[1:]):
-            u = _masked(act(conv(u)) + u, mask)
+            u = _masked(act(conv(u)) + u, inner)
         return _masked(self.output(u), mask)
 
 

@@ -106,7 +106,7 @@ def batch_loss(model: torch.nn.Module, batch: GraphBatch, config: TrainConfig) -
     """Training loss of one batch: Gaussian NLL of displacements (or positions), or L_cde on positions
     (as offsets from the last observation: the loss is translation-invariant). ``model`` may be a
     ``DistributedDataParallel`` wrapper: the head comes from ``config.model``."""
-    raw = model(batch.nodes, batch.adjacency, batch.mask)
+    raw = model(batch.nodes, batch.adjacency, batch.network_mask)
     truth_steps = batch.future_steps  # (B, T, N, 2)
     if config.model.head == "probabilistic":
         if config.model.uncertainty == "positions":
@@ -171,9 +171,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     per_batch_graph = (config.augment and config.augment_scale is not None) or bool(config.augment_noise)
     train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
-    # batches of 128 scenes sorted by size: a batch of 512 pads most of its scenes to the largest one's width (zara1:
-    # 73 ms per validation, 31 ms in batches of 128)
-    val_batches = [b.to(context.device) for b in PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=128)]
+    # scenes sorted by size, in batches of at most 1,024 scenes and 2,048 padded slots: each call costs about 2 ms
+    # however small, and a batch's few crowded scenes would pad the rest to their width
+    val_batches = [b.to(context.device) for b in
+                   PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=1024, slots=2048)]
     out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
     prepare_seconds = time.perf_counter() - prepare_start
 
