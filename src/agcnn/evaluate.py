@@ -320,20 +320,25 @@ def fit_sample_design(model: AttentionalGCNN, scenes: SceneSet, count: int = 20,
     chosen = torch.randperm(len(mean), generator=torch.Generator().manual_seed(seed))[:pedestrians]
     mean, factor, truth = mean[chosen], factor[chosen], truth[chosen]
 
-    def objective(points: torch.Tensor) -> torch.Tensor:
-        offsets = mean + torch.einsum("ptij,kj->kpti", factor, points)  # (K, P, T, 2)
-        return (offsets - truth).norm(dim=-1).mean(dim=-1).min(dim=0).values.mean()
+    def errors(points: torch.Tensor) -> torch.Tensor:
+        """(K, P): each pedestrian's ADE under each design point."""
+        return (mean + torch.einsum("ptij,kj->kpti", factor, points) - truth).norm(dim=-1).mean(dim=-1)
 
     points = quantizer(count).clone().requires_grad_(True)
     optimizer = torch.optim.Adam([points], lr=lr)
     with torch.no_grad():
-        before = float(objective(points))
+        before = float(errors(points).min(dim=0).values.mean())
     for _ in range(steps):
+        # the gradient of the mean of minima is that of each pedestrian's nearest point alone: find it without a
+        # graph, then differentiate the (P, T, 2) offsets of those points, not all K of them
+        with torch.no_grad():
+            nearest = errors(points).argmin(dim=0)
         optimizer.zero_grad()
-        objective(points).backward()
+        offsets = mean + torch.einsum("ptij,pj->pti", factor, points[nearest]) - truth
+        offsets.norm(dim=-1).mean().backward()
         optimizer.step()
     with torch.no_grad():
-        after = float(objective(points))
+        after = float(errors(points).min(dim=0).values.mean())
     design = tuple((float(x), float(y)) for x, y in points.detach().tolist())
     return design, {"train_bon_ped_ade_before": before, "train_bon_ped_ade_after": after, "steps": steps,
                     "pedestrians": len(mean), "seed": seed}
