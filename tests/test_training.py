@@ -156,11 +156,27 @@ def test_validation_metrics_match_the_evaluator(data_root, head):
     for scenes_of_batch in prepared.epoch_order(128, torch.Generator().manual_seed(0))[:3]:  # statistics off init
         batch = prepared.batch(scenes_of_batch)
         model(batch.nodes, batch.adjacency, batch.mask)
-    fast = validation_metrics(model, prepared.fixed(batch_size=256))
     slow = evaluate(network_forecaster(model, num_samples=0), scenes, seeds=(0,))
-    assert set(fast) == ({"ade", "fde", "nll", "position_nll"} if head == "probabilistic" else {"ade", "fde"})
-    for name, value in fast.items():
-        assert value == pytest.approx(slow[name], rel=1e-4, abs=1e-5), name
+    for batches in (prepared.fixed(batch_size=256), prepared.fixed(batch_size=1024, slots=2048)):  # as train cuts
+        fast = validation_metrics(model, batches)
+        assert set(fast) == ({"ade", "fde", "nll", "position_nll"} if head == "probabilistic" else {"ade", "fde"})
+        for name, value in fast.items():
+            assert value == pytest.approx(slow[name], rel=1e-4, abs=1e-5), name
+
+
+def test_validation_batches_keep_to_their_slot_budget(data_root):
+    scenes = load_split(data_root, "zara1", "val")
+    prepared = PreparedScenes(scenes, "npa", "laplacian")
+    widest = int(scenes.sizes.max())
+    slots = 4 * widest - 1  # at most three scenes of the widest size fit
+    batches = prepared.fixed(batch_size=100, slots=slots)
+    assert int(sum(batch.mask.sum() for batch in batches)) == int(scenes.sizes.sum())  # every pedestrian once
+    shapes = [tuple(batch.mask.shape) for batch in batches]
+    assert all(count <= 100 and count * width <= slots for count, width in shapes)
+    assert max(width for _, width in shapes) == widest and shapes == sorted(shapes, key=lambda shape: shape[1])
+    assert len(batches) > len(prepared.fixed(batch_size=100))
+    assert [tuple(b.mask.shape) for b in prepared.fixed(batch_size=100, slots=1)] == [(1, n) for n in
+                                                                                      scenes.sizes.sort().values.tolist()]
 
 
 def test_epochs_cover_every_scene_once_in_near_equal_batches(data_root):
