@@ -90,8 +90,8 @@ class TrainConfig:
 
 def _optimizer(config: TrainConfig, model: AttentionalGCNN) -> torch.optim.Optimizer:
     kind = config.optimizer or ("sgd" if config.model.head == "probabilistic" else "adam")
-    # fused: one kernel per step for all 31 parameter tensors (Adam on CPU 0.14 against 0.66 ms a step, a loop over
-    # them); a resumed run keeps the implementation its optimizer state was saved with
+    # fused (on CPU since torch 2.4): one kernel a step for every parameter tensor (Adam 0.14 against 0.66 ms a step
+    # as a loop over them); a resumed run keeps the implementation its optimizer state was saved with
     if kind == "sgd":
         return torch.optim.SGD(model.parameters(), lr=config.learning_rate, fused=True)
     return torch.optim.Adam(model.parameters(), lr=config.learning_rate, fused=True)
