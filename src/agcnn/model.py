@@ -163,13 +163,13 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         shape = (1, -1, 1, 1)
-        if not self.training:  # plain batch norm: exporters emit one op that fuses into the preceding conv
+        # evaluation: plain batch norm (exporters emit one op that fuses into the preceding conv); training without
+        # padding in one process: torch's fused kernel, the same statistics as the masked sums below
+        if not self.training or (mask is None and not self.shared_over_processes):
+            if self.training:
+                self.num_batches_tracked += 1
             return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
-                                            training=False, eps=self.eps)
-        if mask is None and not self.shared_over_processes:  # no padding: torch's fused kernel, same statistics
-            self.num_batches_tracked += 1
-            return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
-                                            training=True, momentum=self.momentum, eps=self.eps)
+                                            training=self.training, momentum=self.momentum, eps=self.eps)
         weight = (torch.ones_like(x[:, :1]) if mask is None else mask.to(x.dtype)).expand_as(x[:, :1])
         sums = self.reduce(torch.cat([weight.sum().view(1), (x * weight).sum(dim=(0, 2, 3))]))
         count = sums[0].clamp(min=2.0)
