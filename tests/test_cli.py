@@ -1,6 +1,7 @@
 import argparse
 import json
 import re
+import shutil
 import subprocess
 import sys
 import urllib.error
@@ -10,16 +11,20 @@ import pytest
 import torch
 from conftest import write_rows
 
+from agcnn.checkpoint import resolve_checkpoint
 from agcnn.cli import TORCH_THREADS, build_parser, main
 
 
 def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
-    runs = tmp_path / "runs"
+    runs, ship = tmp_path / "runs", tmp_path / "ship"
+    ship.mkdir()
+    earlier = ship / "zara1-deterministic.pt"  # an earlier model of that name: --ship-to replaces it
+    shutil.copyfile(resolve_checkpoint("zara1-deterministic"), earlier)
     assert main(["train", "--data", str(data_root), "--splits", "zara1", "--head", "deterministic", "--epochs", "2",
                  "--alpha", "0.5", "1.0", "--alpha-epochs", "1", "--limit-scenes", "64", "--out", str(runs),
-                 "--threads", "1"]) == 0
+                 "--threads", "1", "--ship-to", str(ship)]) == 0
     final = runs / "zara1-deterministic" / "final.pt"
-    assert final.exists()
+    assert final.exists() and earlier.read_bytes() == final.read_bytes()
     meta = torch.load(final, weights_only=True)
     assert meta["time_step"] == 0.4 and len(meta["weights_sha256"]) == 64  # what streaming and loading rely on
     assert meta["threads"] == 1  # the numbers depend on it: a rerun needs the same count
@@ -40,6 +45,11 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     assert {"linear", "cv", "cv-sampled", "deterministic"} <= set(rows)
     assert rows["cv"]["ade"] == pytest.approx(0.43, abs=0.01)  # constant velocity on zara1
     assert "| Ours, deterministic |" in capsys.readouterr().out
+    before = final.read_bytes()  # --json over the checkpoint just evaluated: refused before any work
+    assert main(["evaluate", "--data", str(data_root), "--splits", "zara1", "--models", str(runs),
+                 "--seeds", "0", "--json", str(final)]) == 2
+    assert "is not a JSON file (an earlier result); refusing to replace it" in capsys.readouterr().err
+    assert final.read_bytes() == before
 
     # 8 observed + 12 future frames for pedestrians 1 and 2; pedestrian 3 leaves after frame 150: it is
     # forecast, and said to be unscored, and the others are scored

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 import zipfile
 
 import numpy as np
@@ -194,7 +195,7 @@ def test_no_command_deletes_or_changes_a_file_it_did_not_create(tmp_path, scene,
     citr = _citr(tmp_path / "inputs")
     home = tmp_path / "home"
     for rel, text in {"notes.txt": "n", "citr/readme.txt": "r", "eth_ucy/zara1/test/a.txt": "0\t1\t0\t0\n",
-                      "pred.csv": "mine", "model.onnx": "mine"}.items():
+                      "pred.csv": "mine", "model.onnx": "mine", "index.json": "{}", "summary.json": "{}"}.items():
         (home / rel).parent.mkdir(parents=True, exist_ok=True)
         (home / rel).write_text(text)
     before, inputs = _snapshot(home), _snapshot(citr)
@@ -203,6 +204,8 @@ def test_no_command_deletes_or_changes_a_file_it_did_not_create(tmp_path, scene,
         ["vehicle-view", "--citr", str(citr), "--out", str(citr)],
         ["predict", "--input", str(scene), "--samples", "2", "--out", str(home / "pred")],
         ["export", "--out", str(home / "model.onnx")],
+        ["simulate-log", "--citr", str(citr), "--out", str(home), "--force"],  # index.json is no proof it wrote home
+        ["evaluate", "--json", str(home / "pred.csv")],
     ]
     for argv in commands:
         assert main(argv) == 2, argv
@@ -225,27 +228,88 @@ def test_download_extracts_the_official_weights_but_no_pickles(tmp_path):
 
 
 def test_atomic_folder_replaces_only_its_own_earlier_output(tmp_path):
-    from agcnn.files import OutputError, atomic_folder
+    from agcnn.files import MANIFEST, OutputError, atomic_folder
 
-    def ours(folder):
-        return (folder / "marker.json").is_file()
-
-    foreign = tmp_path / "notes"
+    foreign = tmp_path / "notes"  # a user's folder, even one that holds the file names agcnn writes
     foreign.mkdir()
-    (foreign / "mine.txt").write_text("keep me")
-    with pytest.raises(OutputError, match="not the output of an earlier run"):
-        with atomic_folder(foreign, ours):
+    for name in ("mine.txt", "index.json", "summary.json"):
+        (foreign / name).write_text("keep me")
+    with pytest.raises(OutputError, match=f"has no {MANIFEST} of an earlier `agcnn label` run"):
+        with atomic_folder(foreign, "label"):
             pass
-    assert (foreign / "mine.txt").read_text() == "keep me"
+    assert all((foreign / name).read_text() == "keep me" for name in ("mine.txt", "index.json", "summary.json"))
     out = tmp_path / "out"
-    with atomic_folder(out, ours) as folder:
-        (folder / "marker.json").write_text("{}")
-        (folder / "first.txt").write_text("1")
-    with atomic_folder(out, ours) as folder:  # an earlier run's output: replaced whole
-        (folder / "marker.json").write_text("{}")
-    assert sorted(p.name for p in out.iterdir()) == ["marker.json"]
-    with pytest.raises(RuntimeError), atomic_folder(out, ours) as folder:  # a failed run leaves it as it was
+    with atomic_folder(out, "label") as folder:
+        (folder / "tracks").mkdir()
+        (folder / "tracks" / "a.csv").write_text("1")
+        (folder / "summary.json").write_text("{}")
+    assert json.loads((out / MANIFEST).read_text()) == {"written_by": "agcnn label",
+                                                        "paths": ["summary.json", "tracks", "tracks/a.csv"]}
+    with atomic_folder(out, "label") as folder:  # an earlier run's output: replaced whole
+        (folder / "summary.json").write_text("{}")
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "summary.json"]
+    (out / "added.txt").write_text("the user's")  # a file added to it since: the folder is no longer ours alone
+    with pytest.raises(OutputError, match=re.escape("holds files `agcnn label` did not write (added.txt)")):
+        with atomic_folder(out, "label"):
+            pass
+    assert (out / "added.txt").read_text() == "the user's"
+    (out / "added.txt").unlink()
+    with pytest.raises(OutputError, match="written by `agcnn label`, not `agcnn simulate-log`"):
+        with atomic_folder(out, "simulate-log"):
+            pass
+    with pytest.raises(RuntimeError), atomic_folder(out, "label") as folder:  # a failed run leaves it as it was
         (folder / "half.txt").write_text("x")
         raise RuntimeError("interrupted")
-    assert sorted(p.name for p in out.iterdir()) == ["marker.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "summary.json"]
+    link = tmp_path / "link"
+    link.symlink_to(out)
+    with pytest.raises(OutputError, match="not a folder this command wrote"):
+        with atomic_folder(link, "label"):
+            pass
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_results_files_replace_earlier_results_only(tmp_path, capsys):
+    """--json (and the plot beside --scaling) replaces an earlier result, never another kind of file; checked before
+    any work starts."""
+    from agcnn.files import OutputError, check_result_file
+
+    notes, plot_json = tmp_path / "notes.txt", tmp_path / "scaling.json"
+    notes.write_text("mine")
+    (tmp_path / "scaling.png").write_text("not a plot")
+    before = _snapshot(tmp_path)
+    for argv, says in [(["evaluate", "--json", str(notes)], "notes.txt exists and is not a JSON file"),
+                       (["experiment", "velocity-window", "--json", str(notes)], "notes.txt exists and is not a JSON"),
+                       (["benchmark", "--sparse-accuracy", str(notes)], "notes.txt exists and is not a JSON"),
+                       (["benchmark", "--scaling", str(plot_json)], "scaling.png exists and is not a PNG file"),
+                       (["evaluate", "--json", str(tmp_path)], "is a directory")]:
+        assert main(argv) == 2, argv
+        assert says in _error(capsys, argv[0]), argv
+    assert _snapshot(tmp_path) == before
+    (tmp_path / "earlier.json").write_text('{"ade": 1}')
+    check_result_file(tmp_path / "earlier.json")  # an earlier result: may be replaced
+    check_result_file(tmp_path / "new.json")
+    (tmp_path / "link.json").symlink_to(tmp_path / "earlier.json")
+    with pytest.raises(OutputError, match="symbolic link"):
+        check_result_file(tmp_path / "link.json")
+
+
+def test_ship_to_replaces_only_an_earlier_model(tmp_path, data_root, capsys):
+    """``train --ship-to`` refuses a link or a file that is not a checkpoint at the model's name, before training."""
+    ship, victim = tmp_path / "ship", tmp_path / "victim.pt"
+    ship.mkdir()
+    victim.write_text("precious")
+    target = ship / "zara1-probabilistic.pt"
+    argv = ["train", "--data", str(data_root), "--splits", "zara1", "--epochs", "1", "--limit-scenes", "8",
+            "--out", str(tmp_path / "runs"), "--ship-to", str(ship)]
+    target.symlink_to(victim)
+    assert main(argv) == 2
+    assert "is a symbolic link; refusing to install a model through it" in _error(capsys, "train")
+    target.unlink()
+    target.write_text("my notes, named like a model")
+    assert main(argv) == 2
+    assert "exists and is not an agcnn checkpoint" in _error(capsys, "train")
+    assert victim.read_text() == "precious" and target.read_text() == "my notes, named like a model"
+    assert not (tmp_path / "runs").exists()  # refused before any training
+
+

@@ -19,7 +19,7 @@ from . import __version__
 from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, FrameWarning, load_split, resolve_data_root
-from .files import write_text_atomic
+from .files import check_result_file, write_text_atomic
 from .model import ModelConfig
 
 
@@ -475,6 +475,8 @@ def cmd_simulate_log(args: argparse.Namespace) -> None:
 
 
 EXPERIMENT_EPOCHS = {"on-vehicle": 150, "on-vehicle-cross": 30, "labelling": 100}  # what the make targets ran
+EXPERIMENT_RESULTS = {"on-vehicle": "results/on_vehicle.json", "on-vehicle-cross": "results/on_vehicle_cross.json",
+                      "velocity-window": "results/velocity_window.json", "labelling": "results/labelling.json"}
 
 
 def cmd_experiment(args: argparse.Namespace) -> None:
@@ -484,6 +486,10 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                          "--seed does not apply")
     args.epochs = args.epochs or EXPERIMENT_EPOCHS.get(args.name)
     args.seed = 0 if args.seed is None else args.seed
+    args.json = args.json or EXPERIMENT_RESULTS[args.name]
+    check_result_file(Path(args.json))
+    if args.name == "on-vehicle":
+        check_result_file(Path(args.json).with_suffix(".png"), "png")
     if args.name == "labelling":
         from .labelling.commands import experiment_labelling
 
@@ -494,7 +500,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
         study = velocity_window_table(resolve_data_root(args.data), list(SPLITS))
         print(format_velocity_window(study))
-        _write_json(study, Path(args.json or "results/velocity_window.json"))
+        _write_json(study, Path(args.json))
         return
     if args.name == "on-vehicle-cross":
         from .checkpoint import PRETRAINED_DIR
@@ -503,13 +509,13 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
         cross = run_cross_experiment(Path(args.data or "data/onvehicle"), args.datasets, Path(args.out),
                                      epochs=args.epochs, seed=args.seed, ship=PRETRAINED_DIR if args.ship else None)
-        _write_json(cross, Path(args.json or "results/on_vehicle_cross.json"))
+        _write_json(cross, Path(args.json))
         print(format_cross(cross))
         return
     from .onvehicle import run_experiment
     from .report import format_experiment, plot_reliability
 
-    json_path = Path(args.json or "results/on_vehicle.json")
+    json_path = Path(args.json)
     results = run_experiment(Path(args.data or "data/onvehicle"), args.dataset, Path(args.out), epochs=args.epochs,
                              seed=args.seed)
     print(format_experiment(results))
@@ -781,6 +787,9 @@ def _describe(error: BaseException) -> str:
 FRAME_WARNINGS_SHOWN = 3  # files with uneven frame ids named one per line; the rest are counted in one line
 
 
+RESULT_FLAGS = ("json", "scaling", "sparse_accuracy")  # the options that name a JSON results file
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
@@ -797,6 +806,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
 
     try:
+        for flag in RESULT_FLAGS:  # before any work: a result never replaces another kind of file
+            if getattr(args, flag, None):
+                check_result_file(Path(getattr(args, flag)))
+        if getattr(args, "scaling", None):
+            check_result_file(Path(args.scaling).with_suffix(".png"), "png")
         with warnings.catch_warnings():
             warnings.showwarning = one_line  # a warning is one line too, not file:line plus source
             try:

@@ -3,10 +3,11 @@ file unless asked, and always atomically (a temporary file beside the target, re
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -37,6 +38,34 @@ def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: boo
             raise OutputError(f"{path} exists; pass --force to overwrite it")
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _holds(path: Path, kind: str) -> bool:
+    """Whether the file at ``path`` is a ``kind`` ("json" text or a "png" image) file."""
+    try:
+        if kind == "png":
+            with open(path, "rb") as file:
+                return file.read(len(PNG_SIGNATURE)) == PNG_SIGNATURE
+        json.loads(path.read_text(encoding="utf-8"))
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def check_result_file(path: Path, kind: str = "json") -> None:
+    """Refuse, before any work, a results file (``--json``, a plot beside it) that is a symbolic link or a folder,
+    or an existing file that is not of its ``kind`` ("json" or "png"): a result replaces an earlier result, never
+    another kind of file (a checkpoint, a user's notes)."""
+    if path.is_symlink():
+        raise OutputError(f"{path} is a symbolic link; refusing to write through it")
+    if path.is_dir():
+        raise OutputError(f"{path} is a directory")
+    if path.exists() and not _holds(path, kind):
+        raise OutputError(f"{path} exists and is not a {kind.upper()} file (an earlier result); refusing to "
+                          "replace it (choose another path)")
+
+
 @contextmanager
 def atomic_output(path: Path) -> Iterator[Path]:
     """A temporary file beside ``path`` (same suffix, so writers that infer the format work) that replaces
@@ -56,18 +85,47 @@ def atomic_output(path: Path) -> Iterator[Path]:
         raise
 
 
+MANIFEST = "agcnn-manifest.json"  # in every folder ``atomic_folder`` writes: the command and every path it wrote
+
+
+def _folder_entries(folder: Path) -> set[str]:
+    """Every file, link and folder under ``folder``, relative to it, the manifest itself left out."""
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")} - {MANIFEST}
+
+
+def check_replaceable_folder(out: Path, command: str) -> None:
+    """Refuse to replace ``out`` unless its manifest says ``command`` wrote it and lists everything in it."""
+    if not out.is_dir() or out.is_symlink():
+        raise OutputError(f"{out} exists and is not a folder this command wrote; refusing to replace it "
+                          "(choose another output)")
+    try:
+        manifest = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
+        written_by, listed = manifest["written_by"], set(manifest["paths"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise OutputError(f"{out} exists and has no {MANIFEST} of an earlier `agcnn {command}` run; refusing to "
+                          "replace it (choose another output, or remove it yourself)") from None
+    if written_by != f"agcnn {command}":
+        raise OutputError(f"{out} was written by `{written_by}`, not `agcnn {command}`; refusing to replace it")
+    foreign = sorted(_folder_entries(out) - listed)
+    if foreign:
+        raise OutputError(f"{out} holds files `agcnn {command}` did not write ({', '.join(foreign[:5])}"
+                          f"{', …' if len(foreign) > 5 else ''}); move them or choose another output")
+
+
 @contextmanager
-def atomic_folder(out: Path, ours: Callable[[Path], bool]) -> Iterator[Path]:
+def atomic_folder(out: Path, command: str) -> Iterator[Path]:
     """A temporary folder beside ``out`` that replaces it only if the block succeeds; on failure it is removed
-    and ``out`` is untouched. An existing ``out`` is replaced only if ``ours`` recognises it as the output of
-    an earlier run of the same command (its own marker file): never a folder of the user's."""
-    if out.exists() and not (out.is_dir() and not out.is_symlink() and ours(out)):
-        raise OutputError(f"{out} exists and is not the output of an earlier run of this command; "
-                          "refusing to replace it (choose another output)")
+    and ``out`` is untouched. The folder gets a manifest (``MANIFEST``: the command and every path in it), and an
+    existing ``out`` is replaced only if its manifest says ``command`` wrote it and lists everything in it: never
+    a folder of the user's, nor one to which the user has added a file."""
+    if out.exists() or out.is_symlink():
+        check_replaceable_folder(out, command)
     out.parent.mkdir(parents=True, exist_ok=True)
     temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         yield temporary
+        manifest = {"written_by": f"agcnn {command}", "paths": sorted(_folder_entries(temporary))}
+        (temporary / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             out.rename(old / out.name)

@@ -9,7 +9,14 @@ from pathlib import Path
 from typing import Any
 
 from . import distributed
-from .checkpoint import ETH_UCY_TIME_STEP, PRETRAINED_DIR, load_checkpoint, read_checkpoint, save_atomic
+from .checkpoint import (
+    ETH_UCY_TIME_STEP,
+    PRETRAINED_DIR,
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint,
+    save_atomic,
+)
 from .data import load_split
 from .evaluate import (
     evaluate,
@@ -19,6 +26,7 @@ from .evaluate import (
     network_forecaster,
     with_calibration,
 )
+from .files import OutputError, atomic_output
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -117,6 +125,9 @@ def train_and_ship(
     of the data (None: ETH/UCY's 0.4 s), kept in the checkpoint."""
     name = model_name(head, variant, nll_on)
     run_dir, label = out_dir / f"{split}-{name}", f"{split}/{name}"  # label: what its bars and lines say
+    shipped = None if ship is False else (PRETRAINED_DIR if ship is True else Path(ship)) / f"{split}-{name}.pt"
+    if shipped is not None:  # before any training: a refused install would waste it
+        check_ship_target(shipped)
     recipe: dict[str, Any] = {"epochs": 150, **TRAINING.get(variant, {}).get(head, {})}
     if epochs is not None:
         recipe["epochs"] = epochs
@@ -188,9 +199,26 @@ def train_and_ship(
         summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
     print(f"{label}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
           f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob.get('threads', '?')} thread(s) → {final_path}")
-    if ship:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
-        ship_dir = PRETRAINED_DIR if ship is True else Path(ship)
-        ship_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(final_path, ship_dir / f"{split}-{name}.pt")
-        print(f"  installed as {ship_dir / f'{split}-{name}.pt'}")
+    if shipped is not None:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
+        check_ship_target(shipped)
+        with atomic_output(shipped) as tmp:  # renamed into place: never half a file, never through a link
+            shutil.copyfile(final_path, tmp)
+        print(f"  installed as {shipped}")
     return final_path
+
+
+def check_ship_target(path: Path) -> None:
+    """Refuse to install a model at ``path`` if that is a link or a folder, or an existing file that is not an agcnn
+    checkpoint (an earlier model of that name is replaced; no other file is)."""
+    if path.is_symlink():
+        raise OutputError(f"{path} is a symbolic link; refusing to install a model through it")
+    if path.is_dir():
+        raise OutputError(f"{path} is a directory")
+    if path.exists():
+        try:
+            blob = read_checkpoint(path, verify=False)
+        except CheckpointError:
+            blob = None
+        if not (isinstance(blob, dict) and isinstance(blob.get("model"), dict)):
+            raise OutputError(f"{path} exists and is not an agcnn checkpoint; refusing to replace it with the "
+                              "trained model (move it, or choose another --ship-to)")

@@ -157,14 +157,14 @@ def cmd_label(args: argparse.Namespace) -> None:
 
 
 def experiment_labelling(args: argparse.Namespace) -> None:
+    from ..files import write_text_atomic
     from .experiment import run_experiment
 
     part = getattr(args, "part", "all")
     results = run_experiment(Path(args.data or "data/labelling"), Path(args.out), epochs=args.epochs,
                              seeds=tuple(args.train_seeds), part=part)
-    path = Path(args.json or "results/labelling.json")
+    path = Path(args.json)
     if part != "all" and path.exists():  # one part updates its keys of an earlier run's results
         results = {**json.loads(path.read_text()), **results}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(results, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(results, indent=1) + "\n")
     print(f"wrote {path}")

@@ -38,7 +38,7 @@ def atomic_folder(out: Path, inputs: list[Path], force: bool = False) -> Iterato
             raise ValueError(f"--out {out} overlaps the input {source}; write the labels elsewhere")
     if out.exists() and not force:
         raise ValueError(f"{out} exists; pass --force to replace it")
-    with files.atomic_folder(out, ours=lambda folder: (folder / "summary.json").is_file()) as temporary:
+    with files.atomic_folder(out, "label") as temporary:
         yield temporary
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import PHASES
-from ..files import atomic_folder
+from ..files import atomic_folder, check_replaceable_folder
 from ..labelling.config import Topics
 from ..onvehicle import SPLIT_FRACTIONS, _clips, _phase_of, session_offsets
 from ..vehicle import Platform, SensorConfig
@@ -184,7 +184,8 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
 
 
 def check_output(out: Path, inputs: list[Path], force: bool) -> None:
-    """Refuse an output inside (or containing) an input, or an existing one without ``force``."""
+    """Refuse an output inside (or containing) an input, an existing one without ``force``, and one that an earlier
+    ``agcnn simulate-log`` did not write (``files.check_replaceable_folder``)."""
     target = out.resolve()
     for source in inputs:
         root = source.resolve()
@@ -194,6 +195,8 @@ def check_output(out: Path, inputs: list[Path], force: bool) -> None:
             raise ValueError(f"--out {out} contains the input {source}")
     if out.exists() and not force:
         raise ValueError(f"{out} exists; pass --force to replace it")
+    if out.exists() or out.is_symlink():
+        check_replaceable_folder(out, "simulate-log")
 
 
 def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, inputs: list[Path],
@@ -201,8 +204,7 @@ def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, i
                topics: Topics | None = None, progress: bool = True) -> list[dict]:
     """Write one log at ``out`` (``single``) or one per source under ``out/<clip>/``, atomically."""
     check_output(out, inputs, force)
-    with atomic_folder(out, ours=lambda folder: (folder / "index.json").is_file()
-                       or (folder / "truth" / "meta.json").is_file()) as temporary:
+    with atomic_folder(out, "simulate-log") as temporary:
         summaries = []
         for source in tqdm(sources, desc="logs", unit="log", disable=not progress or single):
             log = temporary if single else temporary / source.clip
