@@ -206,6 +206,10 @@ def test_reader_takes_comments_one_header_and_commas(tmp_path):
         path = tmp_path / name
         path.write_bytes(text.encode("latin-1"))
         assert np.array_equal(read_trajectory_file(path), expected), name
+    for name, text in {"bom.txt": "0\t1\t1.0\t2.0\n0\t2\t3.0\t4.0\n10\t1\t1.5\t2.0\n",  # as Excel and Notepad save
+                       "bom-header.csv": "frame,ped_id,x,y\r\n0,1,1.0,2.0\r\n0,2,3.0,4.0\r\n10,1,1.5,2.0\r\n"}.items():
+        (tmp_path / name).write_bytes(b"\xef\xbb\xbf" + text.encode())
+        assert np.array_equal(read_trajectory_file(tmp_path / name), expected), name
 
 
 @pytest.mark.parametrize("text, message", [

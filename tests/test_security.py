@@ -3,6 +3,7 @@
 import ast
 import math
 import os
+import re
 
 import pytest
 import torch
@@ -194,6 +195,30 @@ def test_weights_of_the_wrong_shape_are_one_clear_error(tmp_path, capsys):
         load_checkpoint(path)
     assert main(["info", "--model", str(path)]) == 2
     assert "size mismatch" in _one_error_line(capsys, "info")
+
+
+def test_malformed_fields_are_one_clear_error_naming_file_and_field(tmp_path, capsys):
+    """Weights that are not named dense CPU tensors, config keys that are not names, a time step that is not a
+    number: each one line naming the file and the field (before, AttributeError or TypeError from deep inside)."""
+    blob = torch.load(PRETRAINED_DIR / f"{DEFAULT_MODEL}.pt", weights_only=True)
+    weights = blob["model"]
+    cases = {
+        "text.pt": ({**blob, "model": {**weights, "extra": "a string"}}, "'model' entry 'extra' is a str"),
+        "int_key.pt": ({**blob, "model": {**weights, 3: next(iter(weights.values()))}}, "'model' has a key 3"),
+        "meta.pt": ({**blob, "model": {**weights, "m": torch.zeros(2, device="meta")}},
+                    "'model' entry 'm' is a torch.strided tensor on meta"),
+        "sparse.pt": ({**blob, "model": {**weights, "s": torch.eye(2).to_sparse()}},
+                      "'model' entry 's' is a torch.sparse_coo tensor"),
+        "config_keys.pt": ({**blob, "model_config": {1: 2, "zz": 3}}, "model_config has field names that are not"),
+        "time_step.pt": ({**blob, "time_step": "fast"}, "time_step must be a positive finite number of seconds"),
+        "time_step_zero.pt": ({**blob, "time_step": 0.0}, "time_step must be a positive finite number"),
+    }
+    for name, (content, says) in cases.items():
+        torch.save(content, tmp_path / name)
+        with pytest.raises(CheckpointError, match=re.escape(f"{tmp_path / name}: {says}")):
+            load_checkpoint(tmp_path / name)
+        assert main(["info", "--model", str(tmp_path / name)]) == 2
+        assert says in _one_error_line(capsys, "info")
 
 
 def test_truncated_and_non_checkpoint_files_are_one_clear_error(tmp_path, capsys):

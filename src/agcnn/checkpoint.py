@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
+import math
 import os
 import pickle
 import re
@@ -93,12 +94,36 @@ def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
                               f"{type(error).__name__}: {error}") from None
     if not isinstance(blob, dict):
         raise CheckpointError(f"{path}: not a checkpoint dict (holds a {type(blob).__name__})")
+    _check_fields(blob, path)
     if verify and "model" in blob:
         if DIGEST_KEY not in blob:
             raise CheckpointError(f"{path}: no {DIGEST_KEY} of its weights; if you trust the file, add one with "
                                   f"'agcnn upgrade-checkpoint {path}'")
         _check_digest(blob, path)
     return blob
+
+
+def _check_fields(blob: dict, path: Path) -> None:
+    """The fields a loader reads before building anything: weights as named dense CPU tensors, a config with
+    named fields, a time step in seconds; anything else is a ``CheckpointError`` naming the file and field."""
+    weights = blob.get("model")
+    if "model" in blob:
+        if not isinstance(weights, dict):
+            raise CheckpointError(f"{path}: 'model' is a {type(weights).__name__}, not a state dict of tensors")
+        for name, tensor in weights.items():
+            if not isinstance(name, str):
+                raise CheckpointError(f"{path}: 'model' has a key {name!r} that is not a parameter name")
+            if not (isinstance(tensor, torch.Tensor) and tensor.layout == torch.strided and tensor.device.type == "cpu"):
+                what = type(tensor).__name__ if not isinstance(tensor, torch.Tensor) else \
+                    f"{tensor.layout} tensor on {tensor.device}"
+                raise CheckpointError(f"{path}: 'model' entry {name!r} is a {what}, not a dense CPU tensor")
+    config = blob.get("model_config")
+    if isinstance(config, dict) and not all(isinstance(key, str) for key in config):
+        raise CheckpointError(f"{path}: model_config has field names that are not strings "
+                              f"{sorted(repr(k) for k in config if not isinstance(k, str))[:5]}")
+    step = blob.get("time_step")
+    if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step < math.inf):
+        raise CheckpointError(f"{path}: time_step must be a positive finite number of seconds, got {step!r}")
 
 
 def _check_digest(blob: dict, path: Path) -> None:

@@ -70,7 +70,8 @@ def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
     Columns are tab/whitespace or comma separated (decided by the first row); ``#`` starts a
     comment; the first row may be a header naming the columns (``frame``, ``ped_id`` or ``ped``/
     ``id``/``track_id``, ``x``, ``y``, optionally ``sample``): with a ``sample`` column, as
-    ``agcnn predict`` writes its CSV, only the ``point`` rows are read. Rejects non-UTF-8 bytes,
+    ``agcnn predict`` writes its CSV, only the ``point`` rows are read; a leading UTF-8 byte-order mark is
+    skipped. Rejects non-UTF-8 bytes,
     wrong column counts, non-numbers, non-finite values and duplicate (frame, ped_id) rows with a
     ``DataError`` naming the file and line.
     """
@@ -78,7 +79,7 @@ def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
     if path.is_dir():
         raise DataError(f"{path}: is a directory, not a trajectory file")
     try:
-        lines = path.read_bytes().split(b"\n")
+        lines = path.read_bytes().removeprefix(b"\xef\xbb\xbf").split(b"\n")  # a UTF-8 BOM (Excel, Notepad)
     except OSError as error:
         raise DataError(f"{path}: cannot read: {error.strerror or error}") from None
     rows: list[list[float]] = []
