@@ -147,6 +147,7 @@ def test_download_extracts_the_split_layout(tmp_path):
     import zipfile
 
     from agcnn.download import download_eth_ucy
+    from agcnn.files import OutputError
 
     archive = tmp_path / "repo.zip"
     with zipfile.ZipFile(archive, "w") as zf:
@@ -154,9 +155,17 @@ def test_download_extracts_the_split_layout(tmp_path):
         zf.writestr("Social-STGCNN-master/datasets/zara1/train/a.txt", "0\t1\t1.0\t2.0\n")
         zf.writestr("Social-STGCNN-master/README.md", "not data")
         zf.writestr("Social-STGCNN-master/datasets/raw/all_data/x.txt", "skipped: not a split")
+        zf.writestr("Social-STGCNN-master/datasets/zara1/evil/c.txt", "skipped: not a phase")
     out = download_eth_ucy(tmp_path / "data", url=archive.as_uri())
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.txt")) == [
         "zara1/test/crowds_zara01.txt", "zara1/train/a.txt"]
+    elsewhere, linked = tmp_path / "elsewhere", tmp_path / "linked"
+    elsewhere.mkdir()
+    linked.mkdir()
+    (linked / "zara1").symlink_to(elsewhere)  # a linked sub-folder of --out leads outside it: not written through
+    with pytest.raises(OutputError, match=r"leads outside .*linked"):
+        download_eth_ucy(linked, url=archive.as_uri())
+    assert list(elsewhere.iterdir()) == []
     empty = tmp_path / "empty.zip"
     with zipfile.ZipFile(empty, "w") as zf:
         zf.writestr("README.md", "")

@@ -8,7 +8,7 @@ import urllib.request
 import zipfile
 from pathlib import Path
 
-from .data import SPLITS
+from .data import PHASES, SPLITS
 from .files import OutputError, atomic_output
 
 ARCHIVE_URL = "https://github.com/abduallahmohamed/Social-STGCNN/archive/refs/heads/master.zip"
@@ -29,14 +29,15 @@ def _members(archive: zipfile.ZipFile, out: Path, anchors: Path | None) -> dict[
             continue
         if "datasets" in parts and member.endswith(".txt"):
             rel = parts[parts.index("datasets") + 1 :]
-            if len(rel) == 3 and rel[0] in SPLITS:
+            if len(rel) == 3 and rel[0] in SPLITS and rel[1] in PHASES:
                 members[out.joinpath(*rel)] = member
         elif anchors is not None and len(parts) >= 3 and parts[-3] == "checkpoint" and parts[-1] == "val_best.pth":
             split = parts[-2].removeprefix("social-stgcnn-")
             if split in SPLITS:
                 members[anchors / split / "val_best.pth"] = member
     if not any(target.suffix == ".txt" for target in members):
-        raise ValueError("the archive holds no datasets/<split>/<phase>/*.txt files")
+        raise ValueError(f"{archive.filename or 'the archive'} holds no datasets/<split>/<phase>/*.txt files "
+                         f"(<split> one of {', '.join(SPLITS)}; <phase> one of {', '.join(PHASES)})")
     return members
 
 
@@ -48,9 +49,13 @@ def extract_splits(archive: zipfile.ZipFile, out: Path, anchors: Path | None = N
     """
     members = _members(archive, out, anchors)
     payloads = {target: archive.read(member) for target, member in members.items()}
+    roots = [out] + ([anchors] if anchors is not None else [])
     for target, payload in payloads.items():
         if target.is_symlink() or target.is_dir():
             raise OutputError(f"{target} is a symbolic link or a folder; refusing to write it")
+        root = next(r for r in roots if target.is_relative_to(r))
+        if not target.parent.resolve().is_relative_to(root.resolve()):  # a linked sub-folder leads elsewhere
+            raise OutputError(f"{target.parent} leads outside {root} (a symbolic link); refusing to write through it")
         if target.exists() and target.read_bytes() != payload:
             raise OutputError(f"{target} exists with other contents; move it away or choose another --out")
     for target, payload in payloads.items():
