@@ -352,9 +352,13 @@ def test_design_models_check_and_file_refuse_what_they_cannot_read(tmp_path):
     assert OnnxForecaster(path).scene_design
     out = Predictor(fitted, num_samples=20, backend="onnx", onnx_path=path).predict(history.numpy())
     assert out.samples.shape == (20, 4, 12, 2)
-    with pytest.raises(ValueError, match="reads a fitted design"):
-        Predictor(fitted, num_samples=20, sampler="mc", backend="onnx", onnx_path=path)
-    assert not OnnxForecaster(export_onnx(fitted, tmp_path / "mc.onnx", 20, heading_frame=False)).scene_design
+    for sampler in ("mc", "quantized"):  # both draw in the world frame: the file would misread them
+        with pytest.raises(ValueError, match="reads a fitted design"):
+            Predictor(fitted, num_samples=20, sampler=sampler, backend="onnx", onnx_path=path)
+    world = export_onnx(fitted, tmp_path / "mc.onnx", 20, heading_frame=False)
+    assert not OnnxForecaster(world).scene_design
+    with pytest.raises(ValueError, match="reads standard normals in the world frame; the 'design' sampler"):
+        Predictor(fitted, num_samples=20, backend="onnx", onnx_path=world)  # before: samples 1.2 m off, silently
 
 
 def test_samples_from_the_heading_frame_outputs_equal_the_round_trip_through_the_world():

@@ -211,6 +211,35 @@ def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_sti
         predictor.predict(jump)
 
 
+def test_reversed_and_strided_views_are_forecast_as_their_copies():
+    """numpy views with negative or odd strides (``h[::-1]``, ``np.flip``) are valid input (before: a ValueError
+    from torch.from_numpy on the PyTorch backend)."""
+    predictor = Predictor(AttentionalGCNN(ModelConfig(head="deterministic")).eval())
+    wide = np.concatenate([WALKERS, WALKERS + 5.0], axis=2)[..., ::2]  # every other column: a strided view
+    for view in (WALKERS[::-1], np.flip(WALKERS, axis=1), wide):
+        assert np.array_equal(predictor.predict(view).point, predictor.predict(view.copy()).point)
+
+
+def test_an_onnx_file_of_another_model_is_refused(tmp_path):
+    """A file exported from other weights or another config would forecast for that model, silently (before: a
+    zara1 Predictor handed eth's file gave eth's forecast, 0.2-0.5 m away)."""
+    from agcnn.export import export_onnx
+
+    torch.manual_seed(0)
+    model = AttentionalGCNN(ModelConfig()).eval()
+    torch.manual_seed(1)
+    other_weights = AttentionalGCNN(ModelConfig()).eval()
+    path = export_onnx(model, tmp_path / "model.onnx")
+    assert Predictor(model, backend="onnx", onnx_path=path).predict(WALKERS).samples.shape == (20, 3, 12, 2)
+    with pytest.raises(ValueError, match="holds other weights than this model"):
+        Predictor(other_weights, backend="onnx", onnx_path=path)
+    other_config = AttentionalGCNN(ModelConfig(step_correlation=0.5)).eval()
+    other_config.load_state_dict(model.state_dict())
+    with pytest.raises(ValueError, match="exported from another model: its agcnn\\.model_config differs "
+                                         "in step_correlation"):
+        Predictor(other_config, backend="onnx", onnx_path=path)
+
+
 def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
     """Above ``SPARSE_ABOVE`` pedestrians the exported (dense) graph is not run: the forecast is the PyTorch
     backend's sparse one for the same numpy normals, and ONNX Runtime is not called; small scenes stay on ORT."""

@@ -6,7 +6,7 @@ import torch
 
 from agcnn.checkpoint import load_checkpoint
 from agcnn.model import AttentionalGCNN, ModelConfig
-from agcnn.predictor import InputError, Predictor, interpolate
+from agcnn.predictor import GapWarning, InputError, Predictor, interpolate
 
 OFFSETS = np.array([0.0, 2.0, -2.5, 4.0])  # lateral offsets (m) of four parallel 1 m/s walkers
 
@@ -67,8 +67,39 @@ def test_missed_detections_are_bridged_and_long_blackouts_reset(shipped):
                 assert np.abs(out[k].point - full[k].point).max() < 1e-3
     assert served / total >= 0.99
     assert max(len(np.asarray(lossy._state.times)), 0) <= 10 * (2.8 + lossy.max_gap) + 1  # bounded memory
-    after = lossy.update(25.0, {"p0": (0.0, 0.0)})  # a 5 s blackout is not one step: everything restarts
+    with pytest.warns(GapWarning, match="further apart than max_gap"):  # said, not silent
+        after = lossy.update(25.0, {"p0": (0.0, 0.0)})  # a 5 s blackout is not one step: everything restarts
     assert after == {} and lossy.tracks == {"p0": 1}
+
+
+def test_a_sensor_slower_than_max_gap_is_said_and_a_larger_max_gap_forecasts_it(shipped):
+    """Frames 1.1 s apart with max_gap 1 s: every frame is a blackout, so no track lives to be forecast. Before, this
+    was silent; now it warns, and a max_gap above the frame interval forecasts the walkers at their speed."""
+    model, meta = shipped
+    times = 1.1 * np.arange(8)
+    slow = Predictor(model, meta, max_gap=1.0)
+    with pytest.warns(GapWarning, match="max_gap above its frame interval"):
+        assert sum(len(slow.update(t, _walkers(t))) for t in times) == 0
+    ample = Predictor(model, meta, max_gap=1.5)
+    counts = [len(ample.update(t, _walkers(t))) for t in times]
+    assert counts == [0, 0, 0, 4, 4, 4, 4, 4]  # from the first frame whose history covers 7 × 0.4 s
+    out, now = ample.update(8.8, _walkers(8.8)), 8.8
+    speed = np.linalg.norm(out["w0"].point[0, 0] - [now, OFFSETS[0]]) / 0.4
+    assert speed == pytest.approx(1.0, rel=0.03)
+
+
+def test_unix_time_stamps_are_ready_at_the_same_frame_as_small_ones(shipped):
+    """Stamps near 1.7e9 s summed frame by frame (t += 0.1) fall a few ulps short of the 2.8 s span; a track is
+    still forecast from the same frame as with stamps from 0 (before: one frame late)."""
+    model, meta = shipped
+    first = {}
+    for base in (0.0, 1.7e9):
+        predictor, stamp = Predictor(model, meta), base
+        for frame in range(40):
+            stamp = base if frame == 0 else stamp + 0.1
+            if predictor.update(stamp, {"a": (0.1 * frame, 0.0), "b": (0.1 * frame, 3.0)}) and base not in first:
+                first[base] = frame
+    assert first == {0.0: 28, 1.7e9: 28}
 
 
 def test_vanished_tracks_are_dropped_past_max_gap_and_young_ones_wait():

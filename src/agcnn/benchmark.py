@@ -245,20 +245,20 @@ def run_benchmark(models: dict[str, AttentionalGCNN], scenes: SceneSet, throughp
     torch.set_num_threads(1)
     results: dict = {"threads": 1, "torch": torch.__version__, "models": {},
                      "load_average": {"start": os.getloadavg()[0]}}  # 1-minute: other jobs on the machine
-    workdir = Path(tempfile.mkdtemp(prefix="agcnn-bench-"))
-    for name, model in models.items():
-        onnx_path = export_onnx(model, workdir / f"{name}.onnx", num_samples)
-        export_network_onnx(model, onnx_path.with_name(onnx_path.stem + "-network.onnx"))
-        print(f"benchmarking {name} …", flush=True)
-        results["models"][name] = {
-            "parameters": count_parameters(model),
-            "onnx_nodes": optimised_nodes(onnx_path),
-            "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
-            "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
-            "ort_layout": layout_comparison(model, onnx_path, scenes, num_samples),
-            "streaming": streaming_latency(model, onnx_path, 20, num_samples, frames=200),
-            "throughput": throughput(model, throughput_scenes, num_samples),
-        }
+    with tempfile.TemporaryDirectory(prefix="agcnn-bench-") as workdir:
+        for name, model in models.items():
+            onnx_path = export_onnx(model, Path(workdir) / f"{name}.onnx", num_samples)
+            export_network_onnx(model, onnx_path.with_name(onnx_path.stem + "-network.onnx"))
+            print(f"benchmarking {name} …", flush=True)
+            results["models"][name] = {
+                "parameters": count_parameters(model),
+                "onnx_nodes": optimised_nodes(onnx_path),
+                "latency": latency_table(model, onnx_path, sizes, num_samples, repeats),
+                "scene_latency": scene_latency(model, onnx_path, scenes, num_samples),
+                "ort_layout": layout_comparison(model, onnx_path, scenes, num_samples),
+                "streaming": streaming_latency(model, onnx_path, 20, num_samples, frames=200),
+                "throughput": throughput(model, throughput_scenes, num_samples),
+            }
     results["runtime_floor"] = runtime_floor(repeats)
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["load_average"]["end"] = os.getloadavg()[0]

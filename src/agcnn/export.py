@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .checkpoint import weights_digest
 from .forecast import heading_frame_forecast, position_gaussians, scene_graph
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
@@ -135,7 +136,8 @@ def _export(module: nn.Module, args: tuple, path: str | os.PathLike, inputs: lis
 
 def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step: float | None) -> Path:
     """Write into the file's metadata what a caller without agcnn needs: ``agcnn.interface`` (inputs and outputs)
-    and ``agcnn.model_config`` (JSON: the design points to feed a design model, its tail, its recalibration);
+    and ``agcnn.model_config`` (JSON: the design points to feed a design model, its tail, its recalibration),
+    ``agcnn.weights_sha256`` (``checkpoint.weights_digest`` of the weights: which model the file is);
     ``agcnn.time_step`` (seconds per step) when known. ONNX Runtime reads them as ``custom_metadata_map``."""
     import onnx
 
@@ -154,7 +156,8 @@ def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step
     interface += ("; check is a float64 scalar, finite when every input and output number is finite "
                   f"(T_obs = {config.obs_len}, T_pred = {config.pred_len})")
     proto = onnx.load(str(path))
-    props = {"agcnn.interface": interface, "agcnn.model_config": json.dumps(config.to_dict())}
+    props = {"agcnn.interface": interface, "agcnn.model_config": json.dumps(config.to_dict()),
+             "agcnn.weights_sha256": weights_digest(model.state_dict())}
     if time_step is not None:
         props["agcnn.time_step"] = repr(float(time_step))
     for key, value in props.items():
@@ -230,6 +233,7 @@ class OnnxForecaster:
         # a design model's file reads one set of K points per scene, (K, 1, 1, 2), in each heading frame
         self.scene_design = self.probabilistic and list(self.session.get_inputs()[1].shape[1:]) == [1, 1, 2]
         self.checked = self.session.get_outputs()[-1].name == "check"  # files exported before it have none
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)  # see ``_describe``
 
     def run(self, positions: np.ndarray, normal: np.ndarray | None = None) -> list[np.ndarray]:
         """``path`` [, ``samples``, ``raw``] of a scene (see ``EndToEnd``)."""

@@ -20,6 +20,7 @@ otherwise); a forecast that is not finite is never returned (``NonFiniteForecast
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import DEFAULT_MODEL, load_checkpoint
+from .checkpoint import DEFAULT_MODEL, load_checkpoint, weights_digest
 from .export import COVARIANCE_LIMIT, FLOAT64, EndToEnd, OnnxForecaster, export_onnx
 from .forecast import effective_sampler
 from .gaussian import (
@@ -64,6 +65,10 @@ class InputError(ValueError):
 
 class NonFiniteForecastError(ValueError):
     """The network's forecast (path, samples or covariances) is not finite for some pedestrians."""
+
+
+class GapWarning(UserWarning):
+    """``Predictor.update``: a frame came more than ``max_gap`` after the previous one, so every track restarted."""
 
 
 class RoundedInputError(InputError):
@@ -446,15 +451,39 @@ class Predictor:
         self._end_to_end = EndToEnd(self.model, checked=True, heading_frame=sampler == "design")
         self._onnx: OnnxForecaster | None = None
         if backend == "onnx":
-            if onnx_path is None:
-                onnx_path = Path(tempfile.mkdtemp(prefix="agcnn-")) / "model.onnx"
-                export_onnx(self.model, onnx_path, num_samples, heading_frame=sampler == "design")
-            self._onnx = OnnxForecaster(onnx_path)
-            if self._onnx.scene_design and sampler not in ("design", "quantized") and self.probabilistic:
-                raise ValueError(f"{onnx_path} reads a fitted design, one set of (K, 1, 1, 2) points per scene; the "
-                                 f"{sampler!r} sampler draws for every pedestrian: use a file exported for it "
-                                 "(export_onnx(..., heading_frame=False)) or the model's own sampler")
+            if onnx_path is None:  # the session holds the model once loaded: the file goes again at once
+                with tempfile.TemporaryDirectory(prefix="agcnn-") as folder:
+                    path = export_onnx(self.model, Path(folder) / "model.onnx", num_samples,
+                                       heading_frame=sampler == "design")
+                    self._onnx = OnnxForecaster(path)
+            else:
+                self._onnx = OnnxForecaster(onnx_path)
+                self._check_onnx_file(Path(onnx_path))
         self._state = _Tracks()
+
+    def _check_onnx_file(self, path: Path) -> None:
+        """Refuse an ONNX file exported from another model (its config or weights digest differ), or one that
+        reads its draws in another way than ``sampler`` gives them."""
+        assert self._onnx is not None
+        written = self._onnx.metadata.get("agcnn.model_config")
+        if written is not None:
+            ours = json.loads(json.dumps(self.config.to_dict()))
+            theirs = json.loads(written)
+            differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+            if differ:
+                raise ValueError(f"{path} was exported from another model: its agcnn.model_config differs in "
+                                 f"{', '.join(differ[:6])}; export this model (agcnn export) or pass its own file")
+        digest = self._onnx.metadata.get("agcnn.weights_sha256")
+        if digest is not None and digest != weights_digest(self.model.state_dict()):
+            raise ValueError(f"{path} holds other weights than this model (agcnn.weights_sha256 differs): it was "
+                             "exported from another checkpoint; export this one or pass its own file")
+        if self.probabilistic and self._onnx.scene_design != (self.sampler == "design"):
+            reads = ("a fitted design's points, one (K, 1, 1, 2) set per scene read in each pedestrian's heading "
+                     "frame" if self._onnx.scene_design else "standard normals in the world frame")
+            raise ValueError(f"{path} reads {reads}; the {self.sampler!r} sampler gives "
+                             f"{'the design' if self.sampler == 'design' else 'other draws'}: export the file for "
+                             f"this sampler (export_onnx(..., heading_frame={self.sampler == 'design'})) or use "
+                             "the sampler it was exported for")
 
     @classmethod
     def from_checkpoint(cls, name_or_path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> Predictor:
@@ -501,7 +530,8 @@ class Predictor:
         if session is not None:
             outputs, check = session.run_checked(histories, None if normal is None else np.asarray(normal))
         else:
-            positions = torch.from_numpy(histories if histories.flags.writeable else histories.copy())
+            contiguous = np.ascontiguousarray(histories)  # a reversed view has negative strides: torch needs a copy
+            positions = torch.from_numpy(contiguous if contiguous.flags.writeable else contiguous.copy())
             with torch.inference_mode():
                 *result, check_tensor = self._end_to_end(positions, None if normal is None else torch.as_tensor(normal))
             outputs, check = [t.numpy() for t in result], float(check_tensor)
@@ -593,6 +623,11 @@ class Predictor:
         column = np.full((len(all_ids), 1, 2), np.nan)
         column[rows, 0] = xy
         _, last_seen = first_and_last(state.times, history)
+        if len(state.times) and timestamp - state.times[-1] > self.max_gap and len(state.ids):
+            warnings.warn(GapWarning(
+                f"frames came further apart than max_gap ({self.max_gap:g} s): every track restarts, as after a "
+                "sensor blackout; if the sensor's frames are this far apart, construct the Predictor with a "
+                "max_gap above its frame interval"), stacklevel=3)
         history[timestamp - last_seen > self.max_gap] = np.nan  # gone longer than a bridgeable gap: forgotten
         times = np.append(state.times, timestamp)
         history = np.concatenate([history, column], axis=1)
@@ -607,7 +642,8 @@ class Predictor:
         step, obs_len = self.time_step, self.config.obs_len
         grid = timestamp - step * np.arange(obs_len - 1, -1, -1)
         first, last = first_and_last(state.times, state.xy)
-        ready = np.nonzero((first <= grid[0] + 1e-9) & (last > first))[0]
+        # a tolerance of a ten-thousandth of a step: Unix-time stamps summed frame by frame fall a few ulps short
+        ready = np.nonzero((first <= grid[0] + 1e-4 * step) & (last > first))[0]
         xy, first, last = state.xy[ready], first[ready], last[ready]
         # the usual frame: a track detected at the frames around every grid time is interpolated between them with
         # the weights every such track shares (what ``interpolate`` gives it), and is not coasted

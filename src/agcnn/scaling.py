@@ -64,18 +64,19 @@ def latency_vs_n(model: AttentionalGCNN, sizes: tuple[int, ...] = SIZES, num_sam
     peak resident set after it) grows only with N."""
     torch.set_num_threads(1)
     load = {"start": os.getloadavg()[0]}  # 1-minute: other jobs on the machine
-    onnx_path = export_onnx(model, Path(tempfile.mkdtemp(prefix="agcnn-scaling-")) / "model.onnx", num_samples)
     rows = []
     runs = [("sparse", "torch"), ("dense", "torch"), ("dense", "onnx")]
-    for graph, backend in runs:
-        predictor = Predictor(model, num_samples=num_samples, backend=backend,
-                              onnx_path=onnx_path if backend == "onnx" else None)
-        for count in tqdm([n for n in sizes if graph == "sparse" or n <= DENSE_LIMIT[backend]],
-                          desc=f"{graph}/{backend}"):
-            with sparse_threshold(0 if graph == "sparse" else None):
-                timing = _timed(predictor, crowd(count, model.config.obs_len))
-            rows.append({"graph": graph, "backend": backend, "pedestrians": count, **timing,
-                         "peak_rss_mib": _peak_mib()})
+    with tempfile.TemporaryDirectory(prefix="agcnn-scaling-") as folder:
+        onnx_path = export_onnx(model, Path(folder) / "model.onnx", num_samples)
+        for graph, backend in runs:
+            predictor = Predictor(model, num_samples=num_samples, backend=backend,
+                                  onnx_path=onnx_path if backend == "onnx" else None)
+            for count in tqdm([n for n in sizes if graph == "sparse" or n <= DENSE_LIMIT[backend]],
+                              desc=f"{graph}/{backend}"):
+                with sparse_threshold(0 if graph == "sparse" else None):
+                    timing = _timed(predictor, crowd(count, model.config.obs_len))
+                rows.append({"graph": graph, "backend": backend, "pedestrians": count, **timing,
+                             "peak_rss_mib": _peak_mib()})
     return {"threads": 1, "samples": num_samples, "density_per_m2": DENSITY, "neighbours": SPARSE_NEIGHBOURS,
             "sparse_above": SPARSE_ABOVE, "rows": rows, "load_average": {**load, "end": os.getloadavg()[0]},
             "allocator_environment": allocator_environment()}
