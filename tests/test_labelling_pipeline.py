@@ -1,5 +1,6 @@
 """End to end on a simulated clip: simulate-log → label → train, the outputs, and bad input."""
 
+import csv
 import hashlib
 import json
 import os
@@ -44,6 +45,15 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counts"]["nan_points"] > 0  # NaN returns are counted, not fatal
     assert summary["counts"]["tracks"] >= 1
+    # detections.csv joins the label files: each detection a kept track took names that track's id and frame
+    labelled = np.concatenate([np.loadtxt(out / "labels" / phase / "clip.txt", ndmin=2) for phase in
+                               ("train", "val", "test") if (out / "labels" / phase / "clip.txt").is_file()])
+    with open(out / "detections.csv", newline="") as handle:
+        detections = list(csv.DictReader(handle))
+    taken = {(int(float(d["frame"])), int(float(d["track_id"]))) for d in detections if float(d["track_id"]) > 0}
+    assert taken and taken <= {(int(f), int(i)) for f, i in labelled[:, :2]}
+    with open(out / "tracks.csv", newline="") as handle:
+        assert {i for _, i in taken} <= {int(float(row["track_id"])) for row in csv.DictReader(handle)}
     train = np.loadtxt(out / "labels" / "train" / "clip.txt", ndmin=2)
     assert train.shape[1] == 4 and np.isfinite(train).all()
     slow = np.loadtxt(out / "labels-2.5hz" / "train" / "clip.txt", ndmin=2)
@@ -66,6 +76,7 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
         arrays = [m for _, _, m in reader.messages(["/agcnn/tracks"])]
         assert reader.count("/velodyne_points") == 30
     assert {m.ns for a in arrays for m in a.markers} == {"tracks", "history", "forecast"}
+    assert {m.header.frame_id for a in arrays for m in a.markers} == {"map"}  # the odometry's frame (below: odom)
     assert main(["label", str(log), "--out", str(out)]) == 2  # exists: refused without --force
 
 
@@ -141,6 +152,7 @@ def test_a_nan_detection_or_pose_is_rejected_not_fatal(log, tmp_path):
     broken.mkdir()
     changed = {"x": 0, "score": 0, "odom": 0}
     with rosio.BagReader(log / "bag") as reader, rosio.BagWriter(broken / "bag") as writer:
+        start = min(t for _, t, _ in reader.messages(["/velodyne_points"]))
         for topic, t, message in reader.messages(list(reader.topics)):
             if topic.endswith("/detections") and message.detections and changed["x"] < 2:
                 changed["x"] += 1
@@ -148,13 +160,49 @@ def test_a_nan_detection_or_pose_is_rejected_not_fatal(log, tmp_path):
             elif topic.endswith("/detections") and message.detections and changed["score"] < 1:
                 changed["score"] += 1
                 message.detections[0].results[0].hypothesis.score = float("inf")
-            elif topic == "/odom" and changed["odom"] < 1 and t > 0:
+            elif topic == "/odom" and changed["odom"] < 1 and t > start + 3e8:  # poses on either side remain
                 changed["odom"] += 1
                 message.pose.pose.position.x = float("nan")
+            elif topic == "/odom" and changed["odom"] == 1 and t > start + 6e8:  # a zero quaternion: no rotation
+                changed["odom"] += 1
+                orientation = message.pose.pose.orientation
+                orientation.x = orientation.y = orientation.z = orientation.w = 0.0
             writer.write(topic, t, message)
-    assert changed == {"x": 2, "score": 1, "odom": 1}
+    assert changed == {"x": 2, "score": 1, "odom": 2}
     out = tmp_path / "labels"
-    assert main(["label", str(broken), "--out", str(out)]) == 0
+    assert main(["label", str(broken), "--out", str(out)]) == 0  # before: "Found zero norm quaternions", the log lost
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["counts"]["rejected_non_finite"] == 3 and summary["counts"]["odometry_dropped"] == 1
+    assert summary["counts"]["rejected_non_finite"] == 3 and summary["counts"]["odometry_dropped"] == 2
+    assert summary["counts"]["sweeps_without_pose"] == 0  # poses 1/30 s apart: one lost leaves 1/15 s
     assert summary["counts"]["tracks"] >= 1
+
+
+def test_sweeps_without_measured_poses_on_both_sides_are_counted_not_invented(log, tmp_path):
+    """Odometry that starts 0.15 s late and a 1 s hole in it: those sweeps get no pose held or interpolated across
+    the hole (before: counted as covered, labels 0.35 m off); the rest label as before, in the odometry's frame."""
+    with rosio.BagReader(log / "bag") as reader:
+        start = min(t for _, t, _ in reader.messages(["/velodyne_points"]))
+
+    def edit(topic, t, m):
+        if topic == "/odom":
+            if t - start < 150_000_000 or 1_000_000_000 <= t - start < 2_000_000_000:
+                return None
+            m.header.frame_id = "odom"
+        return m
+
+    bag = rewrite(log, tmp_path / "bag", edit)
+    result = label_bag(bag, config=LabelConfig(), progress=False)
+    # sweeps every 0.1 s, poses every 1/30 s: the sweeps at 0 and 0.1 s have no pose before them, those at
+    # 1.0 ... 1.9 s none within 0.1 s after (or before) them
+    assert result.counts["sweeps_without_pose"] == 2 + 10
+    assert result.world_frame == "odom"
+    out = tmp_path / "labels"
+    assert main(["label", str(bag), "--out", str(out), "--bag"]) == 0
+    with rosio.BagReader(out / "bag") as reader:
+        assert {m.header.frame_id for _, _, a in reader.messages(["/agcnn/tracks"]) for m in a.markers} == {"odom"}
+
+
+def test_label_dot_names_the_files_after_the_folder(log, tmp_path, monkeypatch):
+    monkeypatch.chdir(log)
+    assert main(["label", ".", "--out", str(tmp_path / "out")]) == 0  # before: labels/train/.txt, "log": ""
+    assert (tmp_path / "out" / "labels" / "train" / "clip.txt").is_file()

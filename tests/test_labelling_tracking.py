@@ -104,10 +104,43 @@ def test_pose_interpolation_linear_position_and_slerp_yaw():
 
 
 def test_a_single_pose_is_held_for_a_one_sweep_log():
-    poses = PoseTrack(np.array([100]), np.array([[1.0, 2.0, 0.0]]), Rotation.from_euler("z", [[90.0]], degrees=True))
-    assert poses.covers(np.array([100, 150, 300]), 100).tolist() == [True, True, False]
-    np.testing.assert_allclose(to_world(np.array([[1.0, 0.0, 0.0]]), np.array([100]), poses)[0], [1.0, 3.0, 0.0],
+    ms = 1_000_000
+    poses = PoseTrack(np.array([100 * ms]), np.array([[1.0, 2.0, 0.0]]), Rotation.from_euler("z", [[90.0]], degrees=True))
+    assert poses.covers(np.array([100, 150, 300]) * ms, 100 * ms).tolist() == [True, False, False]  # none after 150
+    np.testing.assert_allclose(to_world(np.array([[1.0, 0.0, 0.0]]), np.array([100 * ms]), poses)[0], [1.0, 3.0, 0.0],
                                atol=1e-9)
+
+
+def test_covers_needs_a_measured_pose_close_on_both_sides():
+    ms = 1_000_000
+    poses = PoseTrack(np.array([100, 200, 300, 1300, 1400]) * ms, np.zeros((5, 3)), Rotation.identity(5))
+    times = np.array([50, 99.5, 100, 150, 300, 350, 800, 1250, 1400, 1400.5, 1450]) * ms
+    assert poses.covers(times.astype(np.int64), 100 * ms).tolist() == [
+        False,  # before the first pose: no pose before it
+        True, True, True, True,  # within 1 ms of a pose, or between two at most 0.1 s away
+        False, False, False,  # in the 1 s hole: a pose before, none within 0.1 s after (or before)
+        True, True,  # the last pose, and 0.5 ms past it
+        False]  # past the last pose by 50 ms: held, not measured
+
+
+def test_fill_gaps_matches_the_grid_version_and_joins_tracker_ids_to_label_ids():
+    from agcnn.labelling.world import label_track_ids
+    from agcnn.vehicle import build_tracks
+
+    rng = np.random.default_rng(0)
+    frames, ids = np.arange(400), np.arange(1, 31) * 7  # 30 tracker ids, each seen at random frames
+    seen = rng.random((len(frames), len(ids))) < 0.3
+    positions = rng.normal(size=(len(frames), len(ids), 2)).cumsum(0)
+    f, t = np.nonzero(seen)
+    rows = np.column_stack([frames[f] + 5, ids[t], positions[f, t]])[rng.permutation(len(f))]
+    filled, interpolated, tracks = fill_gaps(rows, max_gap=3)
+    expected = build_tracks(positions, seen, 3, first_frame=5)  # the dense frames × tracks grid of before
+    assert (interpolated, tracks) == expected[1:] and np.array_equal(filled, expected[0])
+    label = label_track_ids(rows, 3, rows[:, 0], rows[:, 1])
+    joined = {(int(a), int(b)) for a, b in zip(rows[:, 0], label, strict=True)}
+    assert joined == {(int(a), int(b)) for a, b in filled[:, :2]} & joined and (label > 0).all()
+    assert len(joined) == len(rows)  # one label row per detection, none shared
+    assert label_track_ids(rows, 3, np.array([5.0, 5.0]), np.array([0.0, 999.0])).tolist() == [0, 0]  # no track
 
 
 def test_pose_track_rejects_backwards_time():

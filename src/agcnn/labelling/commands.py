@@ -147,11 +147,12 @@ def cmd_label(args: argparse.Namespace) -> None:
                                                               layout=args.detector_layout))
     with atomic_folder(out, [source], args.force) as folder:
         result = label_bag(bag, topics, config, args.weights, detector=detector)
-        summary = write_result(folder, source.name, result, config.rate_hz, args.name)
+        summary = write_result(folder, source.resolve().name, result, config.rate_hz, args.name)  # `label .` too
         if args.bag:
             forecasts = forecast_tracks(result.rows, config.rate_hz, args.forecast_model) if args.forecast_model else None
             copy_bag_with_markers(bag, folder / "bag", topics.tracks,
-                                  track_markers(result.rows, result.first_ns, config.rate_hz, forecasts=forecasts))
+                                  track_markers(result.rows, result.first_ns, config.rate_hz, result.world_frame,
+                                                forecasts=forecasts))
     print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
           f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
 

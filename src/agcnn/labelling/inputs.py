@@ -43,7 +43,8 @@ class LogInputs:
     base_from_lidar: np.ndarray  # 4x4
     lidar_frame: str
     sweeps: int
-    odometry_dropped: int = 0  # odometry messages with a non-finite pose, left out of the pose track
+    odometry_dropped: int = 0  # odometry messages with a non-finite pose or a zero quaternion, left out of the poses
+    world_frame: str = "map"  # the odometry's frame (its header's frame_id): what the labels' x, y are in
 
 
 def _chain(tf: dict[str, tuple[str, np.ndarray]], frame: str, base: str, where: str) -> np.ndarray:
@@ -79,7 +80,7 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         reader.require(topic, msgtype)
     infos: dict[str, tuple[int, object]] = {}
     detections: dict[str, list[tuple[int, object]]] = {t: [] for t in needed if needed[t] == DETECTIONS}
-    odom: list[tuple[int, float, float, float, tuple[float, float, float, float], str]] = []
+    odom: list[tuple[int, float, float, float, tuple[float, float, float, float], str, str]] = []
     tf: dict[str, tuple[str, np.ndarray]] = {}
     lidar_frame = None
     for topic, time_ns, message in reader.messages([t for t in needed if t != topics.lidar]):
@@ -91,7 +92,7 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
             p = message.pose.pose
             q = p.orientation
             odom.append((stamp_ns(message.header), p.position.x, p.position.y, p.position.z, (q.x, q.y, q.z, q.w),
-                         message.child_frame_id))
+                         message.child_frame_id, message.header.frame_id))
         else:
             tf.update(read_tf(message))
     for _, _, message in reader.messages([topics.lidar]):
@@ -99,9 +100,10 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         break
     if not odom:
         raise BagError(f"{reader.path}: topic {topics.odom} has no messages")
-    finite = [o for o in odom if np.isfinite([*o[1:4], *o[4]]).all()]  # a NaN pose is a lost message, not the log's end
+    # a NaN pose, or a zero quaternion (no rotation at all), is a lost message, not the log's end
+    finite = [o for o in odom if np.isfinite([*o[1:4], *o[4]]).all() and np.linalg.norm(o[4]) > 1e-6]
     if not finite:
-        raise BagError(f"{reader.path}: topic {topics.odom} has no finite pose")
+        raise BagError(f"{reader.path}: topic {topics.odom} has no finite pose (with a non-zero quaternion)")
     dropped, odom = len(odom) - len(finite), finite
     base = odom[0][5]
     times = np.array([o[0] for o in odom], dtype=np.int64)
@@ -128,4 +130,4 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
     if lidar_frame is None:
         raise BagError(f"{reader.path}: topic {topics.lidar} has no messages")
     base_from_lidar = _chain(tf, lidar_frame, base, f"{topics.tf_static} (lidar)")
-    return LogInputs(streams, poses, base_from_lidar, lidar_frame, reader.count(topics.lidar), dropped)
+    return LogInputs(streams, poses, base_from_lidar, lidar_frame, reader.count(topics.lidar), dropped, odom[0][6])

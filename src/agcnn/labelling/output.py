@@ -134,11 +134,19 @@ def track_markers(rows: np.ndarray, first_ns: int, rate_hz: float, frame_id: str
     where given, the forecast path of the track (``forecasts[frame][track]`` (T, 2))."""
     step = round(1e9 / rate_hz)
     out = []
-    for frame in np.unique(rows[:, 0].astype(np.int64)):
-        stamp = first_ns + int(frame) * step
+    # rows by (track, frame) once: a track's last ``history`` positions are then one slice (no scan per frame)
+    ordered = rows[np.lexsort((rows[:, 0], rows[:, 1]))]
+    frames, tracks = ordered[:, 0].astype(np.int64), ordered[:, 1].astype(np.int64)
+    width = int(frames.max()) + history + 1 if len(frames) else 1
+    keys = tracks * width + frames  # sorted
+    starts = np.searchsorted(keys, tracks * width + np.maximum(frames - history + 1, 0))
+    by_frame = np.argsort(frames, kind="stable")
+    for group in np.split(by_frame, np.flatnonzero(np.diff(frames[by_frame])) + 1) if len(frames) else []:
+        frame = int(frames[group[0]])
+        stamp = first_ns + frame * step
         markers = []
-        for track in rows[rows[:, 0] == frame][:, 1].astype(np.int64):
-            path = rows[(rows[:, 1] == track) & (rows[:, 0] <= frame) & (rows[:, 0] > frame - history)][:, 2:4]
+        for row in group:
+            track, path = int(tracks[row]), ordered[starts[row]: row + 1, 2:4]
             hue = ((track * 0.618) % 1.0, 0.6, 1.0 - (track * 0.618) % 1.0, 0.9)
             markers.append(_marker(stamp, frame_id, "tracks", int(track), 3, path, hue, 0.5, 2 * step, str(track)))
             if len(path) > 1:

@@ -37,13 +37,13 @@ from .projection import ground_points, in_boxes, project
 from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
 from .sync import nearest
 from .tracking import Tracker, TrackerConfig
-from .world import fill_gaps, smooth, to_world
+from .world import fill_gaps, label_track_ids, smooth, to_world
 
 CLASSIFIERS = ("cnn", "geometric", "none")
 # times are offsets from LabelResult.first_ns (exact in float64 for 100 days of log)
 DETECTION_COLUMNS = ("sweep_offset_ns", "frame", "image_offset_ns", "camera", "cx", "cy", "w", "h", "score", "x", "y",
                      "sensor_x", "sensor_y", "probability", "thickness", "width", "height", "points", "pedestrian",
-                     "tracker_id")
+                     "tracker_id", "track_id")  # track_id: the label files' and tracks.csv's id, 0 for none
 REJECTION_COLUMNS = ("time_ns", "camera", "cx", "cy", "w", "h", "score", "reason")
 
 
@@ -84,6 +84,7 @@ class LabelResult:
     cpu_seconds: float  # CPU time of this process (one thread): the one-core cost on a shared machine
     voxels: torch.Tensor | None = None  # (D, 1, G, G, G) with keep_voxels (classifier training)
     patches: np.ndarray | None = None  # (D, 3, H, W) uint8 RGB with keep_patches (classifier training)
+    world_frame: str = "map"  # the odometry's frame_id: the frame of the labels' positions (and of track markers)
 
 
 @dataclass
@@ -333,7 +334,9 @@ class Labeller:
         tracked = self.tracker.rows()
         rows, interpolated, tracks = fill_gaps(tracked[:, :4], self.config.max_gap)
         rows = smooth(rows, self.config.smooth_window)
-        detections = np.concatenate(self.detections) if self.detections else np.zeros((0, len(DETECTION_COLUMNS)))
+        detections = np.concatenate(self.detections) if self.detections else np.zeros((0, len(DETECTION_COLUMNS) - 1))
+        track_ids = label_track_ids(tracked[:, :4], self.config.max_gap, detections[:, 1], detections[:, -1])
+        detections = np.column_stack([detections, track_ids])
         counts = {**self.counts, "detections_used": len(detections), "rejected": len(self.rejected),
                   "tracks": tracks, "interpolated_points": interpolated, "track_points": len(rows)}
         reasons: dict[str, int] = {}
@@ -342,7 +345,7 @@ class Labeller:
         counts.update({f"rejected_{k}": v for k, v in sorted(reasons.items())})
         return LabelResult(rows, detections, self.rejected, self.first_ns or 0, self.last_ns or 0, counts, seconds,
                            cpu_seconds, torch.cat(self.voxels) if self.voxels else None,
-                           np.concatenate(self.patches) if self.patches else None)
+                           np.concatenate(self.patches) if self.patches else None, self.inputs.world_frame)
 
 
 def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,

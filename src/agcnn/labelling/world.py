@@ -10,7 +10,6 @@ from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..data import DataError
-from ..vehicle import build_tracks
 from .sync import check_increasing
 
 
@@ -26,7 +25,7 @@ class PoseTrack:
     def __post_init__(self) -> None:
         if len(self.times_ns) == 0:
             raise DataError(f"{self.topic}: no poses")
-        if len(self.times_ns) == 1:  # a one-sweep log: the pose is held (``covers`` allows a tolerance)
+        if len(self.times_ns) == 1:  # a one-sweep log: its one pose serves a sweep within ``covers``'s hold
             self.times_ns = np.array([self.times_ns[0], self.times_ns[0] + 1])
             self.positions = np.repeat(self.positions, 2, axis=0)
             self.rotations = Rotation.concatenate([self.rotations, self.rotations])
@@ -36,9 +35,17 @@ class PoseTrack:
             raise DataError(f"{self.topic}: non-finite pose at t={int(self.times_ns[np.argmax(bad)])} ns")
         self._slerp = Slerp((self.times_ns - self.times_ns[0]) * 1e-9, self.rotations)
 
-    def covers(self, times_ns: np.ndarray, tolerance_ns: int = 0) -> np.ndarray:
-        """Mask of the times inside the pose track's span (± tolerance)."""
-        return (times_ns >= self.times_ns[0] - tolerance_ns) & (times_ns <= self.times_ns[-1] + tolerance_ns)
+    def covers(self, times_ns: np.ndarray, max_gap_ns: int, hold_ns: int = 1_000_000) -> np.ndarray:
+        """Mask of the times with a pose at most ``max_gap_ns`` before and one at most that after them (a pose
+        within ``hold_ns``, 1 ms, counts for both sides): the times ``at`` interpolates between measured poses,
+        not across a gap in the odometry nor past its ends (where it would hold or invent a pose)."""
+        before = np.searchsorted(self.times_ns, times_ns, side="right") - 1
+        after = np.searchsorted(self.times_ns, times_ns, side="left")
+        since = np.where(before >= 0, times_ns - self.times_ns[before.clip(0)], np.iinfo(np.int64).max)
+        until = np.where(after < len(self.times_ns),
+                         self.times_ns[after.clip(max=len(self.times_ns) - 1)] - times_ns, np.iinfo(np.int64).max)
+        nearest = np.minimum(since, until)
+        return ((since <= max_gap_ns) & (until <= max_gap_ns)) | (nearest <= hold_ns)
 
     def at(self, times_ns: np.ndarray) -> tuple[np.ndarray, Rotation]:
         """Positions (K, 3), linearly interpolated, and rotations by slerp at times inside the span (clamped)."""
@@ -53,20 +60,49 @@ def to_world(points: np.ndarray, times_ns: np.ndarray, poses: PoseTrack) -> np.n
     return rotation.apply(points) + position
 
 
+def _segments(rows: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows (frame, track id, x, y) sorted by track and frame, their frames (int), the track (from 1) of each row
+    after a gap of more than ``max_gap`` frames splits a tracker's track, and where each new track starts."""
+    ordered = rows[np.lexsort((rows[:, 0], rows[:, 1]))]
+    frames = ordered[:, 0].astype(np.int64)
+    starts = np.r_[True, (ordered[1:, 1] != ordered[:-1, 1]) | (np.diff(frames) > max_gap + 1)]
+    return ordered, frames, np.cumsum(starts), starts
+
+
 def fill_gaps(rows: np.ndarray, max_gap: int) -> tuple[np.ndarray, int, int]:
     """Rows (frame, track id, x, y) → the same tracks with gaps of up to ``max_gap`` frames interpolated
-    linearly and longer gaps splitting a track. Returns rows (renumbered ids from 1), interpolated, tracks."""
+    linearly and longer gaps splitting a track. Returns rows (renumbered ids from 1, in the tracker's id order),
+    interpolated, tracks. Memory and time linear in the rows (no frames × tracks grid: a long log has both)."""
     if len(rows) == 0:
         return np.zeros((0, 4)), 0, 0
-    first = int(rows[:, 0].min())
-    span = int(rows[:, 0].max()) - first + 1
-    _, track_index = np.unique(rows[:, 1], return_inverse=True)
-    grid = np.full((span, track_index.max() + 1, 2), np.nan)
-    visible = np.zeros(grid.shape[:2], dtype=bool)
-    at = rows[:, 0].astype(np.int64) - first
-    grid[at, track_index] = rows[:, 2:4]
-    visible[at, track_index] = True
-    return build_tracks(grid, visible, max_gap, first_frame=first)
+    ordered, frames, track, starts = _segments(rows, max_gap)
+    ends = np.r_[starts[1:], True]  # the last row of each track emits itself; the others every frame to the next
+    emitted = np.where(ends, 1, np.r_[np.diff(frames), 1])
+    source = np.repeat(np.arange(len(ordered)), emitted)
+    offset = np.arange(emitted.sum()) - np.repeat(np.cumsum(emitted) - emitted, emitted)
+    after = np.minimum(source + 1, len(ordered) - 1)
+    slope = (ordered[after, 2:4] - ordered[source, 2:4]) / emitted[source, None]  # as np.interp: y0 + slope·Δ
+    xy = slope * offset[:, None] + ordered[source, 2:4]
+    filled = np.column_stack([frames[source] + offset, track[source], xy])
+    return filled, int(emitted.sum() - len(ordered)), int(track[-1])
+
+
+def label_track_ids(rows: np.ndarray, max_gap: int, frames: np.ndarray, tracker_ids: np.ndarray) -> np.ndarray:
+    """The track id that ``fill_gaps(rows, max_gap)`` gives the row of each (frame, tracker id) query, 0 where
+    ``rows`` has no such row (a detection no kept track took): joins the detections to the label files."""
+    out = np.zeros(len(frames), dtype=np.int64)
+    if len(rows) == 0 or len(frames) == 0:
+        return out
+    ordered, row_frames, track, _ = _segments(rows, max_gap)
+    ids, row_id = np.unique(ordered[:, 1], return_inverse=True)
+    width = int(max(row_frames.max(), np.max(frames)) + 1)
+    keys = row_id * width + row_frames  # sorted: rows by (id, frame)
+    which = np.searchsorted(ids, tracker_ids).clip(max=len(ids) - 1)
+    query = which * width + frames.astype(np.int64)
+    at = np.searchsorted(keys, query).clip(max=len(keys) - 1)
+    found = (ids[which] == tracker_ids) & (keys[at] == query)
+    out[found] = track[at[found]]
+    return out
 
 
 def smooth(rows: np.ndarray, window: int, order: int = 2) -> np.ndarray:
