@@ -79,7 +79,8 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
     for topic, msgtype in needed.items():
         reader.require(topic, msgtype)
     infos: dict[str, tuple[int, object]] = {}
-    detections: dict[str, list[tuple[int, object]]] = {t: [] for t in needed if needed[t] == DETECTIONS}
+    detections: dict[str, list[tuple[int, tuple[np.ndarray, np.ndarray, list[str]]]]] = {
+        t: [] for t in needed if needed[t] == DETECTIONS}
     odom: list[tuple[int, float, float, float, tuple[float, float, float, float], str, str]] = []
     tf: dict[str, tuple[str, np.ndarray]] = {}
     lidar_frame = None
@@ -87,7 +88,8 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         if needed[topic] == CAMERA_INFO:
             infos.setdefault(topic, (time_ns, message))
         elif needed[topic] == DETECTIONS:
-            detections[topic].append((stamp_ns(message.header), message))
+            t = stamp_ns(message.header)  # parsed as it streams: only the arrays are kept, not the decoded message
+            detections[topic].append((t, read_detections(message, f"{topic} at t={t} ns")))
         elif needed[topic] == ODOMETRY:
             p = message.pose.pose
             q = p.orientation
@@ -120,7 +122,7 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
             det_topic, frames = topics.image_topic(camera), []
         else:
             det_topic = topics.detections_topic(camera)
-            frames = [(t, read_detections(m, f"{det_topic} at t={t} ns")) for t, m in detections[det_topic]]
+            frames = detections[det_topic]
         frame_times = np.array([t for t, _ in frames], dtype=np.int64)
         check_increasing(frame_times, det_topic)
         parsed = [p for _, p in frames]
