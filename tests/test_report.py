@@ -210,3 +210,53 @@ def test_a_malformed_results_file_is_one_error_naming_it_and_the_readme_stays(tm
     readme.write_text("".join(f"# {name}\n<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
     assert set(update_readme(readme, results)) == set(SECTIONS)
     assert update_readme(readme, results) == []  # nothing changed the second time: nothing reported
+
+
+def test_models_folder_rows_any_name_refuses_ambiguity_and_other_windows_and_says_what_it_skipped(tmp_path, capsys):
+    """A model's row appears under any name (before: a name outside ``LABELS`` was evaluated but printed nowhere);
+    a fitted <split>-<name>.pt beside the run folder it came from is ambiguous; a model of other windows, a run
+    without final.pt and a file of no split are named, not dropped or crashed on."""
+    import torch
+
+    from agcnn.checkpoint import save_atomic
+    from agcnn.model import AttentionalGCNN, ModelConfig
+    from agcnn.report import _model_files, _split_model, _warn_strays
+
+    results = {"splits": {"zara1": {"seed1-probabilistic": {"ade": 0.5, "fde": 1.0, "bon_ped_ade": 0.3,
+                                                             "bon_ped_fde": 0.6, "bon_scene_ade": 0.4,
+                                                             "bon_scene_fde": 0.8, "position_nll": 1.2}}},
+               "protocol": {"samples": 20}}
+    results["average"] = results["splits"]["zara1"]
+    table = format_table(results)
+    assert table.count("| seed1-probabilistic | 0.50/1.00 |") == 1 and "| seed1-probabilistic | 0.30/0.60 |" in table
+
+    def save(path, **config):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        model = AttentionalGCNN(ModelConfig(**config))
+        save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict()}, path)
+        return path
+
+    torch.manual_seed(0)
+    save(tmp_path / "zara1-probabilistic" / "final.pt")
+    (tmp_path / "zara1-unfinished" / "main").mkdir(parents=True)
+    save(tmp_path / "zara1_typo.pt")
+    with pytest.warns(UserWarning, match=r"zara1-unfinished: no final\.pt"):
+        assert set(_model_files(tmp_path, "zara1")) == {"probabilistic"}
+    with pytest.warns(UserWarning, match=r"zara1_typo\.pt match no <split>-<name>\.pt"):
+        _warn_strays(tmp_path, ["zara1"])
+    save(tmp_path / "zara1-probabilistic.pt")  # as fit-tail --out writes beside the run
+    with pytest.raises(FileNotFoundError, match=r"both .*zara1-probabilistic\.pt and .*final\.pt are zara1-probabilistic"):
+        _model_files(tmp_path, "zara1")
+    short = save(tmp_path / "other" / "zara1-short.pt", obs_len=4)
+    with pytest.raises(ValueError, match=r"zara1-short\.pt: observes 4 and predicts 12 steps; this benchmark's"):
+        _split_model(short, "zara1")  # before: a RuntimeError about conv channels, no file named
+
+
+def test_train_seconds_count_this_trainings_runs_only(tmp_path):
+    from agcnn.pipeline import _logged_seconds
+
+    for run, seconds in (("main", [1.0, 2.0]), ("alpha-0.5", [4.0]), ("alpha-0.25", [8.0])):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "log.jsonl").write_text("".join(json.dumps({"epoch": e, "seconds": s}) + "\n"
+                                                          for e, s in enumerate(seconds)))
+    assert _logged_seconds([tmp_path / "main", tmp_path / "alpha-0.5"]) == 7.0  # an earlier search's trial left out

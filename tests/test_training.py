@@ -34,6 +34,32 @@ def test_training_is_seeded_and_resumable(tmp_path, data_root):
     assert full.exists() and resumed.exists()
 
 
+def test_a_run_stopped_between_its_log_line_and_last_pt_logs_each_epoch_once(tmp_path, data_root, monkeypatch):
+    """Killed after epoch 1's log line but before its last.pt: the rerun redoes epoch 1 from epoch 0's last.pt and
+    its log holds each epoch once (before: 0, 1, 1, and train_seconds counted epoch 1 twice)."""
+    import agcnn.train as training
+
+    saves = {"last": 0}
+    real = training.save_atomic
+
+    def stops_at_the_second_last_pt(obj, path):
+        if str(path).endswith("last.pt"):
+            saves["last"] += 1
+            if saves["last"] == 2:
+                raise KeyboardInterrupt("killed")
+        real(obj, path)
+
+    monkeypatch.setattr(training, "save_atomic", stops_at_the_second_last_pt)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(), data_root, tmp_path / "run", progress=False)
+    monkeypatch.setattr(training, "save_atomic", real)
+    logged = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert logged == [0, 1]  # epoch 1 logged, its last.pt not written
+    train(_config(), data_root, tmp_path / "run", progress=False)
+    logged = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert logged == [0, 1]
+
+
 def test_a_run_resumed_on_another_thread_count_says_so_and_logs_each_epochs_count(tmp_path, data_root):
     threads = torch.get_num_threads()
     try:

@@ -324,7 +324,7 @@ def _cross_model(root: Path, split: str, head: str, setting: str, out_dir: Path,
     best = train(config, root, run_dir)
     upgrade_checkpoint(best, time_step=1.0 / SensorConfig().rate_hz)
     model, blob = load_checkpoint(best)
-    blob = {**blob, "train_seconds": _logged_seconds(run_dir) + blob["prepare_seconds"]}
+    blob = {**blob, "train_seconds": _logged_seconds([run_dir]) + blob["prepare_seconds"]}
     if head == "probabilistic":
         val = load_split(root, split, "val", OBS_LEN, PRED_LEN, min_peds=1)
         model = with_calibration(model, position_scale=tuple(coverage_scales(model, val).tolist()))

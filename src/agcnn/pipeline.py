@@ -92,9 +92,11 @@ def search_alpha(
     return best["alpha"], trials
 
 
-def _logged_seconds(run_dir: Path) -> float:
-    """Training time of every epoch under ``run_dir`` (α trials included), from the logs: survives resumes."""
-    return sum(json.loads(line)["seconds"] for log in run_dir.rglob("log.jsonl") for line in log.read_text().splitlines())
+def _logged_seconds(runs: list[Path]) -> float:
+    """Training time of every epoch of the ``train`` runs in ``runs`` (their folders), from their logs: survives
+    resumes; a caller names the runs of this training only (not an earlier α search's trials in the same folder)."""
+    logs = [run / "log.jsonl" for run in runs]
+    return sum(json.loads(line)["seconds"] for log in logs if log.is_file() for line in log.read_text().splitlines())
 
 
 def train_and_ship(
@@ -148,7 +150,8 @@ def train_and_ship(
     if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
         return best_path
     model, blob = load_checkpoint(best_path)
-    train_seconds = _logged_seconds(run_dir) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
+    runs = [run_dir / "main", *(run_dir / f"alpha-{t['alpha']:g}" for t in search or [])]  # this search's trials
+    train_seconds = _logged_seconds(runs) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
     correlation_fit = None
     if head == "probabilistic" and fit_correlation and model.config.uncertainty == "steps":
         val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len, min_peds)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import statistics
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -54,6 +55,7 @@ LABELS = {
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
 QMC_MODELS = (ANCHOR, "probabilistic", "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT)
+OBS_LEN, PRED_LEN = 8, 12  # the benchmark's windows (what load_split cuts by default)
 SPLIT_LABELS = {"eth": "ETH", "hotel": "Hotel", "univ": "Univ", "zara1": "Zara1", "zara2": "Zara2"}
 
 
@@ -63,10 +65,29 @@ def _model_files(models: str | Path, split: str) -> dict[str, Path]:
     if not folder.is_dir():
         raise FileNotFoundError(f"--models {models}: no such folder")
     found = {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
-    found.update({p.parent.name[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*/final.pt"))})
+    for run in sorted(p for p in folder.glob(f"{split}-*") if p.is_dir()):
+        name, final = run.name[len(split) + 1 :], run / "final.pt"
+        if not final.is_file():
+            warnings.warn(f"{run}: no final.pt (an unfinished run?); skipped", stacklevel=2)
+        elif name in found:  # agcnn fit-tail/fit-design --out writes <split>-<name>.pt beside the run it fitted
+            raise FileNotFoundError(f"--models {models}: both {found[name]} and {final} are {split}-{name}; "
+                                    "move one of them (which to score is not clear)")
+        else:
+            found[name] = final
     if not found:  # evaluating only the baselines would look like a result
         raise FileNotFoundError(f"--models {models}: no {split}-<name>.pt or {split}-<name>/final.pt in it")
     return found
+
+
+def _warn_strays(models: str | Path, splits: list[str]) -> None:
+    """Say which ``.pt`` files of a --models folder no evaluated split's ``<split>-<name>.pt`` pattern takes (a typo
+    would otherwise drop a model without a word); files of the other ETH/UCY splits are expected there."""
+    folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
+    prefixes = tuple(f"{s}-" for s in {*splits, *SPLITS})
+    strays = sorted(p.name for p in folder.glob("*.pt") if not p.name.startswith(prefixes))
+    if strays:
+        warnings.warn(f"--models {models}: {', '.join(strays[:5])}{', …' if len(strays) > 5 else ''} match no "
+                      f"<split>-<name>.pt of {', '.join(splits)}; skipped", stacklevel=3)
 
 
 def _split_model(path: Path, split: str) -> AttentionalGCNN:
@@ -74,6 +95,10 @@ def _split_model(path: Path, split: str) -> AttentionalGCNN:
     holds the other splits' test recordings, so its score would be a leak. Models of other datasets pass
     (a cross-dataset test)."""
     model, meta = load_checkpoint(path)
+    windows = (model.config.obs_len, model.config.pred_len)
+    if windows != (OBS_LEN, PRED_LEN):
+        raise ValueError(f"{path}: observes {windows[0]} and predicts {windows[1]} steps; this benchmark's scenes are "
+                         f"{OBS_LEN} + {PRED_LEN} (an on-vehicle model: agcnn experiment on-vehicle scores those)")
     recipe = meta.get("train_config")
     trained = recipe.get("split") if isinstance(recipe, dict) else None
     if trained in SPLITS and trained != split:
@@ -104,6 +129,7 @@ def evaluate_table(
     # every model is loaded (and so checked) before any evaluation: a bad --models or file fails at once
     loaded = {split: {name: _split_model(path, split) for name, path in _model_files(models, split).items()}
               for split in splits}
+    _warn_strays(models, splits)
     for split in splits:
         scenes = load_split(root, split, phase, stride=stride)
         rows: dict[str, dict] = {}
@@ -221,9 +247,10 @@ def _table(results: dict, title: str, ade: str, fde: str, methods: list[str]) ->
 def format_table(results: dict) -> str:
     """Markdown: (1) best-of-N per pedestrian, (1b) per scene, NLL, (2) single-path ADE/FDE."""
     first = next(iter(results["splits"].values()))
-    sampled = [m for m in LABELS if m in first and "bon_ped_ade" in first[m]]
-    with_nll = [m for m in LABELS if m in first and "position_nll" in first[m]]
-    point = [m for m in LABELS if m in first and "ade" in first[m]]
+    methods = [m for m in LABELS if m in first] + [m for m in first if m not in LABELS]  # any name: its own label
+    sampled = [m for m in methods if "bon_ped_ade" in first[m]]
+    with_nll = [m for m in methods if "position_nll" in first[m]]
+    point = [m for m in methods if "ade" in first[m]]
     k = results["protocol"]["samples"]
     lines = _table(results, f"(1) ADE/FDE, best of {k}, per pedestrian", "bon_ped_ade", "bon_ped_fde", sampled)
     lines += [""] + _table(results, f"(1b) ADE/FDE, best of {k}, per scene", "bon_scene_ade", "bon_scene_fde", sampled)

@@ -204,6 +204,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         start_epoch, best = state["epoch"] + 1, state["best"]
+        if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
+            kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
+                    if json.loads(line)["epoch"] < start_epoch]
+            log_path.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
     elif log_path.exists() and context.is_main:
         log_path.unlink()
 
