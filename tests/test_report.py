@@ -240,9 +240,10 @@ def test_models_folder_rows_any_name_refuses_ambiguity_and_other_windows_and_say
     save(tmp_path / "zara1-probabilistic" / "final.pt")
     (tmp_path / "zara1-unfinished" / "main").mkdir(parents=True)
     save(tmp_path / "zara1_typo.pt")
+    save(tmp_path / "onvehicle-deterministic.pt")  # another kind of model: not meant for zara1, not named
     with pytest.warns(UserWarning, match=r"zara1-unfinished: no final\.pt"):
         assert set(_model_files(tmp_path, "zara1")) == {"probabilistic"}
-    with pytest.warns(UserWarning, match=r"zara1_typo\.pt match no <split>-<name>\.pt"):
+    with pytest.warns(UserWarning, match=r"--models .*: zara1_typo\.pt match no <split>-<name>\.pt"):
         _warn_strays(tmp_path, ["zara1"])
     save(tmp_path / "zara1-probabilistic.pt")  # as fit-tail --out writes beside the run
     with pytest.raises(FileNotFoundError, match=r"both .*zara1-probabilistic\.pt and .*final\.pt are zara1-probabilistic"):

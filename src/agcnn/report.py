@@ -80,11 +80,12 @@ def _model_files(models: str | Path, split: str) -> dict[str, Path]:
 
 
 def _warn_strays(models: str | Path, splits: list[str]) -> None:
-    """Say which ``.pt`` files of a --models folder no evaluated split's ``<split>-<name>.pt`` pattern takes (a typo
-    would otherwise drop a model without a word); files of the other ETH/UCY splits are expected there."""
+    """Say which ``.pt`` files of a --models folder look meant for an evaluated split but miss its ``<split>-<name>.pt``
+    pattern (``zara1_x.pt``, ``Zara1-x.pt``): a typo would otherwise drop a model without a word. Other models
+    (another dataset's, the on-vehicle ones) are not meant for these splits and pass unremarked."""
     folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
-    prefixes = tuple(f"{s}-" for s in {*splits, *SPLITS})
-    strays = sorted(p.name for p in folder.glob("*.pt") if not p.name.startswith(prefixes))
+    strays = sorted(p.name for p in folder.glob("*.pt")
+                    if any(p.name.lower().startswith(s) and not p.name.startswith(f"{s}-") for s in splits))
     if strays:
         warnings.warn(f"--models {models}: {', '.join(strays[:5])}{', …' if len(strays) > 5 else ''} match no "
                       f"<split>-<name>.pt of {', '.join(splits)}; skipped", stacklevel=3)
