@@ -51,6 +51,8 @@ LABELS = {
     "heading-speed-probabilistic": "Ours, heading frame in units of the walker's speed, quantized joint samples",
     "heading-speed-probabilistic" + "-mc": "Ours, heading frame in units of the walker's speed, random samples",
     "heading-stgcnn-probabilistic": "Social-STGCNN kernel, heading frame, position Gaussians with a fitted tail, fitted design",
+    "heading-stgcnn-probabilistic" + "-mc":
+        "Social-STGCNN kernel, heading frame, position Gaussians with a fitted tail, random samples",
 }
 PLOTTED = (ANCHOR, "equivariant-probabilistic", "equivariant-probabilistic" + INDEPENDENT,
            "equivariant-probabilistic-position-nll")  # the reliability plot's curves
