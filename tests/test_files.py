@@ -261,6 +261,11 @@ def test_atomic_folder_replaces_only_its_own_earlier_output(tmp_path):
         (folder / "half.txt").write_text("x")
         raise RuntimeError("interrupted")
     assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "summary.json"]
+    with pytest.raises(OutputError, match=re.escape("did not write (late.txt)")):
+        with atomic_folder(out, "label") as folder:
+            (out / "late.txt").write_text("written while the command ran")  # checked again before the swap
+    assert (out / "late.txt").is_file()
+    (out / "late.txt").unlink()
     link = tmp_path / "link"
     link.symlink_to(out)
     with pytest.raises(OutputError, match="not a folder this command wrote"):
@@ -300,8 +305,8 @@ def test_ship_to_replaces_only_an_earlier_model(tmp_path, data_root, capsys):
     ship.mkdir()
     victim.write_text("precious")
     target = ship / "zara1-probabilistic.pt"
-    argv = ["train", "--data", str(data_root), "--splits", "zara1", "--epochs", "1", "--limit-scenes", "8",
-            "--out", str(tmp_path / "runs"), "--ship-to", str(ship)]
+    argv = ["train", "--data", str(data_root), "--splits", "eth,zara1", "--epochs", "1", "--limit-scenes", "8",
+            "--out", str(tmp_path / "runs"), "--ship-to", str(ship)]  # zara1's target checked before eth trains
     target.symlink_to(victim)
     assert main(argv) == 2
     assert "is a symbolic link; refusing to install a model through it" in _error(capsys, "train")

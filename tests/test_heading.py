@@ -355,6 +355,10 @@ def test_design_models_check_and_file_refuse_what_they_cannot_read(tmp_path):
     for sampler in ("mc", "quantized"):  # both draw in the world frame: the file would misread them
         with pytest.raises(ValueError, match="reads a fitted design"):
             Predictor(fitted, num_samples=20, sampler=sampler, backend="onnx", onnx_path=path)
+    with pytest.warns(UserWarning, match="quantized"):  # another count than the design's: exported as Predictor
+        ten = export_onnx(fitted, tmp_path / "ten.onnx", 10)  # draws it (agcnn export --samples 10)
+        assert Predictor(fitted, num_samples=10, backend="onnx", onnx_path=ten).predict(history.numpy()).samples.shape \
+            == (10, 4, 12, 2)
     world = export_onnx(fitted, tmp_path / "mc.onnx", 20, heading_frame=False)
     assert not OnnxForecaster(world).scene_design
     with pytest.raises(ValueError, match="reads standard normals in the world frame; the 'design' sampler"):

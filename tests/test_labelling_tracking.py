@@ -117,10 +117,15 @@ def test_covers_needs_a_measured_pose_close_on_both_sides():
     times = np.array([50, 99.5, 100, 150, 300, 350, 800, 1250, 1400, 1400.5, 1450]) * ms
     assert poses.covers(times.astype(np.int64), 100 * ms).tolist() == [
         False,  # before the first pose: no pose before it
-        True, True, True, True,  # within 1 ms of a pose, or between two at most 0.1 s away
-        False, False, False,  # in the 1 s hole: a pose before, none within 0.1 s after (or before)
+        True, True, True, True,  # within 1 ms of a pose, or between two 0.1 s apart
+        False, False, False,  # in the 1 s hole: the poses around it are further apart than 3 median intervals
         True, True,  # the last pose, and 0.5 ms past it
         False]  # past the last pose by 50 ms: held, not measured
+    sweeps = np.arange(0, 10_000, 100) * ms  # 10 Hz sweeps over odometry of 20, 10, 6.7, 5 and 1 Hz
+    for period in (50, 100, 150, 200, 1000):
+        slow = PoseTrack(np.arange(0, 10_001, period) * ms, np.zeros((10_000 // period + 1, 3)),
+                         Rotation.identity(10_000 // period + 1))
+        assert slow.covers(sweeps, 100 * ms).all(), period  # a slow odometry is interpolated, not a hole
 
 
 def test_fill_gaps_matches_the_grid_version_and_joins_tracker_ids_to_label_ids():

@@ -55,6 +55,8 @@ def test_a_run_stopped_between_its_log_line_and_last_pt_logs_each_epoch_once(tmp
     monkeypatch.setattr(training, "save_atomic", real)
     logged = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert logged == [0, 1]  # epoch 1 logged, its last.pt not written
+    with open(tmp_path / "run" / "log.jsonl", "a") as log:
+        log.write('{"epoch": 2, "train_lo')  # and a line cut short by the kill
     train(_config(), data_root, tmp_path / "run", progress=False)
     logged = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert logged == [0, 1]

@@ -306,6 +306,14 @@ def cmd_train(args: argparse.Namespace) -> None:
         raise ValueError("--alpha weighs the deterministic head's L_cde; the probabilistic head is trained on its "
                          "NLL (use --head deterministic)")
     root = resolve_data_root(args.data)
+    ship = Path(args.ship_to) if args.ship_to else args.ship
+    if ship:  # every split's install target, before the first split trains
+        from .checkpoint import PRETRAINED_DIR
+        from .pipeline import check_ship_target, model_name
+
+        for split in args.splits:
+            folder = PRETRAINED_DIR if ship is True else ship
+            check_ship_target(folder / f"{split}-{model_name(args.head, args.variant, args.nll_on)}.pt")
     for split in args.splits:
         if split not in SPLITS and not (root / split).is_dir():
             raise ValueError(f"no dataset folder {root / split} (the ETH/UCY splits are {', '.join(SPLITS)}; "
@@ -325,7 +333,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             alphas=DEFAULT_ALPHAS if args.alpha is None else args.alpha,
             alpha_epochs=args.alpha_epochs,
             out_dir=Path(args.out),
-            ship=Path(args.ship_to) if args.ship_to else args.ship,
+            ship=ship,
             resume=not args.no_resume,
             limit_scenes=args.limit_scenes,
             augment=args.augment,
@@ -753,7 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2],
                    help="labelling: training seeds of the on-vehicle models (rows are means over them)")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
-    p.add_argument("--json", help="None: results/on_vehicle.json or results/velocity_window.json")
+    p.add_argument("--json", help="None: results/<experiment>.json (on_vehicle, on_vehicle_cross, velocity_window, "
+                                  "labelling)")
     p.add_argument("--part", choices=["all", "tracking", "on-vehicle"], default="all",
                    help="labelling: run one part (tracking/classifier/speed, or the on-vehicle model) and update "
                         "its keys of the --json file")

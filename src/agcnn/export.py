@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from .checkpoint import weights_digest
-from .forecast import heading_frame_forecast, position_gaussians, scene_graph
+from .forecast import effective_sampler, heading_frame_forecast, position_gaussians, scene_graph
 from .gaussian import StepGaussians, apply_noise_factor, step_noise_factor
 from .model import AttentionalGCNN
 
@@ -174,6 +174,8 @@ def export_onnx(model: AttentionalGCNN, path: str | os.PathLike, num_samples: in
     the interface and holds the model's config (``_describe``), ``time_step`` too when given."""
     config = model.config
     positions = torch.randn(3, config.obs_len, 2, dtype=torch.float64).cumsum(1)
+    if heading_frame is None:  # as Predictor draws for this many samples (a design of another count: quantized)
+        heading_frame = effective_sampler(config, num_samples, None) == "design"
     if config.head == "probabilistic":
         module = EndToEnd(model, checked=True, heading_frame=heading_frame)
         # draws read in the heading frames are the scene's K design points (K, 1, 1, 2); others broadcast

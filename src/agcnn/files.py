@@ -127,6 +127,7 @@ def atomic_folder(out: Path, command: str) -> Iterator[Path]:
         manifest = {"written_by": f"agcnn {command}", "paths": sorted(_folder_entries(temporary))}
         (temporary / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
         if out.exists():
+            check_replaceable_folder(out, command)  # again: a file the user added while the command ran stays
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             out.rename(old / out.name)
             temporary.rename(out)

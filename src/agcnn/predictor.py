@@ -48,7 +48,7 @@ from .gaussian import (
     tail_mixture_nll,
 )
 from .graph import sparse_applies
-from .model import AttentionalGCNN
+from .model import AttentionalGCNN, ModelConfig
 
 BACKENDS = ("torch", "onnx")
 NOISE = ("torch", "numpy")  # where the standard normals come from (``Predictor(noise=...)``)
@@ -466,10 +466,13 @@ class Predictor:
         reads its draws in another way than ``sampler`` gives them."""
         assert self._onnx is not None
         written = self._onnx.metadata.get("agcnn.model_config")
-        if written is not None:
-            ours = json.loads(json.dumps(self.config.to_dict()))
-            theirs = json.loads(written)
-            differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+        if written is not None:  # as configs: a file written before a field existed has that field's default
+            ours = self.config.to_dict()
+            try:
+                theirs = ModelConfig(**json.loads(written)).to_dict()
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"{path}: its agcnn.model_config is not a model config ({error})") from None
+            differ = sorted(k for k in ours if ours[k] != theirs[k])
             if differ:
                 raise ValueError(f"{path} was exported from another model: its agcnn.model_config differs in "
                                  f"{', '.join(differ[:6])}; export this model (agcnn export) or pass its own file")

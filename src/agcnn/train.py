@@ -130,6 +130,14 @@ def validation_score(model: AttentionalGCNN, batches: list[GraphBatch], nll_on: 
     return {"score": score, **metrics}
 
 
+def _logged_epoch(line: str) -> float:
+    """The epoch of a log line; infinity for a line cut short by a kill (dropped on resume)."""
+    try:
+        return json.loads(line)["epoch"]
+    except (ValueError, KeyError, TypeError):
+        return math.inf
+
+
 def _changes(written: TrainConfig, config: TrainConfig) -> str:
     """The fields in which ``config`` differs from the ``written`` one, as ``name: old → new``."""
     before, after = written.to_dict(), config.to_dict()
@@ -206,7 +214,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         start_epoch, best = state["epoch"] + 1, state["best"]
         if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
             kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
-                    if json.loads(line)["epoch"] < start_epoch]
+                    if _logged_epoch(line) < start_epoch]  # (or half-wrote that line)
             log_path.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
     elif log_path.exists() and context.is_main:
         log_path.unlink()

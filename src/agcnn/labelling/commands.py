@@ -57,7 +57,7 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-branch", action="store_true",
                    help="train-classifier: add the 2D CNN on each box's image patch (the logs need camera images: "
                         "agcnn simulate-log --images)")
-    p.add_argument("--json", default="results/labelling_image_branch.json", help="evaluate-image-branch: results file")
+    p.add_argument("--json", help="evaluate-image-branch: results file (None: results/labelling_image_branch.json)")
     p.add_argument("--readme", help="evaluate-image-branch: also fill this README's labelling-image-branch block")
     p.set_defaults(func=cmd_label)
 
@@ -116,6 +116,7 @@ def cmd_label(args: argparse.Namespace) -> None:
 
         if len(args.log) != 2:
             raise ValueError("evaluate-image-branch takes one folder holding train/ and test/ simulated logs")
+        args.json = args.json or "results/labelling_image_branch.json"
         weights = {name: Path(args.out) / f"classifier-{name}.pt" for name in MODELS}
         check_outputs([*weights.values(), Path(args.json)], [Path(args.log[1])], args.force)
         with ExitStack() as stack:  # every file replaced only once all of them are written

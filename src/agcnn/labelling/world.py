@@ -35,17 +35,19 @@ class PoseTrack:
             raise DataError(f"{self.topic}: non-finite pose at t={int(self.times_ns[np.argmax(bad)])} ns")
         self._slerp = Slerp((self.times_ns - self.times_ns[0]) * 1e-9, self.rotations)
 
-    def covers(self, times_ns: np.ndarray, max_gap_ns: int, hold_ns: int = 1_000_000) -> np.ndarray:
-        """Mask of the times with a pose at most ``max_gap_ns`` before and one at most that after them (a pose
-        within ``hold_ns``, 1 ms, counts for both sides): the times ``at`` interpolates between measured poses,
-        not across a gap in the odometry nor past its ends (where it would hold or invent a pose)."""
+    def covers(self, times_ns: np.ndarray, sweep_ns: int, hold_ns: int = 1_000_000) -> np.ndarray:
+        """Mask of the times that ``at`` interpolates between measured poses: a pose within ``hold_ns`` (1 ms), or
+        poses before and after them that lie no further apart than two sweeps (``sweep_ns``) or three of the
+        odometry's median intervals, whichever is longer (so 5 Hz or 1 Hz odometry is interpolated, a hole in it
+        is not). Never past either end of the odometry, where ``at`` would hold the last pose."""
         before = np.searchsorted(self.times_ns, times_ns, side="right") - 1
         after = np.searchsorted(self.times_ns, times_ns, side="left")
-        since = np.where(before >= 0, times_ns - self.times_ns[before.clip(0)], np.iinfo(np.int64).max)
-        until = np.where(after < len(self.times_ns),
-                         self.times_ns[after.clip(max=len(self.times_ns) - 1)] - times_ns, np.iinfo(np.int64).max)
-        nearest = np.minimum(since, until)
-        return ((since <= max_gap_ns) & (until <= max_gap_ns)) | (nearest <= hold_ns)
+        inside = (before >= 0) & (after < len(self.times_ns))
+        span = self.times_ns[after.clip(max=len(self.times_ns) - 1)] - self.times_ns[before.clip(0)]
+        nearest = np.minimum(np.abs(times_ns - self.times_ns[before.clip(0)]),
+                             np.abs(self.times_ns[after.clip(max=len(self.times_ns) - 1)] - times_ns))
+        longest = max(2 * sweep_ns, 3 * int(np.median(np.diff(self.times_ns))))
+        return (inside & (span <= longest)) | (nearest <= hold_ns)
 
     def at(self, times_ns: np.ndarray) -> tuple[np.ndarray, Rotation]:
         """Positions (K, 3), linearly interpolated, and rotations by slerp at times inside the span (clamped)."""
