@@ -308,12 +308,12 @@ def cmd_train(args: argparse.Namespace) -> None:
     root = resolve_data_root(args.data)
     ship = Path(args.ship_to) if args.ship_to else args.ship
     if ship:  # every split's install target, before the first split trains
-        from .checkpoint import PRETRAINED_DIR
-        from .pipeline import check_ship_target, model_name
+        from .pipeline import check_ship_target, model_name, ship_target
 
         for split in args.splits:
-            folder = PRETRAINED_DIR if ship is True else ship
-            check_ship_target(folder / f"{split}-{model_name(args.head, args.variant, args.nll_on)}.pt")
+            target = ship_target(ship, split, model_name(args.head, args.variant, args.nll_on))
+            assert target is not None  # ship is set
+            check_ship_target(target)
     for split in args.splits:
         if split not in SPLITS and not (root / split).is_dir():
             raise ValueError(f"no dataset folder {root / split} (the ETH/UCY splits are {', '.join(SPLITS)}; "

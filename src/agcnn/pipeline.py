@@ -127,7 +127,7 @@ def train_and_ship(
     of the data (None: ETH/UCY's 0.4 s), kept in the checkpoint."""
     name = model_name(head, variant, nll_on)
     run_dir, label = out_dir / f"{split}-{name}", f"{split}/{name}"  # label: what its bars and lines say
-    shipped = None if ship is False else (PRETRAINED_DIR if ship is True else Path(ship)) / f"{split}-{name}.pt"
+    shipped = ship_target(ship, split, name)
     if shipped is not None:  # before any training: a refused install would waste it
         check_ship_target(shipped)
     recipe: dict[str, Any] = {"epochs": 150, **TRAINING.get(variant, {}).get(head, {})}
@@ -208,6 +208,14 @@ def train_and_ship(
             shutil.copyfile(final_path, tmp)
         print(f"  installed as {shipped}")
     return final_path
+
+
+def ship_target(ship: bool | Path, split: str, name: str) -> Path | None:
+    """Where ``--ship`` (True: the package's shipped models) or ``--ship-to DIR`` installs ``<split>-<name>.pt``;
+    None without either."""
+    if ship is False:
+        return None
+    return (PRETRAINED_DIR if ship is True else Path(ship)) / f"{split}-{name}.pt"
 
 
 def check_ship_target(path: Path) -> None:

@@ -24,6 +24,7 @@ from .batching import (
 )
 from .checkpoint import read_checkpoint, save_atomic
 from .data import SceneSet, load_split
+from .files import write_text_atomic
 from .losses import (
     NonFiniteLossError,
     cde_loss,
@@ -215,7 +216,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
             kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
                     if _logged_epoch(line) < start_epoch]  # (or half-wrote that line)
-            log_path.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
+            write_text_atomic(log_path, "".join(f"{line}\n" for line in kept))
     elif log_path.exists() and context.is_main:
         log_path.unlink()
 
