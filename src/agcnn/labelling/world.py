@@ -34,6 +34,7 @@ class PoseTrack:
         if bad.any():
             raise DataError(f"{self.topic}: non-finite pose at t={int(self.times_ns[np.argmax(bad)])} ns")
         self._slerp = Slerp((self.times_ns - self.times_ns[0]) * 1e-9, self.rotations)
+        self._median_step_ns = int(np.median(np.diff(self.times_ns)))  # the odometry's usual interval (``covers``)
 
     def covers(self, times_ns: np.ndarray, sweep_ns: int, hold_ns: int = 1_000_000) -> np.ndarray:
         """Mask of the times that ``at`` interpolates between measured poses: a pose within ``hold_ns`` (1 ms), or
@@ -43,11 +44,10 @@ class PoseTrack:
         before = np.searchsorted(self.times_ns, times_ns, side="right") - 1
         after = np.searchsorted(self.times_ns, times_ns, side="left")
         inside = (before >= 0) & (after < len(self.times_ns))
-        span = self.times_ns[after.clip(max=len(self.times_ns) - 1)] - self.times_ns[before.clip(0)]
-        nearest = np.minimum(np.abs(times_ns - self.times_ns[before.clip(0)]),
-                             np.abs(self.times_ns[after.clip(max=len(self.times_ns) - 1)] - times_ns))
-        longest = max(2 * sweep_ns, 3 * int(np.median(np.diff(self.times_ns))))
-        return (inside & (span <= longest)) | (nearest <= hold_ns)
+        previous, following = self.times_ns[before.clip(0)], self.times_ns[after.clip(max=len(self.times_ns) - 1)]
+        nearest = np.minimum(np.abs(times_ns - previous), np.abs(following - times_ns))
+        longest = max(2 * sweep_ns, 3 * self._median_step_ns)
+        return (inside & (following - previous <= longest)) | (nearest <= hold_ns)
 
     def at(self, times_ns: np.ndarray) -> tuple[np.ndarray, Rotation]:
         """Positions (K, 3), linearly interpolated, and rotations by slerp at times inside the span (clamped)."""
