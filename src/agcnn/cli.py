@@ -494,8 +494,9 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                          "--seed does not apply")
     args.epochs = args.epochs or EXPERIMENT_EPOCHS.get(args.name)
     args.seed = 0 if args.seed is None else args.seed
-    args.json = args.json or EXPERIMENT_RESULTS[args.name]
-    check_result_file(Path(args.json))
+    if args.json is None:  # main checked a given --json; the default is checked here, before any work too
+        args.json = EXPERIMENT_RESULTS[args.name]
+        check_result_file(Path(args.json))
     if args.name == "on-vehicle":
         check_result_file(Path(args.json).with_suffix(".png"), "png")
     if args.name == "labelling":
