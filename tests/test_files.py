@@ -274,6 +274,29 @@ def test_atomic_folder_replaces_only_its_own_earlier_output(tmp_path):
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
+def test_output_folder_checks_before_any_work(tmp_path):
+    """label and simulate-log refuse, up front, an output that overlaps an input either way, one that exists
+    without --force, and with --force one that is not their own earlier output."""
+    from agcnn.files import MANIFEST, OutputError, check_output_folder
+
+    source = tmp_path / "logs"
+    (source / "bag").mkdir(parents=True)
+    for out in (source, source / "labels", tmp_path):  # the input itself, inside it, around it
+        with pytest.raises(OutputError, match=re.escape(f"--out {out} overlaps the input {source}")):
+            check_output_folder(out, [source], True, "label")
+    out = tmp_path / "out"
+    check_output_folder(out, [source], False, "label")  # a new folder: nothing to refuse
+    out.mkdir()
+    with pytest.raises(OutputError, match="exists; pass --force to replace it"):
+        check_output_folder(out, [source], False, "label")
+    with pytest.raises(OutputError, match=f"has no {MANIFEST}"):
+        check_output_folder(out, [source], True, "label")
+    (out / MANIFEST).write_text(json.dumps({"written_by": "agcnn label", "paths": []}))
+    check_output_folder(out, [source], True, "label")  # its own earlier output, with --force
+    with pytest.raises(OutputError, match="not `agcnn simulate-log`"):
+        check_output_folder(out, [source], True, "simulate-log")
+
+
 def test_results_files_replace_earlier_results_only(tmp_path, capsys):
     """--json (and the plot beside --scaling) replaces an earlier result, never another kind of file; checked before
     any work starts."""

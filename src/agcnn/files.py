@@ -112,6 +112,23 @@ def check_replaceable_folder(out: Path, command: str) -> None:
                           f"{', …' if len(foreign) > 5 else ''}); move them or choose another output")
 
 
+def refuse_overlap(out: Path, inputs: Iterable[Path]) -> None:
+    """Refuse an output folder that is, holds or sits inside one of the command's ``inputs``."""
+    for source in inputs:
+        if overlaps(out, source):
+            raise OutputError(f"--out {out} overlaps the input {source}; choose an output folder outside it")
+
+
+def check_output_folder(out: Path, inputs: Iterable[Path], force: bool, command: str) -> None:
+    """Refuse, before any work, an output folder that overlaps an input, exists without ``force``, or is not an
+    earlier output of ``command`` (``check_replaceable_folder``): what ``atomic_folder`` will accept."""
+    refuse_overlap(out, inputs)
+    if out.exists() and not force:
+        raise OutputError(f"{out} exists; pass --force to replace it")
+    if out.exists() or out.is_symlink():
+        check_replaceable_folder(out, command)
+
+
 @contextmanager
 def atomic_folder(out: Path, command: str) -> Iterator[Path]:
     """A temporary folder beside ``out`` that replaces it only if the block succeeds; on failure it is removed

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import PHASES, read_trajectory_file
-from .files import OutputError, overlaps
+from .files import OutputError, refuse_overlap
 from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
@@ -117,9 +117,7 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
     interrupted run leaves the previous dataset as it was; ``summary.json`` lists every file written
     (the manifest), and a rebuild replaces only folders whose files all appear in it.
     """
-    for source in (citr, eth_ucy):
-        if source is not None and overlaps(out, source):
-            raise OutputError(f"--out {out} overlaps the input {source}; choose an output folder outside it")
+    refuse_overlap(out, [source for source in (citr, eth_ucy) if source is not None])
     _check_replaceable(out, name)
     clips = list(_clips(citr, eth_ucy, config))
     if not clips:

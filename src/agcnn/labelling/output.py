@@ -30,14 +30,9 @@ RATES = {"": 1, "-2.5hz": 4}  # dataset name suffix → every n-th 10 Hz frame
 
 @contextlib.contextmanager
 def atomic_folder(out: Path, inputs: list[Path], force: bool = False) -> Iterator[Path]:
-    """A temporary folder that replaces ``out`` when the block completes, and is removed if it fails."""
-    target = out.resolve()
-    for source in inputs:
-        root = source.resolve()
-        if target == root or target.is_relative_to(root) or root.is_relative_to(target):
-            raise ValueError(f"--out {out} overlaps the input {source}; write the labels elsewhere")
-    if out.exists() and not force:
-        raise ValueError(f"{out} exists; pass --force to replace it")
+    """A temporary folder that replaces ``out`` when the block completes, and is removed if it fails
+    (``files.atomic_folder``), after ``files.check_output_folder``'s checks."""
+    files.check_output_folder(out, inputs, force, "label")
     with files.atomic_folder(out, "label") as temporary:
         yield temporary
 

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import PHASES
-from ..files import atomic_folder, check_replaceable_folder
+from ..files import atomic_folder, check_output_folder
 from ..labelling.config import Topics
 from ..onvehicle import SPLIT_FRACTIONS, _clips, _phase_of, session_offsets
 from ..vehicle import Platform, SensorConfig
@@ -184,19 +184,8 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
 
 
 def check_output(out: Path, inputs: list[Path], force: bool) -> None:
-    """Refuse an output inside (or containing) an input, an existing one without ``force``, and one that an earlier
-    ``agcnn simulate-log`` did not write (``files.check_replaceable_folder``)."""
-    target = out.resolve()
-    for source in inputs:
-        root = source.resolve()
-        if target == root or target.is_relative_to(root):
-            raise ValueError(f"--out {out} is inside the input {source}; write the log elsewhere")
-        if root.is_relative_to(target):
-            raise ValueError(f"--out {out} contains the input {source}")
-    if out.exists() and not force:
-        raise ValueError(f"{out} exists; pass --force to replace it")
-    if out.exists() or out.is_symlink():
-        check_replaceable_folder(out, "simulate-log")
+    """What ``write_logs`` refuses, checked before any work (``files.check_output_folder``)."""
+    check_output_folder(out, inputs, force, "simulate-log")
 
 
 def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, inputs: list[Path],
