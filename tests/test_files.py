@@ -141,6 +141,33 @@ def test_vehicle_view_replaces_only_what_it_wrote(tmp_path, capsys):
     assert _snapshot(out) == before
 
 
+def test_vehicle_view_keeps_a_file_added_while_it_builds(tmp_path, monkeypatch):
+    import agcnn.onvehicle
+
+    citr = _citr(tmp_path)
+    out = tmp_path / "data"
+    assert _vehicle_view(citr, out) == 0
+    build = agcnn.onvehicle._build
+
+    def slow_build(*args, **kwargs):  # the user saves a file into the old dataset while the rebuild runs
+        (out / "citr" / "my_notes.txt").write_text("mine")
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(agcnn.onvehicle, "_build", slow_build)
+    assert _vehicle_view(citr, out) == 2
+    assert (out / "citr" / "my_notes.txt").read_text() == "mine"
+
+
+def test_clip_names_must_be_unique_across_sessions(tmp_path, capsys):
+    citr = _citr(tmp_path)
+    (citr / "other_session").mkdir()
+    _write_citr_clip(citr / "other_session", "demo_01", np.arange(0, 300))  # the same clip name elsewhere
+    assert _vehicle_view(citr, tmp_path / "data") == 2
+    message = _error(capsys, "vehicle-view")
+    assert "clip name 'demo_01' also names" in message and "other_session" in message and "scenario" in message
+    assert not (tmp_path / "data").exists() or not list((tmp_path / "data").rglob("*.txt"))
+
+
 def test_vehicle_view_refuses_a_folder_it_did_not_write(tmp_path, capsys):
     citr = _citr(tmp_path)
     out = tmp_path / "data"

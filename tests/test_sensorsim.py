@@ -244,3 +244,15 @@ def test_simulate_log_eth_ucy_test_phase_set(tmp_path, data_root):
         clouds = [m for _, _, m in reader.messages(["/velodyne_points"])]
     assert len(clouds) == 3 and not any(c.is_dense for c in clouds)
     assert np.isnan(rosio.read_pointcloud2(clouds[0])[:, 0]).any()
+
+
+def test_free_spots_keep_their_clearance_from_a_whole_recording():
+    """Poles and posters are placed clear of every walked point (here 50,000, a recording's worth) and of each other."""
+    from agcnn.sensorsim.scene import _free_spots
+
+    occupied = np.random.default_rng(0).uniform(0, 60, (50_000, 2))
+    spots = _free_spots(np.random.default_rng(1), occupied.min(0), occupied.max(0), occupied, 6, clearance=0.3)
+    assert len(spots) == 6
+    to_walked = np.linalg.norm(spots[:, None] - occupied[None], axis=-1).min(axis=1)
+    between = np.linalg.norm(spots[:, None] - spots[None], axis=-1)[np.triu_indices(6, 1)]
+    assert (to_walked >= 0.3).all() and (between >= 0.6).all()

@@ -57,13 +57,48 @@ def test_resample_to_10hz_is_linear_and_stays_inside_each_track():
     t = np.arange(0, 31) / 29.97  # ~1 s at 29.97 fps
     ids = np.ones_like(t)
     xy = np.stack([2.0 * t, -t], -1)
-    peds, out, grid = resample(t, ids, xy, 10.0)
+    peds, out, grid = resample(t, ids, xy, 10.0, 1 / 29.97)
     assert peds.tolist() == [1.0]
     assert np.allclose(grid, np.arange(11) / 10.0)
     assert np.allclose(out[:, 0, 0], 2.0 * grid) and np.allclose(out[:, 0, 1], -grid)
     later = np.concatenate([t, t + 2.0])
-    peds, out, grid = resample(later, np.r_[ids, 2 * ids], np.r_[xy, xy], 10.0)
+    peds, out, grid = resample(later, np.r_[ids, 2 * ids], np.r_[xy, xy], 10.0, 1 / 29.97)
     assert np.isnan(out[grid > 1.01, 0]).all() and not np.isnan(out[grid > 2.0, 1]).any()
+
+
+def test_resample_leaves_a_hole_in_a_track_empty_and_names_a_too_short_file():
+    from agcnn.data import DataError
+
+    t = np.r_[0.0, 0.4, 8.0, 8.4]  # a 2.5 Hz track seen at 0-0.4 s and again from 8 s (a reused id, a lost track)
+    _, out, grid = resample(t, np.ones(4), np.stack([t, 0 * t], -1), 10.0, 0.4)
+    seen = ~np.isnan(out[:, 0, 0])
+    assert np.allclose(grid[seen], np.r_[np.arange(5), np.arange(80, 85)] / 10.0)  # no invented walk in between
+    assert np.allclose(out[seen, 0, 0], grid[seen])
+    _, out, _ = resample(np.r_[0.0, 0.4, 1.2], np.ones(3), np.zeros((3, 2)), 10.0, 0.4)  # one missing sample: a hole
+    assert np.isnan(out[5:12, 0, 0]).all() and not np.isnan(out[[0, 4, 12], 0, 0]).any()
+    with pytest.raises(DataError, match=r"clip\.csv: spans 0\.0334 s, less than one 10 Hz frame"):
+        resample(np.r_[313, 314] / 29.97, np.ones(2), np.zeros((2, 2)), 10.0, 1 / 29.97, "clip.csv")
+
+
+def test_the_cart_track_is_read_in_time_order_and_a_repeated_frame_is_refused(tmp_path):
+    from agcnn.data import DataError
+    from agcnn.vehicle import SensorConfig, citr_clip
+
+    frames = np.arange(0, 90)
+    ped = tmp_path / "clip_traj_ped_filtered.csv"
+    ped.write_text("id,frame,label,x_est,y_est\n" + "".join(f"1,{f},ped,{0.03 * f},0\n" for f in frames))
+    rows = [f"{f},{0.05 * f},1.0,{0.01 * f},1.4\n" for f in frames]
+    vehicle = tmp_path / "clip_traj_veh_filtered.csv"
+    vehicle.write_text("frame,x_est,y_est,psi_est,vel_est\n" + "".join(rows))
+    in_order = citr_clip(ped, SensorConfig())[2]
+    shuffled = np.random.default_rng(0).permutation(len(rows))
+    vehicle.write_text("frame,x_est,y_est,psi_est,vel_est\n" + "".join(rows[i] for i in shuffled))
+    reordered = citr_clip(ped, SensorConfig())[2]
+    for field in ("x", "y", "heading"):
+        assert np.array_equal(getattr(reordered, field), getattr(in_order, field))
+    vehicle.write_text("frame,x_est,y_est,psi_est,vel_est\n" + "".join(rows[:5] + [rows[3]] + rows[5:]))
+    with pytest.raises(DataError, match=r"clip_traj_veh_filtered\.csv:7: frame 3 again"):
+        citr_clip(ped, SensorConfig())
 
 
 def test_synthetic_platform_patrols_the_scene():

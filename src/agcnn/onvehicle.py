@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import PHASES, read_trajectory_file
+from .data import PHASES, DataError, read_trajectory_file
 from .files import OutputError, refuse_overlap
 from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
 
@@ -73,17 +73,29 @@ def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_
 
 
 def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
-    """(session, clip name, ped ids, (F, P, 2) positions at 10 Hz, platform, platform kind) per source clip."""
+    """(session, clip name, ped ids, (F, P, 2) positions at 10 Hz, platform, platform kind) per source clip.
+    Clip names must be unique: each becomes one ``<phase>/<clip>.txt`` (and one log of ``simulate-log``)."""
+    seen: dict[str, Path] = {}
+
+    def unique(clip: str, path: Path) -> str:
+        if clip in seen:
+            raise DataError(f"{path}: clip name {clip!r} also names {seen[clip]}; each clip is written as "
+                            f"<phase>/{clip}.txt, so one would overwrite the other: rename one")
+        seen[clip] = path
+        return clip
+
     if citr is not None:
         for ped_csv in sorted(citr.glob("*/*_traj_ped_filtered.csv")):
+            clip = unique(ped_csv.name.replace("_traj_ped_filtered.csv", ""), ped_csv)
             ped_ids, positions, platform, kind = citr_clip(ped_csv, config)
-            clip = ped_csv.name.replace("_traj_ped_filtered.csv", "")
             yield ped_csv.parent.name, clip, ped_ids, positions, platform, kind
     if eth_ucy is not None:
         for path in sorted(eth_ucy.glob("*.txt")):
+            unique(path.stem, path)
             data = read_trajectory_file(path)
             # ETH/UCY: annotations every 10 video frames = 0.4 s, i.e. 25 frames per second
-            ped_ids, positions, _ = resample(data[:, 0] / 25.0, data[:, 1], data[:, 2:4], config.rate_hz)
+            ped_ids, positions, _ = resample(data[:, 0] / 25.0, data[:, 1], data[:, 2:4], config.rate_hz, 0.4,
+                                             str(path))
             yield path.stem, path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
 
 
@@ -126,6 +138,7 @@ def build_dataset(out: Path, name: str, config: SensorConfig, citr: Path | None 
     staging = Path(tempfile.mkdtemp(dir=out, prefix=f".{name}.building-"))
     try:
         summary = _build(staging, name, config, clips, seed)
+        _check_replaceable(out, name)  # again: a file the user added while the build ran stays
         for target in (out / name, out / f"{name}-full"):  # old folder into the staging area, new one into place
             if target.exists() or target.is_symlink():
                 os.replace(target, staging / f"previous-{target.name}")

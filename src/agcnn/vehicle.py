@@ -63,20 +63,29 @@ class VehicleView:
     summary: dict = field(default_factory=dict)
 
 
-def resample(times: np.ndarray, ids: np.ndarray, xy: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Linearly interpolate each pedestrian's track onto the grid t = k / rate_hz inside its own time span.
+def resample(times: np.ndarray, ids: np.ndarray, xy: np.ndarray, rate_hz: float, source_step: float,
+             source: str = "the recording") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linearly interpolate each pedestrian's track onto the grid t = k / rate_hz inside its own time span, but
+    never across a hole in it: a grid time whose two neighbouring samples of the track lie more than 1.5
+    ``source_step`` apart stays NaN (a track annotated at 0–0.4 s and again from 8 s is not 8 s of walking).
 
-    Returns (ped_ids (P,), positions (F, P, 2) with NaN outside a track, frame times (F,)).
+    Returns (ped_ids (P,), positions (F, P, 2) with NaN outside a track, frame times (F,)); ``source`` names the
+    file in the error for a recording shorter than one output frame.
     """
     peds = np.unique(ids)
     start, stop = times.min(), times.max()
     grid = np.arange(math.ceil(start * rate_hz), math.floor(stop * rate_hz) + 1) / rate_hz
+    if not len(grid):
+        raise DataError(f"{source}: spans {stop - start:.3g} s, less than one {rate_hz:g} Hz frame")
     out = np.full((len(grid), len(peds), 2), np.nan)
     for p, ped in enumerate(peds):  # one interpolation per track (not per frame)
         sel = ids == ped
         t, order = times[sel], np.argsort(times[sel])
         t = t[order]
-        inside = (grid >= t[0]) & (grid <= t[-1])
+        inside = np.flatnonzero((grid >= t[0]) & (grid <= t[-1]))
+        after = np.searchsorted(t, grid[inside])  # the first sample at or after each grid time
+        bridged = (t[after] == grid[inside]) | (t[after] - t[np.maximum(after - 1, 0)] <= 1.5 * source_step)
+        inside = inside[bridged]
         for axis in range(2):
             out[inside, p, axis] = np.interp(grid[inside], t, xy[sel][order, axis])
     return peds, out, grid
@@ -237,11 +246,18 @@ def synthetic_platform(positions: np.ndarray, speed: float = 2.0, rate_hz: float
 def citr_clip(ped_csv: Path, config: SensorConfig) -> tuple[np.ndarray, np.ndarray, Platform, str]:
     """Resampled pedestrians (ped_ids, (F, P, 2)) and the platform: the golf cart where the clip has one."""
     peds = read_citr(ped_csv, ("id", "frame", "x_est", "y_est"))
-    ped_ids, positions, grid = resample(peds[:, 1] / CITR_FPS, peds[:, 0], peds[:, 2:4], config.rate_hz)
+    ped_ids, positions, grid = resample(peds[:, 1] / CITR_FPS, peds[:, 0], peds[:, 2:4], config.rate_hz,
+                                        1 / CITR_FPS, str(ped_csv))
     vehicle_csv = ped_csv.with_name(ped_csv.name.replace("_traj_ped_filtered", "_traj_veh_filtered"))
     if not vehicle_csv.exists():
         return ped_ids, positions, synthetic_platform(positions), "synthetic"
     veh = read_citr(vehicle_csv, ("frame", "x_est", "y_est", "psi_est"))
+    order = np.argsort(veh[:, 0], kind="stable")  # the interpolation and the heading's unwrapping need time order
+    repeated = np.flatnonzero(np.diff(veh[order, 0]) == 0)
+    if len(repeated):
+        line = int(order[repeated[0] + 1]) + 2  # the header is line 1
+        raise DataError(f"{vehicle_csv}:{line}: frame {veh[order[repeated[0]], 0]:g} again (one cart pose per frame)")
+    veh = veh[order]
     t = veh[:, 0] / CITR_FPS
     heading = np.unwrap(veh[:, 3])
     # outside the cart's recorded span it holds its first / last pose (np.interp clamps)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .raycast import PERSON, POLE, POSTER, WALL, Boards, Cylinders
 
@@ -64,7 +65,8 @@ def _free_spots(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, occupi
                 clearance: float, tries: int = 2000) -> np.ndarray:
     """Up to ``count`` random points in the box [lo, hi], each ≥ clearance from occupied points and each other."""
     candidates = rng.uniform(lo, hi, size=(tries, 2))
-    near = np.min(np.linalg.norm(candidates[:, None] - occupied[None], axis=-1), axis=1) < clearance
+    # a k-d tree, not a (tries, points) distance matrix: a whole ETH/UCY recording walks ~10⁵ points (gigabytes)
+    near = cKDTree(occupied).query(candidates, distance_upper_bound=clearance)[0] < clearance
     chosen: list[np.ndarray] = []
     for point in candidates[~near]:  # greedy spacing over at most `tries` candidates, not a hot path
         if len(chosen) == count:
