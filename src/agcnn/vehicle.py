@@ -34,7 +34,7 @@ class SensorConfig:
     mount_offset: float = 1.4  # sensor position ahead of the vehicle's centre (m): cameras at the front
     body_length: float = 2.6  # vehicle body rectangle around the reference point (m)
     body_width: float = 1.3
-    pedestrian_radius: float = 0.25  # disc radius for pedestrian–pedestrian occlusion (m)
+    pedestrian_radius: float = 0.25  # disc radius for pedestrian–pedestrian occlusion (m); see ``_visibility``
     dropout: float = 0.05  # probability a visible pedestrian is missed in a frame
     noise_std: float = 0.05  # position noise (m)
     max_gap: int = 3  # longest run of unseen frames filled by interpolation
@@ -125,7 +125,9 @@ def _visibility(positions: np.ndarray, platform: Platform, config: SensorConfig,
     out_of_range = (dist > config.max_range) | (dist < config.min_range)
     reason[(reason == 0) & out_of_range] = HIDDEN_REASONS.index("range")
 
-    # pedestrian j occludes i when j is nearer and the sight line to i passes within j's disc
+    # pedestrian j occludes i when j is nearer and stands within two disc radii of the sight line to i's centre:
+    # the two discs overlap across that line, so a pedestrian partly in view (up to about half) counts as hidden,
+    # a conservative detector (with one radius, only those whose centre is covered would be)
     unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
     along = np.einsum("fid,fjd->fij", unit, rel)  # projection of j on the sight line to i
     cross = np.abs(unit[..., None, :, 0] * rel[..., :, None, 1] - unit[..., None, :, 1] * rel[..., :, None, 0])
