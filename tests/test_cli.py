@@ -387,3 +387,41 @@ def test_label_takes_one_bag_and_its_usage_says_so(tmp_path, capsys):
         main(["label", "--help"])
     assert capsys.readouterr().out.startswith("usage: agcnn label BAG --out DIR [options]")
     assert not (tmp_path / "out").exists()
+
+
+def test_post_training_fits_check_the_data_and_every_model_before_writing(tmp_path, capsys):
+    """fit-tail and fit-design fit a model only on the data it was trained on (its recorded fingerprints), refuse a
+    design for a recalibrated model up front, and never let --json replace a checkpoint they write."""
+    from agcnn.checkpoint import load_checkpoint, save_atomic
+    from agcnn.data import load_split
+    from agcnn.model import AttentionalGCNN, ModelConfig
+
+    _one_split_folder(tmp_path / "data" / "s")
+    config = ModelConfig(equivariant=True, frame="heading", uncertainty="positions", sampler="quantized", width=8)
+    model = AttentionalGCNN(config).eval()
+    train_print = load_split(tmp_path / "data", "s", "train").fingerprint()
+
+    def checkpoint(name, fingerprint, **fields):
+        path = tmp_path / name
+        blob_config = {**model.config.to_dict(), **fields}
+        save_atomic({"model_config": blob_config, "model": model.state_dict(),
+                     "train_config": {"split": "s", "min_peds": 2}, "data_fingerprint": fingerprint}, path)
+        return path
+
+    other = checkpoint("s-other.pt", {"train": "0123456789abcdef"})  # trained on other files (or --limit-scenes)
+    out = tmp_path / "out"
+    assert main(["fit-tail", str(other), "--data", str(tmp_path / "data"), "--out", str(out)]) == 2
+    message = _one_error_line(capsys, "fit-tail")
+    assert f"{other}: trained on other s train data" in message and "0123456789abcdef" in message
+    assert train_print in message and not out.exists()
+
+    own = checkpoint("s-own.pt", {"train": train_print})
+    scaled = checkpoint("s-scaled.pt", {"train": train_print}, position_scale=[1.5] * 12)
+    assert main(["fit-design", str(own), str(scaled), "--data", str(tmp_path / "data"), "--out", str(out)]) == 2
+    assert f"{scaled}: fit the design before recalibrating" in _one_error_line(capsys, "fit-design")
+    assert not out.exists()  # refused before the first model's fit, not after it
+    assert main(["fit-tail", str(own), "--data", str(tmp_path / "data"), "--out", str(out),
+                 "--json", str(out / own.name)]) == 2
+    assert "is one of the fitted checkpoints" in _one_error_line(capsys, "fit-tail")
+    assert main(["fit-tail", str(own), "--data", str(tmp_path / "data"), "--out", str(out)]) == 0
+    assert load_checkpoint(out / own.name)[1]["data_fingerprint"]["train"] == train_print

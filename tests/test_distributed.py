@@ -62,3 +62,17 @@ def test_synchronised_batch_norm_shares_its_statistics_without_padding_too():
 
     Counting(3).train()(torch.randn(2, 3, 4, 5), None)
     assert Counting.calls == 2  # the count and sums, then the squared deviations
+
+
+def test_fewer_training_scenes_than_processes_is_refused(tmp_path, data_root, monkeypatch):
+    """Each rank trains on a part of every global batch: a run with fewer scenes than ranks is refused up front,
+    not left to crash one rank inside a batch while the others wait."""
+    import pytest
+
+    import agcnn.train
+
+    monkeypatch.setattr(agcnn.train.distributed, "setup", lambda: Context(rank=0, world_size=4))
+    config = TrainConfig(split="zara1", epochs=1, limit_scenes=3)
+    with pytest.raises(ValueError, match="3 training scene\\(s\\) for 4 processes"):
+        train(config, data_root, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()

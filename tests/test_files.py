@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import re
 import zipfile
 
@@ -368,3 +369,20 @@ def test_ship_to_replaces_only_an_earlier_model(tmp_path, data_root, capsys):
     assert not (tmp_path / "runs").exists()  # refused before any training
 
 
+
+
+def test_a_replaced_file_keeps_its_permissions(tmp_path):
+    """--in-place rewrites and other replacements keep a private file private; new files follow the umask."""
+    from agcnn.files import write_text_atomic
+
+    private = tmp_path / "private.json"
+    private.write_text("{}")
+    private.chmod(0o600)
+    write_text_atomic(private, "{\"new\": 1}")
+    assert private.stat().st_mode & 0o777 == 0o600 and json.loads(private.read_text()) == {"new": 1}
+    mask = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "new.json", "{}")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "new.json").stat().st_mode & 0o777 == 0o644

@@ -186,7 +186,7 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
     its ``train_config.split`` and its data are checked before the first fit (``accepts`` names what a model
     lacks, None: it qualifies); ``fit(model, load)`` returns the record and a line to print, and writes the file."""
     from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
-    from .data import split_files
+    from .data import SceneSet
     from .files import OutputError, check_outputs
 
     torch.set_num_threads(args.threads)
@@ -205,22 +205,34 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
                 raise OutputError(f"{source} is a symbolic link; refusing to write through it")
     else:
         check_outputs(outs, sources, force=args.force)
+    if args.json and any(Path(args.json).resolve() == out.resolve() for out in outs):
+        raise OutputError(f"--json {args.json} is one of the fitted checkpoints this command writes")
     loaded = [load_checkpoint(source) for source in sources]  # every file and its data checked before any fit
+    scene_sets: dict[tuple, SceneSet] = {}  # each split's data, read once
     for source, (model, blob) in zip(sources, loaded, strict=True):
         lacks = accepts(model.config)
         if lacks is not None:
             raise CheckpointError(f"{source}: {lacks}")
-        split = blob.get("train_config", {}).get("split") if isinstance(blob.get("train_config"), dict) else None
-        if not isinstance(split, str):
+        recipe = blob.get("train_config")
+        if not isinstance(recipe, dict) or not isinstance(recipe.get("split"), str):
             raise CheckpointError(f"{source}: no train_config.split: which data it was trained on is unknown")
+        split = recipe["split"]
+        recorded = blob.get("data_fingerprint")
+        recorded = recorded if isinstance(recorded, dict) else {}
         for phase in ("train", "val", "test"):
-            split_files(root, split, phase)
+            key = (split, phase, model.config.obs_len, model.config.pred_len, recipe.get("min_peds", 2))
+            if key not in scene_sets:
+                scene_sets[key] = load_split(root, *key)
+            found = scene_sets[key].fingerprint()
+            if phase in recorded and recorded[phase] != found:  # other files, or a run on --limit-scenes
+                raise CheckpointError(f"{source}: trained on other {split} {phase} data than {root} holds "
+                                      f"(fingerprint {recorded[phase]}, the data {found}): fit it on its own data")
     results = {}
     for source, out, (model, blob) in zip(sources, outs, loaded, strict=True):
         config, recipe = model.config, blob["train_config"]
 
-        def load(phase: str, config=config, recipe=recipe):  # the model's own split, windows and scene filter
-            return load_split(root, recipe["split"], phase, config.obs_len, config.pred_len, recipe.get("min_peds", 2))
+        def load(phase: str, config=config, recipe=recipe) -> SceneSet:  # the model's own split, windows, filter
+            return scene_sets[recipe["split"], phase, config.obs_len, config.pred_len, recipe.get("min_peds", 2)]
 
         record, line = fit(model, load, source, out)
         results[str(out)] = {"split": recipe["split"], **record}
@@ -234,10 +246,12 @@ def cmd_fit_design(args: argparse.Namespace) -> None:
     from .evaluate import evaluate, fit_sample_design, network_forecaster, with_calibration
 
     def accepts(config: ModelConfig) -> str | None:
-        if config.head == "probabilistic" and config.frame == "heading" and config.uncertainty == "positions":
-            return None
-        return ("a sampling design needs a probabilistic heading-frame model of position Gaussians "
-                "(--variant heading, heading-stgcnn or heading-speed)")
+        if not (config.head == "probabilistic" and config.frame == "heading" and config.uncertainty == "positions"):
+            return ("a sampling design needs a probabilistic heading-frame model of position Gaussians "
+                    "(--variant heading, heading-stgcnn or heading-speed)")
+        if config.position_scale is not None:
+            return "fit the design before recalibrating the covariances (the model has a position_scale)"
+        return None
 
     def fit(model, load, source, out):
         base = with_calibration(model, sampler="quantized", sample_design=None)  # refits never build on a fit

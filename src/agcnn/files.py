@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -75,9 +76,12 @@ def atomic_output(path: Path) -> Iterator[Path]:
     os.close(fd)
     tmp = Path(name)
     try:
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp's 0600 would make outputs private
+        if path.is_file() and not path.is_symlink():  # a replaced file keeps its mode (a private one stays so)
+            os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
+        else:
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)  # mkstemp's 0600 would make new outputs private
         yield tmp
         os.replace(tmp, path)  # renames the link itself should one appear meanwhile: never writes through it
     except BaseException:
