@@ -1,4 +1,5 @@
 import json
+import re
 import shutil
 
 import pytest
@@ -19,7 +20,8 @@ def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
         shutil.copy(path, results)
     readme = tmp_path / "README.md"
     readme.write_text("".join(f"# {name}\n<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
-    assert set(update_readme(readme, results)) == set(SECTIONS)
+    changed, skipped = update_readme(readme, results)
+    assert set(changed) == set(SECTIONS) and skipped == []
     text = readme.read_text()
     assert "stale" not in text
     table = json.loads((results / "eth_ucy.json").read_text())
@@ -36,7 +38,47 @@ def test_readme_without_markers_is_an_error(tmp_path):
     shutil.copy(REPO / "results" / "benchmark.json", results)
     readme = tmp_path / "README.md"
     readme.write_text("# no generated sections here\n")
-    with pytest.raises(ValueError, match="no section markers <!-- BEGIN deploy -->"):
+    with pytest.raises(ValueError, match=re.escape("README.md has no section markers <!-- BEGIN deploy -->")):
+        update_readme(readme, results)
+    readme.write_text("<!-- END deploy -->\n<!-- BEGIN deploy -->\n")
+    with pytest.raises(ValueError, match=re.escape("README.md: <!-- END deploy --> comes before <!-- BEGIN deploy -->")):
+        update_readme(readme, results)
+
+
+def test_report_names_missing_results_and_refuses_a_file_copied_over_another(tmp_path):
+    """A section whose file is missing is named, not passed over as up to date; a results file whose protocol is not
+    what its name says (validation copied over test, one seed's file over another's, one stride's over the other)
+    is refused naming the file and field; a model evaluated for some seeds only is refused, not dropped."""
+    results = tmp_path / "results"
+    results.mkdir()
+    for path in (REPO / "results").glob("*.json"):
+        shutil.copy(path, results)
+    readme = tmp_path / "README.md"
+    readme.write_text("".join(f"<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
+    with pytest.raises(ValueError, match="is not a folder of results"):
+        update_readme(readme, tmp_path / "missing")
+    (results / "eth_ucy_seed2.json").unlink()
+    changed, skipped = update_readme(readme, results)
+    assert "seeds" not in changed
+    assert skipped == [f"section 'seeds' left as it was: {results.as_posix()}/eth_ucy_seed2.json missing"]
+    for source, target, message in (
+            ("eth_ucy_val.json", "eth_ucy.json", "phase is 'val', but a file of this name holds 'test'"),
+            ("on_vehicle.json", "on_vehicle_seed1.json", "seed is 0, but a file of this name holds 1"),
+            ("on_vehicle_eth_ucy.json", "on_vehicle_seed2.json", "dataset is 'eth_ucy', but a file of this name holds 'citr'"),
+            ("ablation_pace_shift_stride1_val.json", "ablation_pace_shift_stride2_val.json", "frame_stride is 1, but")):
+        shutil.copy(results / source, tmp_path / "kept.json")
+        kept = (results / target).read_text()
+        shutil.copy(results / source, results / target)
+        before = readme.read_text()
+        with pytest.raises(ValueError, match=f"{target}: {message}"):
+            update_readme(readme, results)
+        assert readme.read_text() == before
+        (results / target).write_text(kept)
+    shutil.copy(REPO / "results" / "eth_ucy_seed2.json", results)
+    one_short = json.loads((results / "eth_ucy_seed2.json").read_text())
+    del one_short["average"]["heading-deterministic"]
+    (results / "eth_ucy_seed2.json").write_text(json.dumps(one_short))
+    with pytest.raises(ValueError, match="'heading-deterministic' is in seed run\\(s\\) \\[0, 1\\] but not in \\[2\\]"):
         update_readme(readme, results)
 
 
@@ -208,8 +250,8 @@ def test_a_malformed_results_file_is_one_error_naming_it_and_the_readme_stays(tm
     for path in (REPO / "results").glob("*.json"):  # every section, from the committed files
         shutil.copy(path, results)
     readme.write_text("".join(f"# {name}\n<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
-    assert set(update_readme(readme, results)) == set(SECTIONS)
-    assert update_readme(readme, results) == []  # nothing changed the second time: nothing reported
+    assert set(update_readme(readme, results)[0]) == set(SECTIONS)
+    assert update_readme(readme, results) == ([], [])  # nothing changed the second time: nothing reported
 
 
 def test_models_folder_rows_any_name_refuses_ambiguity_and_other_windows_and_says_what_it_skipped(tmp_path, capsys):

@@ -450,11 +450,15 @@ def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from .report import update_readme
 
-    changed = update_readme(Path(args.readme), Path(args.results))
+    changed, skipped = update_readme(Path(args.readme), Path(args.results))
     for name in changed:
         print(f"updated section {name!r} of {args.readme}")
-    if not changed:
+    for line in skipped:
+        print(f"agcnn report: warning: {line}", file=sys.stderr)
+    if not changed and not skipped:
         print(f"{args.readme}: every generated section is up to date")
+    elif not changed:
+        print(f"{args.readme}: no section changed; {len(skipped)} could not be checked (above)")
 
 
 def cmd_vehicle_view(args: argparse.Namespace) -> None:

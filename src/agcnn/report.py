@@ -4,6 +4,7 @@ markdown), the on-vehicle experiment, and the README sections generated from bot
 from __future__ import annotations
 
 import json
+import re
 import statistics
 import warnings
 from collections.abc import Callable, Iterator
@@ -286,6 +287,11 @@ def format_seed_table(*runs: dict) -> str:
     five-split averages as mean ± std over the seeds, and each split's single-path FDE against constant velocity."""
     first = runs[0]
     pred_len = first["protocol"]["pred_len"]
+    for method in LABELS:  # a model of some seed runs but not all would silently lose its row
+        present = [method in run["average"] for run in runs]
+        if any(present[1:]) and not all(present):
+            raise ValueError(f"{method!r} is in seed run(s) {[i for i, p in enumerate(present) if p]} but not in "
+                             f"{[i for i, p in enumerate(present) if not p]}: evaluate it for every seed")
     seeded = [m for m in LABELS if all(m in run["average"] for run in runs)]
     single = [m for m in LABELS if m in first["average"] and m not in seeded
               and (m in BASELINES or m in SINGLE_SEED_ROWS)]
@@ -365,11 +371,13 @@ def format_calibration(results: dict) -> str:
     return "\n".join(lines) + "\n\n" + format_coverage(curves, pred_len)
 
 
-def _replace_section(text: str, name: str, body: str) -> str:
+def _replace_section(text: str, name: str, body: str, readme: Path | str = "README") -> str:
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
     if begin not in text or end not in text:
-        raise ValueError(f"README has no section markers {begin} … {end}")
+        raise ValueError(f"{readme} has no section markers {begin} … {end}")
     head, rest = text.split(begin, 1)
+    if end not in rest:
+        raise ValueError(f"{readme}: {end} comes before {begin}, not after it")
     _, tail = rest.split(end, 1)
     return f"{head}{begin}\n{body.strip()}\n{end}{tail}"
 
@@ -583,9 +591,50 @@ def _read_results(path: Path) -> dict:
     return data
 
 
-def update_readme(readme: Path, results_dir: Path) -> list[str]:
-    """Fill the README's generated sections from whichever result files exist; returns the sections whose text
-    changed. A malformed result file is an error naming it and the section, and the README is left as it was."""
+def expected_protocol(name: str) -> dict[str, object]:
+    """What a results file's name says it holds, as (``protocol`` field or top-level field) → value: the phase of
+    ``*_val.json`` ablations and of the test tables, their frame stride and sampler, the dataset and seed of the
+    on-vehicle experiments. ``check_results`` holds a file to it, so a file copied over another is refused."""
+    expected: dict[str, object] = {}
+    if name.endswith("_val.json"):
+        expected["phase"] = "val"
+    elif re.fullmatch(r"eth_ucy(_seed\d+|_qmc)?\.json|ablation_.*_test_seed\d+\.json", name):
+        expected["phase"] = "test"
+    stride = re.search(r"_stride(\d+)_", name)
+    if stride:
+        expected["frame_stride"] = int(stride.group(1))
+    elif name.startswith("eth_ucy"):
+        expected["frame_stride"] = 1
+    if re.fullmatch(r"eth_ucy(_seed\d+)?\.json", name):
+        expected["sampler"] = None
+    elif name == "eth_ucy_qmc.json":
+        expected["sampler"] = "qmc"
+    experiment = re.fullmatch(r"on_vehicle(_eth_ucy)?(?:_seed(\d+))?\.json", name)
+    if experiment:
+        expected["dataset"] = "eth_ucy" if experiment.group(1) else "citr"
+        expected["seed"] = int(experiment.group(2) or 0)
+    return expected
+
+
+def check_results(path: Path, data: dict) -> None:
+    """Refuse a results file whose protocol is not what its name says (``expected_protocol``), naming the field."""
+    protocol = data.get("protocol") if isinstance(data.get("protocol"), dict) else {}
+    for field, value in expected_protocol(path.name).items():
+        held = data.get(field, protocol.get(field, 1 if field == "frame_stride" else "missing"))
+        if held != value:  # files written before the frame stride was recorded were all stride 1
+            raise ValueError(f"{path}: {field} is {held!r}, but a file of this name holds {value!r} (another "
+                             "run's file copied over it? rerun the command that writes it)")
+
+
+EXTRA_SOURCES = {"validation": "the shipped checkpoints' metadata"}  # what a section reads besides its files
+
+
+def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]]:
+    """Fill the README's generated sections from the result files; returns the sections whose text changed and
+    the lines that say which were skipped, and why (a results file missing). A malformed result file, or one whose
+    protocol is not what its name says, is an error naming it and the section, and the README is left as it was."""
+    if not results_dir.is_dir():
+        raise ValueError(f"{results_dir} is not a folder of results (--results)")
     from .benchmark import format_benchmark
     from .scaling import format_allocator_comparison, format_scaling
 
@@ -612,21 +661,25 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
         ("onvehicle_cross", ["on_vehicle_cross.json"], format_cross),
         ("labelling", ["labelling.json"], format_labelling),
     ]
-    text, updated = readme.read_text(), []
+    text, updated, skipped = readme.read_text(), [], []
 
     def replace(name: str, body: str) -> None:
         nonlocal text
-        new = _replace_section(text, name, body)
+        new = _replace_section(text, name, body, readme)
         if new != text:
             updated.append(name)
         text = new
 
     for name, files, formatter in sections:
         paths = [results_dir / f for f in files]
-        if not all(p.exists() for p in paths):
+        missing = [p.as_posix() for p in paths if not p.exists()]
+        if missing:
+            skipped.append(f"section {name!r} left as it was: {', '.join(missing)} missing")
             continue
-        sources = " and ".join(f"`{p.as_posix()}`" for p in paths)
+        sources = " and ".join([f"`{p.as_posix()}`" for p in paths] + ([EXTRA_SOURCES[name]] if name in EXTRA_SOURCES else []))
         contents = [_read_results(p) for p in paths]
+        for path, data in zip(paths, contents, strict=True):
+            check_results(path, data)
         try:
             table = formatter(*contents)
         except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:  # a field missing or mistyped
@@ -647,7 +700,7 @@ def update_readme(readme: Path, results_dir: Path) -> list[str]:
                          results_dir / "eth_ucy_calibration.png",
                          "ETH/UCY test, five-split average (grey: nominal)", step_label="prediction step (0.4 s)")
     readme.write_text(text)
-    return updated
+    return updated, skipped
 
 
 # --- the on-vehicle experiment (onvehicle.run_experiment) ------------------------------------------
