@@ -17,6 +17,17 @@ def test_pedestrian_behind_another_is_hidden():
     assert _reasons([[5.0, 0.0], [10.0, 0.1], [10.0, 3.0]]) == ["visible", "pedestrian", "visible"]
 
 
+def test_occlusion_is_the_share_of_the_width_a_nearer_pedestrian_covers():
+    """Seen from the sensor, a walker at 10 m spans ±asin(0.25 / 10) = ±1.43°. A nearer one at 9 m, 0.25 m to the
+    side, covers half of it (bearing 1.59°, half-width 1.59°): still seen; 0.1 m to the side, 83 %: hidden. One
+    at 2 m but 10° off the line covers none of it (half-width 7.2°), however close to the line its disc comes."""
+    assert _reasons([[9.0, 0.25], [10.0, 0.0]]) == ["visible", "visible"]
+    assert _reasons([[9.0, 0.1], [10.0, 0.0]]) == ["visible", "pedestrian"]
+    assert _reasons([[2 * np.cos(np.radians(10)), 2 * np.sin(np.radians(10))], [10.0, 0.0]]) == ["visible", "visible"]
+    half = SensorConfig(dropout=0.0, noise_std=0.0, mount_offset=0.0, occluded_share=0.4)
+    assert _reasons([[9.0, 0.25], [10.0, 0.0]], half) == ["visible", "pedestrian"]  # half covered, above 40 %
+
+
 def test_outside_fov_or_range_is_hidden():
     # cameras cover ±95° (three 70° cameras at -60, 0, 60): straight behind is out of view
     assert _reasons([[-5.0, 0.0], [0.0, 5.0], [40.0, 0.0], [0.2, 0.0]]) == ["fov", "visible", "range", "range"]

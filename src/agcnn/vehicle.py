@@ -34,7 +34,10 @@ class SensorConfig:
     mount_offset: float = 1.4  # sensor position ahead of the vehicle's centre (m): cameras at the front
     body_length: float = 2.6  # vehicle body rectangle around the reference point (m)
     body_width: float = 1.3
-    pedestrian_radius: float = 0.25  # disc radius for pedestrian–pedestrian occlusion (m); see ``_visibility``
+    pedestrian_radius: float = 0.25  # disc radius for pedestrian–pedestrian occlusion (m)
+    # a pedestrian is hidden by a nearer one covering more than this share of its width as seen from the sensor
+    # (the simulated detector of ``simulate-log`` still finds a person with a quarter of the body in view)
+    occluded_share: float = 0.75
     dropout: float = 0.05  # probability a visible pedestrian is missed in a frame
     noise_std: float = 0.05  # position noise (m)
     max_gap: int = 3  # longest run of unseen frames filled by interpolation
@@ -125,15 +128,19 @@ def _visibility(positions: np.ndarray, platform: Platform, config: SensorConfig,
     out_of_range = (dist > config.max_range) | (dist < config.min_range)
     reason[(reason == 0) & out_of_range] = HIDDEN_REASONS.index("range")
 
-    # pedestrian j occludes i when j is nearer and stands within two disc radii of the sight line to i's centre:
-    # the two discs overlap across that line, so a pedestrian partly in view (up to about half) counts as hidden,
-    # a conservative detector (with one radius, only those whose centre is covered would be)
+    # pedestrian j occludes i when j is nearer and its disc covers more than ``occluded_share`` of i's angular
+    # width as seen from the sensor: i spans ±a_i around its bearing and j ±a_j around a bearing θ away
+    # (a = asin(r / d)); the nearest single occluder counts, not the union of several
     unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
-    along = np.einsum("fid,fjd->fij", unit, rel)  # projection of j on the sight line to i
-    cross = np.abs(unit[..., None, :, 0] * rel[..., :, None, 1] - unit[..., None, :, 1] * rel[..., :, None, 0])
-    cross = np.swapaxes(cross, 1, 2)  # (F, i, j): distance of j from the sight line to i
-    nearer = (dist[:, None, :] < dist[:, :, None]) & (along > 0) & present[:, None, :]
-    blocked = (nearer & (cross < 2 * config.pedestrian_radius) & ~np.eye(peds, dtype=bool)).any(-1)
+    along = np.einsum("fid,fjd->fij", unit, rel)  # j's position along the sight line to i
+    cross = np.abs(unit[..., :, None, 0] * rel[..., None, :, 1] - unit[..., :, None, 1] * rel[..., None, :, 0])
+    apart = np.arctan2(cross, along)  # (F, i, j): angle between the bearings to i and to j
+    half = np.arcsin(np.clip(config.pedestrian_radius / np.maximum(dist, 1e-9), 0.0, 1.0))  # (F, P)
+    own, other = half[:, :, None], half[:, None, :]
+    covered = np.clip(np.minimum(own, apart + other) - np.maximum(-own, apart - other), 0.0, None) / (2 * own)
+    nearer = (dist[:, None, :] < dist[:, :, None]) & present[:, None, :]
+    with np.errstate(invalid="ignore"):  # absent pedestrians (NaN) never occlude: ``present`` drops them
+        blocked = (nearer & (covered > config.occluded_share) & ~np.eye(peds, dtype=bool)).any(-1)
     reason[(reason == 0) & blocked] = HIDDEN_REASONS.index("pedestrian")
 
     behind_body = _crosses_body(sensor, positions, platform, config)
