@@ -618,7 +618,8 @@ def expected_protocol(name: str) -> dict[str, object]:
 
 def check_results(path: Path, data: dict) -> None:
     """Refuse a results file whose protocol is not what its name says (``expected_protocol``), naming the field."""
-    protocol = data.get("protocol") if isinstance(data.get("protocol"), dict) else {}
+    protocol = data.get("protocol")
+    protocol = protocol if isinstance(protocol, dict) else {}
     for field, value in expected_protocol(path.name).items():
         held = data.get(field, protocol.get(field, 1 if field == "frame_stride" else "missing"))
         if held != value:  # files written before the frame stride was recorded were all stride 1
