@@ -134,11 +134,11 @@ def test_vehicle_view_replaces_only_what_it_wrote(tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "my notes" and (out / "eth_ucy" / "a.txt").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no staging folder left
 
-    (out / "citr-full" / "test" / "mine.txt").write_text("added by hand")  # not in the manifest
+    (out / "citr-full" / "train" / "mine.txt").write_text("added by hand")  # not in the manifest
     before = _snapshot(out)
     capsys.readouterr()
     assert _vehicle_view(citr, out) == 2
-    assert "citr-full/test/mine.txt" in _error(capsys, "vehicle-view")
+    assert "citr-full/train/mine.txt" in _error(capsys, "vehicle-view")
     assert _snapshot(out) == before
 
 

@@ -4,6 +4,7 @@ import csv
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -37,10 +38,11 @@ def digest(folder: Path) -> str:
     return h.hexdigest()
 
 
-def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log, tmp_path):
+def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log, tmp_path, capsys):
     before = digest(log)
     out = tmp_path / "labels"
     assert main(["label", str(log), "--out", str(out)]) == 0
+    warned = capsys.readouterr().err
     assert digest(log) == before  # the input is never touched
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counts"]["nan_points"] > 0  # NaN returns are counted, not fatal
@@ -51,7 +53,10 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
     with open(out / "detections.csv", newline="") as handle:
         detections = list(csv.DictReader(handle))
     taken = {(int(float(d["frame"])), int(float(d["track_id"]))) for d in detections if float(d["track_id"]) > 0}
-    assert taken and taken <= {(int(f), int(i)) for f, i in labelled[:, :2]}
+    rows = {(int(f), int(i)) for f, i in labelled[:, :2]}
+    last_labelled = {int(i): int(labelled[labelled[:, 1] == i, 0].max()) for i in np.unique(labelled[:, 1])}
+    # a track that crosses a cut between phases keeps only its rows in the phase where it starts
+    assert taken and all(pair in rows or pair[0] > last_labelled[pair[1]] for pair in taken)
     with open(out / "tracks.csv", newline="") as handle:
         assert {i for _, i in taken} <= {int(float(row["track_id"])) for row in csv.DictReader(handle)}
     train = np.loadtxt(out / "labels" / "train" / "clip.txt", ndmin=2)
@@ -65,9 +70,19 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
     from agcnn.model import ModelConfig
     from agcnn.train import TrainConfig, train
 
+    # the walks of the 3 s clip start in its training part, where they stay (a track the tracker begins later can
+    # start in another part): the label run said which parts got none, and the 1-epoch smoke training validates
+    # on a copy of the training part
+    empty = [phase for phase, count in summary["phase_rows"].items() if not count]
+    assert summary["phase_rows"]["train"] > 0 and "val" in empty
+    assert f"no walk starts in the {' or '.join(empty)} part of this log" in warned
+    smoke = tmp_path / "smoke"  # a copy: the label output's manifest would refuse the next --force for an added file
+    shutil.copytree(out / "labels", smoke / "labels")
+    (smoke / "labels" / "val").mkdir(exist_ok=True)
+    shutil.copy(smoke / "labels" / "train" / "clip.txt", smoke / "labels" / "val" / "clip.txt")
     config = TrainConfig(split="labels", model=ModelConfig(obs_len=2, pred_len=3, velocity_prior=False), epochs=1,
-                         min_peds=1)  # the 3 s clip's validation part is 0.6 s long
-    model = train(config, out, tmp_path / "run", progress=False)
+                         min_peds=1)
+    model = train(config, smoke, tmp_path / "run", progress=False)
     # tracks and that model's forecasts as MarkerArray in a copy of the bag
     assert main(["label", str(log), "--out", str(out), "--force", "--bag", "--forecast-model", str(model)]) == 0
     assert digest(log) == before

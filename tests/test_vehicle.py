@@ -147,6 +147,9 @@ def test_vehicle_view_cli_builds_split_datasets_from_citr_files(tmp_path):
     scenario.mkdir(parents=True)
     for name in ("demo_01", "demo_02"):  # two 20 s clips of one session, recorded one after the other
         _write_citr_clip(scenario, name, np.arange(0, 600))
+    with open(scenario / "demo_02_traj_ped_filtered.csv", "a") as file:  # two walkers who come later: 5-11 s, 13-19 s
+        file.writelines(f"{pid},{f},ped,{5 + 0.02 * f:.4f},{y},0,0\n"
+                        for pid, y, frames in ((4, 6.0, range(150, 331)), (5, -6.0, range(390, 571))) for f in frames)
     out = tmp_path / "onvehicle"
     assert main(["vehicle-view", "--citr", str(tmp_path / "citr"), "--out", str(out), "--dropout", "0"]) == 0
     summary = json.loads((out / "citr" / "summary.json").read_text())
@@ -159,9 +162,19 @@ def test_vehicle_view_cli_builds_split_datasets_from_citr_files(tmp_path):
     expected = {"demo_01": (200, 0, 0), "demo_02": (40, 80, 80)}
     for clip in summary["clips"]:
         assert tuple(clip["phase_frames"]) == expected[clip["clip"]]
-    for clip, counts in expected.items():
-        for phase, count in zip(("train", "val", "test"), counts):
-            assert _frames_10hz(out / "citr-full" / phase / f"{clip}.txt") == pytest.approx(count, abs=1)
+    # every walk stays in the phase where it starts: the three session-long walkers in training only (their rows
+    # past the cut dropped), walker 4 (5-11 s of demo_02) in validation, walker 5 (13-19 s) in test
+    assert _frames_10hz(out / "citr-full" / "train" / "demo_02.txt") == pytest.approx(40, abs=1)
+    for phase, walker, seconds in (("val", 4, (5.0, 11.0)), ("test", 5, (13.0, 19.0))):
+        rows = np.loadtxt(out / "citr-full" / phase / "demo_02.txt")
+        assert set(rows[:, 1]) == {walker}
+        assert rows[:, 0].min() == pytest.approx(10 * seconds[0], abs=1)  # the clip's own 10 Hz frames
+        assert rows[:, 0].max() == pytest.approx(10 * seconds[1], abs=1)
+    for dataset in ("citr", "citr-full"):
+        for clip in ("demo_01", "demo_02"):
+            tracks = [set(np.loadtxt(path, ndmin=2)[:, 1]) for path in
+                      (out / dataset / phase / f"{clip}.txt" for phase in ("train", "val", "test")) if path.exists()]
+            assert all(not (a & b) for i, a in enumerate(tracks) for b in tracks[i + 1:]), (dataset, clip)
     for phase in ("train", "val", "test"):
         assert len(load_split(out, "citr-full", phase, obs_len=4, pred_len=12, min_peds=1)) > 0
     # rebuilt from demo_01 alone, it is all of its session again and nothing of demo_02 remains
@@ -169,7 +182,16 @@ def test_vehicle_view_cli_builds_split_datasets_from_citr_files(tmp_path):
         path.unlink()
     assert main(["vehicle-view", "--citr", str(tmp_path / "citr"), "--out", str(out), "--dropout", "0"]) == 0
     assert not list(out.glob("*/*/demo_02.txt"))
-    assert _frames_10hz(out / "citr" / "test" / "demo_01.txt") == pytest.approx(40, abs=1)
+    assert _frames_10hz(out / "citr-full" / "train" / "demo_01.txt") == pytest.approx(120, abs=1)
+    assert not (out / "citr-full" / "test" / "demo_01.txt").exists()  # its walkers started in training
+
+
+def test_a_walk_that_crosses_a_cut_stays_in_the_phase_where_it_starts():
+    from agcnn.onvehicle import track_phases
+
+    phases = np.array([0, 0, 1, 1, 2, 1, 2, 2, 0])  # by time
+    tracks = np.array([7, 7, 7, 8, 8, 9, 9, 3, 3])
+    assert track_phases(phases, tracks).tolist() == [0, 0, -1, 1, -1, 1, -1, -1, 0]  # row order does not matter
 
 
 def test_session_offsets_put_clips_one_after_another():

@@ -30,10 +30,20 @@ from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, syntheti
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
 
 
-def _phase_of(frames: np.ndarray, total: int) -> np.ndarray:
+def phase_of(frames: np.ndarray, total: int) -> np.ndarray:
     """Phase index (0 train, 1 val, 2 test) of each frame of a session of ``total`` frames, by time."""
     edges = np.cumsum(SPLIT_FRACTIONS)[:-1] * total
     return np.searchsorted(edges, frames, side="right")
+
+
+def track_phases(phases: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """The phase of each row of a time-ordered split (``phases``, by ``phase_of``) as the phase where the row's
+    track starts, -1 (dropped) for the rows of a track past the cut it crossed: a walk that crosses from training
+    into validation, or from validation into test, stays in its first phase, so no walk is in two phases."""
+    _, track = np.unique(tracks, return_inverse=True)
+    first = np.full(int(track.max()) + 1 if len(track) else 0, len(PHASES))
+    np.minimum.at(first, track, phases)
+    return np.where(phases == first[track], phases, -1)
 
 
 def session_offsets(sessions: list[str], frames: list[int]) -> tuple[list[int], list[int]]:
@@ -65,7 +75,7 @@ def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
 def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_full: np.ndarray,
                 offset: int, total: int) -> None:
     for rows, folder in ((rows_visible, name), (rows_full, f"{name}-full")):
-        phases = _phase_of(offset + rows[:, 0], total)
+        phases = track_phases(phase_of(offset + rows[:, 0], total), rows[:, 1])
         for index, phase in enumerate(PHASES):
             part = rows[phases == index]
             if len(part):
@@ -162,7 +172,7 @@ def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -
                                [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))
         counts += np.bincount(view.reason[view.reason >= 0], minlength=len(HIDDEN_REASONS))
         per_clip.append({"session": session, "clip": clip, "platform": kind, "frames": int(positions.shape[0]),
-                         "phase_frames": np.bincount(_phase_of(offsets[index] + np.arange(positions.shape[0]),
+                         "phase_frames": np.bincount(phase_of(offsets[index] + np.arange(positions.shape[0]),
                                                                totals[index]), minlength=3).tolist(),
                          "pedestrians": len(ped_ids), "tracks": view.tracks, "interpolated": view.interpolated})
         print(f"{clip}: {kind} platform, {len(ped_ids)} pedestrians → {view.tracks} tracks, "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -156,6 +157,11 @@ def cmd_label(args: argparse.Namespace) -> None:
                                                 forecasts=forecasts))
     print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
           f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
+    empty = [phase for phase, rows in summary["phase_rows"].items() if not rows]
+    if empty:
+        print(f"agcnn label: warning: no walk starts in the {' or '.join(empty)} part of this log (a track stays in "
+              "the part where it starts, so no walk is in two parts): label longer or more logs before training on "
+              "it", file=sys.stderr)
 
 
 def experiment_labelling(args: argparse.Namespace) -> None:

@@ -20,7 +20,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from .. import files
 from ..data import PHASES
-from ..onvehicle import SPLIT_FRACTIONS
+from ..onvehicle import phase_of, track_phases
 from . import rosio
 from .pipeline import DETECTION_COLUMNS, REJECTION_COLUMNS, LabelResult
 from .world import subsample
@@ -37,29 +37,33 @@ def atomic_folder(out: Path, inputs: list[Path], force: bool = False) -> Iterato
         yield temporary
 
 
-def phase_of(frames: np.ndarray, total: int) -> np.ndarray:
-    """Phase index (0 train, 1 val, 2 test) of each frame of a log of ``total`` frames, split 3/5 : 1/5 : 1/5."""
-    return np.searchsorted(np.cumsum(SPLIT_FRACTIONS)[:-1] * total, frames, side="right")
-
-
 def write_rows(path: Path, rows: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savetxt(path, rows, fmt=["%d", "%d", "%.4f", "%.4f"], delimiter="\t")
 
 
 def write_dataset(out: Path, name: str, log: str, rows: np.ndarray, phase: str | None = None,
-                  frames: int | None = None) -> None:
-    """``<out>/<name>{,-2.5hz}/<phase>/<log>.txt``: the whole log in ``phase``, or split by time over ``frames``."""
+                  frames: int | None = None) -> dict[str, int]:
+    """``<out>/<name>{,-2.5hz}/<phase>/<log>.txt``: the whole log in ``phase``, or split by time over ``frames``
+    3/5 : 1/5 : 1/5, each track in the phase where it starts (``onvehicle.track_phases``). Returns the rows each
+    phase got at the full rate."""
+    written = {folder: 0 for folder in PHASES}
     for suffix, every in RATES.items():
         part = subsample(rows, every)
         if phase is not None:
             if len(part):
                 write_rows(out / f"{name}{suffix}" / phase / f"{log}.txt", part)
+            if every == 1:
+                written[phase] = len(part)
             continue
-        phases = phase_of(part[:, 0], frames if frames is not None else int(rows[:, 0].max()) + 1)
+        phases = track_phases(phase_of(part[:, 0], frames if frames is not None else int(rows[:, 0].max()) + 1),
+                              part[:, 1])
         for index, folder in enumerate(PHASES):
             if (phases == index).any():
                 write_rows(out / f"{name}{suffix}" / folder / f"{log}.txt", part[phases == index])
+            if every == 1:
+                written[folder] = int((phases == index).sum())
+    return written
 
 
 def track_summary(rows: np.ndarray, rate_hz: float) -> list[dict]:
@@ -86,7 +90,7 @@ def write_result(folder: Path, log: str, result: LabelResult, rate_hz: float, na
                  phase: str | None = None, extra: dict | None = None) -> dict:
     """Every output of one labelled log into ``folder``; returns the summary written to summary.json."""
     frames = round((result.last_ns - result.first_ns) * 1e-9 * rate_hz) + 1
-    write_dataset(folder, name, log, result.rows, phase, frames)
+    phase_rows = write_dataset(folder, name, log, result.rows, phase, frames)
     tracks = track_summary(result.rows, rate_hz)
     write_csv(folder / "tracks.csv", list(tracks[0]) if tracks else ["track_id"], [list(t.values()) for t in tracks])
     write_csv(folder / "rejected.csv", REJECTION_COLUMNS, result.rejected)
@@ -97,7 +101,7 @@ def write_result(folder: Path, log: str, result: LabelResult, rate_hz: float, na
     summary = {"log": log, "first_stamp_ns": result.first_ns, "frames": frames, "rate_hz": rate_hz,
                "seconds": round(result.seconds, 3), "cpu_seconds": round(result.cpu_seconds, 3),
                "sweeps_per_cpu_second": round(result.counts["sweeps"] / result.cpu_seconds, 2),
-               "counts": result.counts, **(extra or {})}
+               "counts": result.counts, "phase_rows": phase_rows, **(extra or {})}
     (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from ..data import PHASES
 from ..files import atomic_folder, check_output_folder
 from ..labelling.config import Topics
-from ..onvehicle import SPLIT_FRACTIONS, _clips, _phase_of, session_offsets
+from ..onvehicle import SPLIT_FRACTIONS, _clips, phase_of, session_offsets
 from ..vehicle import Platform, SensorConfig
 from .cameras import CameraConfig, DetectorConfig, Rig
 from .lidar import LidarConfig, ray_directions, sweep
@@ -95,7 +95,7 @@ def select(clips: list[Source], phase: str = "all", clip: str | None = None) -> 
             continue
         frames = np.arange(source.begin, source.end)
         if phase != "all":
-            frames = frames[_phase_of(source.offset + frames, source.session_frames) == PHASES.index(phase)]
+            frames = frames[phase_of(source.offset + frames, source.session_frames) == PHASES.index(phase)]
         if len(frames):
             sources.append(replace(source, phase=phase, begin=int(frames[0]), end=int(frames[-1]) + 1))
     if not sources:
