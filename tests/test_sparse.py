@@ -128,3 +128,21 @@ def test_nearest_candidates_never_list_a_pedestrian_as_its_own_neighbour_when_ot
         assert row not in near and len(set(near)) == 3
         assert set(near) <= (set(range(10)) if row < 10 else set(range(12)))
     assert 11 in index[0, 10].tolist() and 10 in index[0, 11].tolist()
+
+
+def test_the_default_k_is_the_smallest_the_training_scenes_accept():
+    """k is chosen on training scenes, never on test: the smallest k whose mean μ-path change is within 1e-3 m
+    on every split; the committed selection gives the shipped default."""
+    import json
+
+    from conftest import REPO
+
+    from agcnn.graph import SPARSE_NEIGHBOURS
+    from agcnn.scaling import choose_neighbours
+
+    change = {"neighbours": [4, 8, 16], "splits": {"a": {"4": {"mean_m": 2e-3}, "8": {"mean_m": 5e-4}, "16": {"mean_m": 0}},
+                                                   "b": {"4": {"mean_m": 1e-4}, "8": {"mean_m": 1e-3}, "16": {"mean_m": 0}}}}
+    assert choose_neighbours(change) == 8  # 4 misses on split a; 8 is within the tolerance on both
+    assert choose_neighbours(change, tolerance=1e-4) == 16
+    selection = json.loads((REPO / "results" / "sparse_graph_train.json").read_text())
+    assert selection["phase"] == "train" and choose_neighbours(selection) == SPARSE_NEIGHBOURS

@@ -434,7 +434,7 @@ def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
     from .scaling import latency_vs_n, plot_latency, sparse_change
 
     if args.sparse_accuracy:
-        change = sparse_change(root)
+        change = sparse_change(root, phase=args.sparse_phase)
         _write_json(change, Path(args.sparse_accuracy))
         for split, by_k in change["splits"].items():
             print(split, {k: f"{v['mean_m']:.1e} m mean, {v['max_m']:.1e} max" for k, v in by_k.items()})
@@ -726,7 +726,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scaling", metavar="JSON", help="instead: latency and memory versus N, dense and sparse graph, "
                    "into JSON (results/benchmark_scaling.json) and a plot of the same name (.png)")
     p.add_argument("--sparse-accuracy", metavar="JSON", help="instead: the sparse graph's forecast change against "
-                   "the dense one on every test split, into JSON (results/sparse_graph.json)")
+                   "the dense one on every split's --sparse-phase scenes, into JSON (results/sparse_graph.json; "
+                   "on train: results/sparse_graph_train.json, which chooses k)")
+    p.add_argument("--sparse-phase", choices=PHASES, default="test",
+                   help="the scenes --sparse-accuracy measures (train chooses k, test reports it)")
     p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("vehicle-view", help="simulate on-vehicle sensing of top-down data (CITR, ETH/UCY)")

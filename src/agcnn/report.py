@@ -609,6 +609,9 @@ def expected_protocol(name: str) -> dict[str, object]:
         expected["sampler"] = None
     elif name == "eth_ucy_qmc.json":
         expected["sampler"] = "qmc"
+    sparse = re.fullmatch(r"sparse_graph(_train)?\.json", name)
+    if sparse:
+        expected["phase"] = "train" if sparse.group(1) else "test"
     experiment = re.fullmatch(r"on_vehicle(_eth_ucy)?(?:_seed(\d+))?\.json", name)
     if experiment:
         expected["dataset"] = "eth_ucy" if experiment.group(1) else "citr"
@@ -654,7 +657,7 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         ("single_path_ablations", ["velocity_window.json", "eth_ucy_val.json", *(f for f, _ in SINGLE_PATH_ABLATIONS)],
          format_single_path_ablations),
         ("deploy", ["benchmark.json"], format_benchmark),
-        ("scaling", ["benchmark_scaling.json", "sparse_graph.json"], format_scaling),
+        ("scaling", ["benchmark_scaling.json", "sparse_graph.json", "sparse_graph_train.json"], format_scaling),
         ("scaling_allocator", ["benchmark_scaling.json", "benchmark_scaling_malloc.json"], format_allocator_comparison),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),

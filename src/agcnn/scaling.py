@@ -140,16 +140,18 @@ def plot_latency(results: dict, path: Path) -> None:
 
 
 def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_name: str = DEFAULT_KIND,
-                  batch_size: int = 256) -> dict:
-    """Per test split and k: mean and max over pedestrians of the mean distance (m) between the μ path
-    of ``<split>-<model_name>`` with the sparse and with the dense graph, and the share of pedestrians
-    in scenes with more than k + 1 pedestrians (the others are unchanged by construction)."""
+                  batch_size: int = 256, phase: str = "test") -> dict:
+    """Per split and k: mean and max over pedestrians of the mean distance (m) between the μ path of
+    ``<split>-<model_name>`` with the sparse and with the dense graph on the split's ``phase`` scenes, and the share
+    of pedestrians in scenes with more than k + 1 pedestrians (the others are unchanged by construction). The
+    training scenes choose k (``choose_neighbours``; validation's hold at most 42 pedestrians), the test scenes
+    report what it changes."""
     torch.set_num_threads(1)
-    out: dict = {"model": model_name, "neighbours": list(ks), "splits": {}}
-    for split in tqdm(SPLITS, desc="sparse vs dense"):
+    out: dict = {"model": model_name, "phase": phase, "neighbours": list(ks), "splits": {}}
+    for split in tqdm(SPLITS, desc=f"sparse vs dense, {phase}"):
         model, _ = load_checkpoint(f"{split}-{model_name}")
         model.eval()
-        scenes = load_split(data_root, split, "test")
+        scenes = load_split(data_root, split, phase)
         config = model.config
         shifts: dict[int, list[torch.Tensor]] = {k: [] for k in ks}
         with torch.inference_mode():
@@ -170,7 +172,18 @@ def sparse_change(data_root: Path, ks: tuple[int, ...] = (4, 8, 16, 32), model_n
     return out
 
 
-def format_scaling(scaling: dict, change: dict) -> str:
+SPARSE_TOLERANCE_M = 1e-3  # the largest mean μ-path change (m) the default k may cause on any split
+
+
+def choose_neighbours(change: dict, tolerance: float = SPARSE_TOLERANCE_M) -> int | None:
+    """The smallest k of a ``sparse_change`` result whose mean change is within ``tolerance`` on every split
+    (None: no k is)."""
+    fits = [k for k in change["neighbours"]
+            if all(by_k[str(k)]["mean_m"] <= tolerance for by_k in change["splits"].values())]
+    return min(fits) if fits else None
+
+
+def format_scaling(scaling: dict, change: dict, selection: dict | None = None) -> str:
     """README section: latency / memory versus N and the sparse graph's forecast change."""
     sizes = sorted({r["pedestrians"] for r in scaling["rows"]})
     runs = sorted({(r["graph"], r["backend"]) for r in scaling["rows"]}, reverse=True)
@@ -189,7 +202,13 @@ def format_scaling(scaling: dict, change: dict) -> str:
     if "allocator_environment" in scaling:  # files written before it have none
         lines[-1] += f" Allocator: {_allocator(scaling)}."
     ks = change["neighbours"]
-    lines += ["", f"| μ-path change, sparse vs dense, m (`{change['model']}`) | "
+    if selection is not None:
+        chosen = choose_neighbours(selection)
+        lines += ["", f"k is chosen on the training scenes (`results/sparse_graph_train.json`): the smallest k of "
+                      f"{', '.join(map(str, selection['neighbours']))} whose mean μ-path change is at most "
+                      f"{SPARSE_TOLERANCE_M:g} m on every split: k = {chosen} (the default: {scaling['neighbours']}). "
+                      "The test scenes below report what it changes."]
+    lines += ["", f"| μ-path change, sparse vs dense, m (`{change['model']}`, {change.get('phase', 'test')} scenes) | "
               + " | ".join(f"k={k} mean / max" for k in ks) + " |", "|---|" + "---|" * len(ks)]
     for split, by_k in change["splits"].items():
         lines.append(f"| {split} | " + " | ".join(f"{by_k[str(k)]['mean_m']:.1e} / {by_k[str(k)]['max_m']:.1e}"
