@@ -130,7 +130,7 @@ def _visibility(positions: np.ndarray, platform: Platform, config: SensorConfig,
 
     # pedestrian j occludes i when j is nearer and its disc covers more than ``occluded_share`` of i's angular
     # width as seen from the sensor: i spans ±a_i around its bearing and j ±a_j around a bearing θ away
-    # (a = asin(r / d)); the nearest single occluder counts, not the union of several
+    # (a = asin(r / d)); each nearer pedestrian counts on its own, not the union of what several cover
     unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
     along = np.einsum("fid,fjd->fij", unit, rel)  # j's position along the sight line to i
     cross = np.abs(unit[..., :, None, 0] * rel[..., None, :, 1] - unit[..., :, None, 1] * rel[..., None, :, 0])
