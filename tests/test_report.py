@@ -13,13 +13,19 @@ SECTIONS = ("table1", "tail", "pace_tail", "permutation", "calibration", "qmc", 
             "scaling_allocator")
 
 
-def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
+def _committed_results(tmp_path):
+    """A copy of the committed results and a README of every generated section, each stale."""
     results = tmp_path / "results"
     results.mkdir()
     for path in (REPO / "results").glob("*.json"):
         shutil.copy(path, results)
     readme = tmp_path / "README.md"
     readme.write_text("".join(f"# {name}\n<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
+    return results, readme
+
+
+def test_readme_sections_are_generated_from_the_committed_results(tmp_path):
+    results, readme = _committed_results(tmp_path)
     changed, skipped = update_readme(readme, results)
     assert set(changed) == set(SECTIONS) and skipped == []
     text = readme.read_text()
@@ -49,12 +55,7 @@ def test_report_names_missing_results_and_refuses_a_file_copied_over_another(tmp
     """A section whose file is missing is named, not passed over as up to date; a results file whose protocol is not
     what its name says (validation copied over test, one seed's file over another's, one stride's over the other)
     is refused naming the file and field; a model evaluated for some seeds only is refused, not dropped."""
-    results = tmp_path / "results"
-    results.mkdir()
-    for path in (REPO / "results").glob("*.json"):
-        shutil.copy(path, results)
-    readme = tmp_path / "README.md"
-    readme.write_text("".join(f"<!-- BEGIN {name} -->\nstale\n<!-- END {name} -->\n" for name in SECTIONS))
+    results, readme = _committed_results(tmp_path)
     with pytest.raises(ValueError, match="is not a folder of results"):
         update_readme(readme, tmp_path / "missing")
     (results / "eth_ucy_seed2.json").unlink()
