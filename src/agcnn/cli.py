@@ -209,6 +209,7 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
         raise OutputError(f"--json {args.json} is one of the fitted checkpoints this command writes")
     loaded = [load_checkpoint(source) for source in sources]  # every file and its data checked before any fit
     scene_sets: dict[tuple, SceneSet] = {}  # each split's data, read once
+    data: list[dict[str, SceneSet]] = []  # each model's own split, windows and scene filter, by phase
     for source, (model, blob) in zip(sources, loaded, strict=True):
         lacks = accepts(model.config)
         if lacks is not None:
@@ -219,23 +220,20 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
         split = recipe["split"]
         recorded = blob.get("data_fingerprint")
         recorded = recorded if isinstance(recorded, dict) else {}
+        data.append({})
         for phase in ("train", "val", "test"):
             key = (split, phase, model.config.obs_len, model.config.pred_len, recipe.get("min_peds", 2))
             if key not in scene_sets:
                 scene_sets[key] = load_split(root, *key)
+            data[-1][phase] = scene_sets[key]
             found = scene_sets[key].fingerprint()
             if phase in recorded and recorded[phase] != found:  # other files, or a run on --limit-scenes
                 raise CheckpointError(f"{source}: trained on other {split} {phase} data than {root} holds "
                                       f"(fingerprint {recorded[phase]}, the data {found}): fit it on its own data")
     results = {}
-    for source, out, (model, blob) in zip(sources, outs, loaded, strict=True):
-        config, recipe = model.config, blob["train_config"]
-
-        def load(phase: str, config=config, recipe=recipe) -> SceneSet:  # the model's own split, windows, filter
-            return scene_sets[recipe["split"], phase, config.obs_len, config.pred_len, recipe.get("min_peds", 2)]
-
-        record, line = fit(model, load, source, out)
-        results[str(out)] = {"split": recipe["split"], **record}
+    for source, out, (model, blob), own in zip(sources, outs, loaded, data, strict=True):
+        record, line = fit(model, own.__getitem__, source, out)
+        results[str(out)] = {"split": blob["train_config"]["split"], **record}
         print(f"{out}: {line}", flush=True)
     if args.json:
         _write_json({"models": results}, Path(args.json))
@@ -481,13 +479,14 @@ def cmd_vehicle_view(args: argparse.Namespace) -> None:
 def cmd_simulate_log(args: argparse.Namespace) -> None:
     from dataclasses import replace
 
+    from .files import check_output_folder
     from .sensorsim.lidar import LidarConfig
-    from .sensorsim.simulate import SimConfig, check_output, find_sources, write_logs
+    from .sensorsim.simulate import SimConfig, find_sources, write_logs
 
     source, out = Path(args.citr or args.eth_ucy), Path(args.out)
     if args.seconds is not None and args.seconds <= 0:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
-    check_output(out, [source], args.force)  # before reading the data
+    check_output_folder(out, [source], args.force, "simulate-log")  # before reading the data
     config = SimConfig(lidar=LidarConfig(nan_fraction=args.nan_fraction), storage=args.storage, images=args.images)
     if args.min_points is not None:
         config = replace(config, min_points=args.min_points)

@@ -180,11 +180,11 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     kernel, normalisation = mc.graph_kernel, mc.normalisation
     # NPA is not scale-invariant, and noise moves the distances: the graph is then built per batch
     per_batch_graph = (config.augment and config.augment_scale is not None) or bool(config.augment_noise)
-    train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
     if len(train_set) < context.world_size:  # every rank needs a part of every global batch
         raise ValueError(f"{len(train_set)} training scene(s) for {context.world_size} processes: every process "
                          "needs one of each batch; use fewer processes (torchrun --nproc_per_node)")
+    train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     # scenes sorted by size, in batches of at most 1,024 scenes and 2,048 padded slots: each call costs about 2 ms
     # however small, and a batch's few crowded scenes would pad the rest to their width
     val_batches = [b.to(context.device) for b in

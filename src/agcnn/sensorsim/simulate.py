@@ -183,16 +183,11 @@ def simulate_log(source: Source, log: Path, config: SimConfig, seed: int, second
     return meta
 
 
-def check_output(out: Path, inputs: list[Path], force: bool) -> None:
-    """What ``write_logs`` refuses, checked before any work (``files.check_output_folder``)."""
-    check_output_folder(out, inputs, force, "simulate-log")
-
-
 def write_logs(out: Path, sources: list[Source], config: SimConfig, seed: int, inputs: list[Path],
                seconds: float | None = None, force: bool = False, single: bool = False,
                topics: Topics | None = None, progress: bool = True) -> list[dict]:
     """Write one log at ``out`` (``single``) or one per source under ``out/<clip>/``, atomically."""
-    check_output(out, inputs, force)
+    check_output_folder(out, inputs, force, "simulate-log")
     with atomic_folder(out, "simulate-log") as temporary:
         summaries = []
         for source in tqdm(sources, desc="logs", unit="log", disable=not progress or single):
