@@ -6,6 +6,7 @@ import json
 import math
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -89,7 +90,7 @@ class TrainConfig:
         return cls(**{**data, "model": ModelConfig(**data["model"])})
 
 
-def _optimizer(config: TrainConfig, model: AttentionalGCNN) -> torch.optim.Optimizer:
+def make_optimizer(config: TrainConfig, model: AttentionalGCNN) -> torch.optim.Optimizer:
     kind = config.optimizer or ("sgd" if config.model.head == "probabilistic" else "adam")
     # fused (on CPU since torch 2.4): one kernel a step for every parameter tensor (Adam 0.14 against 0.66 ms a step
     # as a loop over them); a resumed run keeps the implementation its optimizer state was saved with
@@ -118,6 +119,43 @@ def batch_loss(model: torch.nn.Module, batch: GraphBatch, config: TrainConfig) -
             return gaussian_position_nll_loss(raw, truth_steps.cumsum(dim=1), batch.mask)
         return gaussian_nll_loss(raw, truth_steps, batch.mask)
     return cde_loss(raw[..., :2].cumsum(dim=1), truth_steps.cumsum(dim=1), batch.mask, config.alpha)
+
+
+def epoch_batches(data: PreparedScenes, config: TrainConfig, generator: torch.Generator,
+                  context: distributed.Context) -> Iterator[tuple[GraphBatch, float]]:
+    """One epoch's training batches, augmented and with their graphs, for this rank, each with its share of the
+    global batch's mean (1 in one process). Every rank draws the whole batch's augmentation from ``generator``
+    (one random stream) and takes its shard."""
+    mc = config.model
+    for scenes in data.epoch_order(config.batch_size, generator):
+        similarities = random_similarities(len(scenes), generator, config.augment_scale) if config.augment else None
+        noise = None
+        if config.augment_noise:  # drawn at the global batch's width; each shard takes its scenes' columns
+            width = int(data.sizes[scenes].max())
+            noise = config.augment_noise * torch.randn(len(scenes), 2, mc.obs_len, width, generator=generator)
+        part = distributed.shard(scenes, context)
+        batch = data.batch(scenes[part]).to(context.device)
+        if similarities is not None:
+            batch = transformed(batch, similarities[part].to(context.device))
+        if noise is not None:  # after any scaling: the sensor's noise does not grow with the scene
+            batch = jittered(batch, noise[part][..., : batch.mask.shape[1]].to(context.device))
+        yield with_graph(batch, mc.graph_kernel, mc.normalisation), len(batch.mask) / len(scenes)
+
+
+def optimisation_step(network: torch.nn.Module, model: AttentionalGCNN, optimizer: torch.optim.Optimizer,
+                      batch: GraphBatch, config: TrainConfig, weight: float = 1.0, where: str = "") -> torch.Tensor:
+    """One step on ``batch``: the loss (returned), its gradient scaled by ``weight``, clipping, the optimizer's step.
+    ``network`` computes the loss (``model`` or its DDP wrapper); a non-finite loss stops training, named by ``where``."""
+    loss = batch_loss(network, batch, config)
+    if not torch.isfinite(loss):
+        raise NonFiniteLossError(f"{where}: the training loss is {loss.item()}; "
+                                 "training stopped (lower --lr, or check the data)")
+    optimizer.zero_grad(set_to_none=True)
+    (loss * weight).backward()
+    if config.clip_grad is not None:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad, foreach=True)
+    optimizer.step()
+    return loss
 
 
 def validation_score(model: AttentionalGCNN, batches: list[GraphBatch], nll_on: str = "steps") -> dict[str, float]:
@@ -194,7 +232,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
 
     torch.manual_seed(config.seed)
     model = AttentionalGCNN(mc).to(context.device)
-    optimizer = _optimizer(config, model)
+    optimizer = make_optimizer(config, model)
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
 
@@ -241,30 +279,10 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         for group in optimizer.param_groups:
             group["lr"] = epoch_learning_rate(config, epoch)
         losses = []
-        for index, scenes in enumerate(train_data.epoch_order(config.batch_size, generator)):
-            # every rank draws the whole batch's augmentation (one random stream) and takes its shard
-            similarities = random_similarities(len(scenes), generator, config.augment_scale) if config.augment else None
-            noise = None
-            if config.augment_noise:  # drawn at the global batch's width; each shard takes its scenes' columns
-                width = int(train_data.sizes[scenes].max())
-                noise = config.augment_noise * torch.randn(len(scenes), 2, mc.obs_len, width, generator=generator)
-            part = distributed.shard(scenes, context)
-            batch = train_data.batch(scenes[part]).to(context.device)
-            if similarities is not None:
-                batch = transformed(batch, similarities[part].to(context.device))
-            if noise is not None:  # after any scaling: the sensor's noise does not grow with the scene
-                batch = jittered(batch, noise[part][..., : batch.mask.shape[1]].to(context.device))
-            batch = with_graph(batch, kernel, normalisation)
-            loss = batch_loss(network, batch, config)
-            share = len(batch.mask) / len(scenes)  # this rank's part of the global batch's mean
-            if not torch.isfinite(loss):
-                raise NonFiniteLossError(f"epoch {epoch}, batch {index}: the training loss is {loss.item()}; "
-                                         "training stopped (lower --lr, or check the data)")
-            optimizer.zero_grad(set_to_none=True)
-            (loss * (share * context.world_size)).backward()  # DDP averages: the global batch's gradient
-            if config.clip_grad is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad, foreach=True)
-            optimizer.step()
+        for index, (batch, share) in enumerate(epoch_batches(train_data, config, generator, context)):
+            # DDP averages: weighting each rank's loss by its share × the ranks gives the global batch's gradient
+            loss = optimisation_step(network, model, optimizer, batch, config, share * context.world_size,
+                                     where=f"epoch {epoch}, batch {index}")
             losses.append(loss.detach() * share)
         train_loss = float(distributed.sum_over_ranks(torch.stack(losses), context).mean())
         if not context.is_main:  # rank 0 alone validates and writes
