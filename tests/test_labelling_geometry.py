@@ -9,7 +9,7 @@ import pytest
 from agcnn.data import DataError
 from agcnn.labelling.clustering import ClusterConfig, best_cluster, cluster_labels
 from agcnn.labelling.projection import Camera, ground_points, in_boxes, pixel_rays, project
-from agcnn.labelling.sync import check_increasing, nearest
+from agcnn.labelling.sync import check_gaps, check_increasing, check_rate, nearest
 
 K = np.array([[600.0, 0, 964], [0, 600.0, 604], [0, 0, 1]])
 D = np.array([0.05, -0.01, 0.002, -0.0005])
@@ -35,6 +35,19 @@ def test_backwards_time_names_topic_and_time():
     check_increasing(np.array([1, 2, 3]), "/velodyne_points")
     with pytest.raises(DataError, match=r"/velodyne_points.*t=2 ns"):
         check_increasing(np.array([1, 3, 2]), "/velodyne_points")
+
+
+def test_a_stamp_from_an_unset_clock_or_a_too_fast_lidar_is_named():
+    second = 1_000_000_000
+    check_gaps(np.array([0, 600 * second]), "/odom")  # ten minutes: still one log
+    with pytest.raises(DataError, match=r"/odom: timestamps jump by 1\.7e\+09 s at t=1700000000000000000 ns, after t=0"):
+        check_gaps(np.array([0, 1_700_000_000 * second, 1_700_000_000 * second + 1]), "/odom")
+    ten_hz = np.arange(21) * (second // 10)
+    check_rate(ten_hz, 10.0, "/velodyne_points")
+    check_rate(ten_hz[:2] // 4, 10.0, "/velodyne_points")  # two sweeps: no interval to judge by yet
+    with pytest.raises(DataError, match=r"/velodyne_points: the sweeps come every 50 ms \(20 Hz.*one sweep in 2"):
+        check_rate(ten_hz // 2, 10.0, "/velodyne_points")
+    check_rate(ten_hz * 3 // 4 + 1, 10.0, "/velodyne_points")  # 13.3 Hz: every frame still gets its own sweep
 
 
 def test_projection_matches_hand_computed_equidistant_model():

@@ -221,3 +221,73 @@ def test_label_dot_names_the_files_after_the_folder(log, tmp_path, monkeypatch):
     monkeypatch.chdir(log)
     assert main(["label", ".", "--out", str(tmp_path / "out")]) == 0  # before: labels/train/.txt, "log": ""
     assert (tmp_path / "out" / "labels" / "train" / "clip.txt").is_file()
+
+
+def test_a_loop_in_the_static_transforms_names_it(log, tmp_path):
+    def edit(topic, t, m):
+        if topic == "/tf_static":  # velodyne → rack → velodyne: before, the chain walked forever
+            lidar = next(x for x in m.transforms if x.child_frame_id == "velodyne")
+            lidar.header.frame_id = "rack"
+            m.transforms.append(rosio.tf_message(t, [("velodyne", "rack", np.eye(4))]).transforms[0])
+        return m
+
+    fails(rewrite(log, tmp_path / "bag", edit), tmp_path, "/tf_static (lidar)", "loop velodyne → rack → velodyne")
+
+
+def test_a_non_finite_static_transform_names_topic_and_frames(log, tmp_path):
+    def edit(topic, t, m):
+        if topic == "/tf_static":
+            next(x for x in m.transforms if x.child_frame_id == "velodyne").transform.translation.x = float("inf")
+        return m
+
+    fails(rewrite(log, tmp_path / "bag", edit), tmp_path, "/tf_static at t=", "velodyne → base_link", "not finite")
+
+
+def test_odometry_or_lidar_switching_frames_mid_log_is_refused(log, tmp_path):
+    with rosio.BagReader(log / "bag") as reader:
+        start = min(t for _, t, _ in reader.messages(["/velodyne_points"]))
+
+    def relocalised(topic, t, m):  # a second world frame half-way: poses in two frames would be mixed
+        if topic == "/odom" and t > start + 1_500_000_000:
+            m.header.frame_id = "gps"
+        return m
+
+    fails(rewrite(log, tmp_path / "odom.bag", relocalised), tmp_path, "/odom at t=", "'base_link' in 'gps'",
+          "one log needs one pair of frames")
+    sweeps = {"count": 0}
+
+    def other_lidar(topic, t, m):  # whose extrinsics the log does not hold
+        if topic == "/velodyne_points":
+            sweeps["count"] += 1
+            if sweeps["count"] == 10:
+                m.header.frame_id = "velodyne_rear"
+        return m
+
+    fails(rewrite(log, tmp_path / "lidar.bag", other_lidar), tmp_path, "/velodyne_points at t=",
+          "'velodyne_rear'", "first sweep is in 'velodyne'")
+
+
+def test_a_stamp_from_an_unset_clock_is_refused_not_a_year_long_log(log, tmp_path):
+    state = {"odom": 0, "sweeps": 0}
+
+    def unset_odometry(topic, t, m):
+        if topic == "/odom" and state["odom"] == 0:  # the first pose, stamped before the node's clock was set
+            state["odom"] += 1
+            m.header.stamp.sec, m.header.stamp.nanosec = 0, 0
+        return m
+
+    fails(rewrite(log, tmp_path / "odom.bag", unset_odometry), tmp_path, "/odom: timestamps jump", "after t=0 ns")
+
+    def late_sweep(topic, t, m):
+        if topic == "/velodyne_points":
+            state["sweeps"] += 1
+            if state["sweeps"] == 30:  # the last sweep, an hour late
+                m.header.stamp.sec += 3600
+        return m
+
+    fails(rewrite(log, tmp_path / "lidar.bag", late_sweep), tmp_path, "/velodyne_points: timestamps jump by 3600")
+
+
+def test_labels_at_a_rate_the_lidar_does_not_reach_every_frame_are_refused(log, tmp_path):
+    with pytest.raises(DataError, match=r"/velodyne_points: the sweeps come every 100 ms \(10 Hz.*labels are made at 5 Hz"):
+        label_bag(log / "bag", config=LabelConfig(rate_hz=5.0), progress=False)

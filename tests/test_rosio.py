@@ -61,6 +61,13 @@ def test_pointcloud_other_layout():
     raw[:, :16] = np.asarray(cloud.data).reshape(2, 16)
     cloud.point_step, cloud.row_step, cloud.data = 32, 64, raw.reshape(-1)
     np.testing.assert_array_equal(rosio.read_pointcloud2(cloud), np.arange(8).reshape(2, 4))
+    cloud.fields[1].offset = 2  # y overlapping x: numbers made of two fields' bytes
+    with pytest.raises(rosio.BagError, match="field x at offset 0 overlaps field y at offset 2"):
+        rosio.read_pointcloud2(cloud, "/velodyne_points")
+    cloud.fields[1].offset, cloud.fields[3].offset = 4, 30  # intensity running past the 32-byte point
+    with pytest.raises(rosio.BagError, match="field intensity at offset 30 does not fit point_step 32"):
+        rosio.read_pointcloud2(cloud, "/velodyne_points")
+    cloud.fields[3].offset = 12
     cloud.fields = cloud.fields[:3]
     with pytest.raises(rosio.BagError, match="intensity"):
         rosio.read_pointcloud2(cloud, "/velodyne_points")
@@ -97,3 +104,19 @@ def test_topics_toml(tmp_path):
     path.write_text('detections = "/detections"\n')
     with pytest.raises(ValueError, match="detections must contain"):
         load_topics(path)
+    path.write_text('image = "/{camera}/{model}/image"\n')  # before: a KeyError once the bag was being read
+    with pytest.raises(ValueError, match=r"image '/\{camera\}/\{model\}/image' may use only \{camera\}.*KeyError"):
+        load_topics(path)
+
+
+def test_a_transform_that_is_not_finite_or_has_no_rotation_names_the_frames():
+    message = rosio.tf_message(5, [("base_link", "velodyne", np.eye(4))])
+    transform = message.transforms[0].transform
+    np.testing.assert_array_equal(rosio.read_tf(message)["velodyne"][1], np.eye(4))
+    transform.translation.z = float("nan")
+    with pytest.raises(rosio.BagError, match=r"/tf_static at t=5 ns, velodyne → base_link: the transform is not finite"):
+        rosio.read_tf(message, "/tf_static at t=5 ns")
+    transform.translation.z = 0.0
+    transform.rotation.x = transform.rotation.y = transform.rotation.z = transform.rotation.w = 0.0
+    with pytest.raises(rosio.BagError, match="zero quaternion"):  # before: scipy's "zero norm quaternions"
+        rosio.read_tf(message)

@@ -36,8 +36,14 @@ class Topics:
             if not isinstance(value, str) or not value.startswith("/"):
                 raise DataError(f"topics: {name} must be an absolute topic name, got {value!r}")
         for name in ("camera_info", "detections", "image"):
-            if "{camera}" not in getattr(self, name):
-                raise DataError(f"topics: {name} must contain '{{camera}}', got {getattr(self, name)!r}")
+            pattern = getattr(self, name)
+            if "{camera}" not in pattern:
+                raise DataError(f"topics: {name} must contain '{{camera}}', got {pattern!r}")
+            try:  # any other field ({model}) or a lone brace would fail only once the bag is being read
+                pattern.format(camera="camera")
+            except (KeyError, IndexError, ValueError) as error:
+                raise DataError(f"topics: {name} {pattern!r} may use only {{camera}} (write a literal brace as "
+                                f"{{{{ or }}}}): {type(error).__name__}: {error}") from None
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
             raise DataError(f"topics: cameras must be distinct names, got {self.cameras!r}")
 

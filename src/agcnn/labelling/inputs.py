@@ -49,12 +49,15 @@ class LogInputs:
 
 def _chain(tf: dict[str, tuple[str, np.ndarray]], frame: str, base: str, where: str) -> np.ndarray:
     """4x4 transform frame → base through the static transforms."""
-    matrix, current = np.eye(4), frame
+    matrix, current, path = np.eye(4), frame, [frame]
     while current != base:
         if current not in tf:
             raise BagError(f"{where}: no static transform from {frame!r} to {base!r} (stuck at {current!r})")
         parent, step = tf[current]
         matrix, current = step @ matrix, parent
+        path.append(current)
+        if current in path[:-1]:  # a frame named as its own ancestor: the chain never reaches the base
+            raise BagError(f"{where}: the static transforms form a loop {' → '.join(path)}, never reaching {base!r}")
     return matrix
 
 
@@ -96,12 +99,16 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
             odom.append((stamp_ns(message.header), p.position.x, p.position.y, p.position.z, (q.x, q.y, q.z, q.w),
                          message.child_frame_id, message.header.frame_id))
         else:
-            tf.update(read_tf(message))
+            tf.update(read_tf(message, f"{topic} at t={time_ns} ns"))
     for _, _, message in reader.messages([topics.lidar]):
         lidar_frame = message.header.frame_id
         break
     if not odom:
         raise BagError(f"{reader.path}: topic {topics.odom} has no messages")
+    for o in odom:  # one pose track in one world frame: a switch (a relocalised map, GPS) would be mixed silently
+        if o[5:] != odom[0][5:]:
+            raise BagError(f"{topics.odom} at t={o[0]} ns: the pose of {o[5]!r} in {o[6]!r}, but the log's first "
+                           f"message gives {odom[0][5]!r} in {odom[0][6]!r}; one log needs one pair of frames")
     # a NaN pose, or a zero quaternion (no rotation at all), is a lost message, not the log's end
     finite = [o for o in odom if np.isfinite([*o[1:4], *o[4]]).all() and np.linalg.norm(o[4]) > 1e-6]
     if not finite:

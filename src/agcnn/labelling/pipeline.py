@@ -35,11 +35,12 @@ from .inputs import DetectionStream, LogInputs, read_inputs, require_images
 from .patches import ImageBuffer, as_float
 from .projection import ground_points, in_boxes, project
 from .rosio import BagError, BagReader, read_pointcloud2, stamp_ns
-from .sync import nearest
+from .sync import check_gaps, check_rate, nearest
 from .tracking import Tracker, TrackerConfig
 from .world import fill_gaps, label_track_ids, smooth, to_world
 
 CLASSIFIERS = ("cnn", "geometric", "none")
+RATE_SWEEPS = 21  # the lidar rate is checked on the median interval of the first sweeps (sync.check_rate)
 # times are offsets from LabelResult.first_ns (exact in float64 for 100 days of log)
 DETECTION_COLUMNS = ("sweep_offset_ns", "frame", "image_offset_ns", "camera", "cx", "cy", "w", "h", "score", "x", "y",
                      "sensor_x", "sensor_y", "probability", "thickness", "width", "height", "points", "pedestrian",
@@ -385,6 +386,7 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
         pending: deque[tuple[int, np.ndarray]] = deque()  # sweeps waiting for their images
         counts = labeller.counts
         previous = None
+        first_stamps: list[int] = []  # the first RATE_SWEEPS sweeps' stamps: their rate is checked once
         for topic, _, message in reader.messages([topics.lidar, *(images.topics if images else [])]):
             if images is not None and topic != topics.lidar:
                 images.add(topic, message)
@@ -393,7 +395,16 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                 t = stamp_ns(message.header)
                 if previous is not None and t <= previous:
                     raise BagError(f"{topic}: sweep timestamps go backwards at t={t} ns, after t={previous} ns")
+                if message.header.frame_id != inputs.lidar_frame:  # its extrinsics are the first sweep's frame's
+                    raise BagError(f"{topic} at t={t} ns: a sweep in frame {message.header.frame_id!r}, but the "
+                                   f"log's first sweep is in {inputs.lidar_frame!r}; one lidar topic needs one frame")
+                if previous is not None:
+                    check_gaps(np.array([previous, t]), topic)
                 previous = t
+                if len(first_stamps) < RATE_SWEEPS:
+                    first_stamps.append(t)
+                    if len(first_stamps) == RATE_SWEEPS:
+                        check_rate(np.array(first_stamps), config.rate_hz, topic)
                 if images is not None:
                     images.seen(t)
                 if inputs.poses.covers(np.array([t]), int(1e9 / config.rate_hz))[0]:
@@ -408,6 +419,8 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
                 horizon = pending[0][0] if pending else images.horizon(previous)
                 if horizon is not None:
                     images.forget(horizon)
+        if len(first_stamps) < RATE_SWEEPS:  # a short log: the sweeps it has
+            check_rate(np.array(first_stamps), config.rate_hz, topics.lidar)
         if images is not None:
             images.ended = True
         while pending:

@@ -158,6 +158,12 @@ def read_pointcloud2(message: Any, where: str = "") -> np.ndarray:
         raise BagError(f"{where}: PointCloud2 fields x, y, z, intensity must be FLOAT32")
     count = int(message.width) * int(message.height)
     step = int(message.point_step)
+    spans = sorted((offsets[n][0], n) for n in CLOUD_FIELDS)  # each FLOAT32 field: 4 bytes from its offset
+    for (start, name), (following, other) in zip(spans, [*spans[1:], (step, "the point's end")], strict=True):
+        if start < 0 or start + 4 > following:
+            why = (f"does not fit point_step {step}" if other == "the point's end"
+                   else f"overlaps field {other} at offset {following}")
+            raise BagError(f"{where}: PointCloud2 field {name} at offset {start} {why}")
     raw = np.asarray(message.data, dtype=np.uint8)
     if message.row_step * message.height != len(raw) or count * step > len(raw):
         raise BagError(f"{where}: PointCloud2 data has {len(raw)} bytes, expected {count} points × {step}")
@@ -215,18 +221,25 @@ def read_odometry(message: Any) -> tuple[float, float, float]:
     return float(p.position.x), float(p.position.y), yaw_of(p.orientation)
 
 
-def transform_matrix(transform: Any) -> np.ndarray:
-    """4x4 matrix of a geometry_msgs Transform."""
+def transform_matrix(transform: Any, where: str = "") -> np.ndarray:
+    """4x4 matrix of a geometry_msgs Transform; a non-finite number or a zero quaternion is a BagError."""
     q, t = transform.rotation, transform.translation
+    quaternion, translation = [q.x, q.y, q.z, q.w], [t.x, t.y, t.z]
+    if not np.isfinite([*quaternion, *translation]).all():
+        raise BagError(f"{where}: the transform is not finite (translation {translation}, rotation {quaternion})")
+    if np.linalg.norm(quaternion) < 1e-6:
+        raise BagError(f"{where}: the transform's rotation is a zero quaternion {quaternion} (no rotation at all)")
     matrix = np.eye(4)
-    matrix[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    matrix[:3, 3] = [t.x, t.y, t.z]
+    matrix[:3, :3] = Rotation.from_quat(quaternion).as_matrix()
+    matrix[:3, 3] = translation
     return matrix
 
 
-def read_tf(message: Any) -> dict[str, tuple[str, np.ndarray]]:
-    """child frame → (parent frame, 4x4 transform child → parent) of a TFMessage."""
-    return {t.child_frame_id: (t.header.frame_id, transform_matrix(t.transform)) for t in message.transforms}
+def read_tf(message: Any, where: str = "") -> dict[str, tuple[str, np.ndarray]]:
+    """child frame → (parent frame, 4x4 transform child → parent) of a TFMessage (``where``: its topic and time)."""
+    return {t.child_frame_id: (t.header.frame_id,
+                               transform_matrix(t.transform, f"{where}, {t.child_frame_id} → {t.header.frame_id}"))
+            for t in message.transforms}
 
 
 # --- bags ----------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..data import DataError
-from .sync import check_increasing
+from .sync import check_gaps, check_increasing
 
 
 @dataclass
@@ -30,6 +30,7 @@ class PoseTrack:
             self.positions = np.repeat(self.positions, 2, axis=0)
             self.rotations = Rotation.concatenate([self.rotations, self.rotations])
         check_increasing(self.times_ns, self.topic)
+        check_gaps(self.times_ns, self.topic)
         bad = ~np.isfinite(self.positions).all(1)
         if bad.any():
             raise DataError(f"{self.topic}: non-finite pose at t={int(self.times_ns[np.argmax(bad)])} ns")
