@@ -115,8 +115,9 @@ table: setup       ## Table 1 with every shipped model → results/eth_ucy.json 
 	$(BIN)/agcnn evaluate --data $(DATA) --phase val --no-baselines --json results/eth_ucy_val.json
 
 # the two scaling runs come one after the other, each in a fresh process (an allocator's state carries over)
-benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling{,_malloc}.json, sparse_graph.json
+benchmark: setup   ## latency / throughput of the deployment path → results/benchmark.json; large crowds → benchmark_scaling{,_malloc}.json, sparse_graph.json; training arithmetic → training_arithmetic.json
 	$(BIN)/agcnn benchmark --data $(DATA) --json results/benchmark.json
+	$(BIN)/agcnn benchmark --data $(DATA) --training results/training_arithmetic.json
 	$(BIN)/agcnn benchmark --data $(DATA) --sparse-accuracy results/sparse_graph_train.json --sparse-phase train
 	$(BIN)/agcnn benchmark --data $(DATA) --sparse-accuracy results/sparse_graph.json
 	$(BIN)/agcnn benchmark --data $(DATA) --scaling results/benchmark_scaling.json

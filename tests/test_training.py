@@ -250,3 +250,31 @@ def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path)
     with pytest.raises(DataError, match=r"missing split folder .*zara1/val"):
         train(TrainConfig(split="zara1", epochs=1), tmp_path / "data", tmp_path / "runs" / "main", progress=False)
     assert not (tmp_path / "runs").exists()
+
+
+def test_step_flops_counts_a_convolution_forward_and_backward_by_hand():
+    from agcnn.benchmark import _step_flops
+
+    conv = torch.nn.Conv2d(8, 12, (3, 3), padding=1)
+    x = torch.randn(4, 8, 5, 7, requires_grad=True)
+    forward = 2 * 4 * 12 * 8 * 3 * 3 * 5 * 7  # 2 FLOP per multiply-add, every output of every input channel
+    assert _step_flops(lambda: conv(x)) == forward
+    # backward: the input's gradient and the weight's gradient, each as much arithmetic as the forward pass
+    assert _step_flops(lambda: conv(x).sum().backward()) == 3 * forward
+
+
+def test_training_arithmetic_counts_the_epoch_it_times(data_root):
+    from agcnn.benchmark import training_arithmetic
+
+    result = training_arithmetic(data_root, "univ", epochs=1, repeats=2)
+    scenes = load_split(data_root, "univ", "train")
+    data = PreparedScenes(scenes, "npa", "symmetric")
+    order = data.epoch_order(128, torch.Generator().manual_seed(0))
+    assert result["scenes"] == len(scenes) and result["batches"] == len(order)
+    # the padded slots of the epoch's batches (B × widest scene each), counted independently of the benchmark
+    padded = sum(len(batch) * int(data.sizes[batch].max()) for batch in order)
+    assert result["real_slot_share"] == pytest.approx(scenes.num_peds / padded)
+    largest = result["largest_step"]
+    assert 0 < largest["gflop"] < result["epoch_gflop"]
+    assert largest["scenes"] * largest["slots"] == max(len(batch) * int(data.sizes[batch].max()) for batch in order)
+    assert result["arithmetic_seconds_per_epoch"] == pytest.approx(result["epoch_gflop"] / largest["gflops"])

@@ -414,6 +414,9 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     from .checkpoint import load_checkpoint
 
     root = resolve_data_root(args.data)
+    if args.training:
+        _benchmark_training(Path(args.training), root)
+        return
     if args.scaling or args.sparse_accuracy:  # the large-crowd studies (scaling.py), each its own JSON
         _benchmark_scaling(args, root)
         return
@@ -425,6 +428,22 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
     print(format_benchmark(results))
     if args.json:
         _write_json(results, Path(args.json))
+
+
+TRAINING_ARITHMETIC_SPLITS = ("zara1", "eth")  # the split the README times training on, and the largest one
+
+
+def _benchmark_training(path: Path, root: Path) -> None:
+    from .benchmark import format_training_arithmetic, training_arithmetic
+
+    load = os.getloadavg()[0]  # 1-minute: other jobs on the machine
+    # one thread (as the latency benchmarks), and the threads `agcnn train` uses by default (TORCH_THREADS)
+    runs = [training_arithmetic(root, split, threads=threads) for split in TRAINING_ARITHMETIC_SPLITS
+            for threads in sorted({1, TORCH_THREADS})]
+    results = {"runs": runs,
+               "load_average": {"start": load, "end": os.getloadavg()[0]}, "torch": torch.__version__}
+    _write_json(results, path)
+    print(format_training_arithmetic(results))
 
 
 def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
@@ -729,6 +748,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "on train: results/sparse_graph_train.json, which chooses k)")
     p.add_argument("--sparse-phase", choices=PHASES, default="test",
                    help="the scenes --sparse-accuracy measures (train chooses k, test reports it)")
+    p.add_argument("--training", metavar="JSON", help="instead: what a training epoch of the paper's probabilistic "
+                   "model computes (FLOPs) and how fast, on zara1 and eth, into JSON (results/training_arithmetic.json)")
     p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("vehicle-view", help="simulate on-vehicle sensing of top-down data (CITR, ETH/UCY)")
@@ -817,7 +838,7 @@ def _describe(error: BaseException) -> str:
 FRAME_WARNINGS_SHOWN = 3  # files with uneven frame ids named one per line; the rest are counted in one line
 
 
-RESULT_FLAGS = ("json", "scaling", "sparse_accuracy")  # the options that name a JSON results file
+RESULT_FLAGS = ("json", "scaling", "sparse_accuracy", "training")  # the options that name a JSON results file
 
 
 def main(argv: list[str] | None = None) -> int:

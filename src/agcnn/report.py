@@ -639,7 +639,7 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
     protocol is not what its name says, is an error naming it and the section, and the README is left as it was."""
     if not results_dir.is_dir():
         raise ValueError(f"{results_dir} is not a folder of results (--results)")
-    from .benchmark import format_benchmark
+    from .benchmark import format_benchmark, format_training_arithmetic
     from .scaling import format_allocator_comparison, format_scaling
 
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
@@ -659,6 +659,7 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         ("deploy", ["benchmark.json"], format_benchmark),
         ("scaling", ["benchmark_scaling.json", "sparse_graph.json", "sparse_graph_train.json"], format_scaling),
         ("scaling_allocator", ["benchmark_scaling.json", "benchmark_scaling_malloc.json"], format_allocator_comparison),
+        ("training_arithmetic", ["training_arithmetic.json"], format_training_arithmetic),
         ("onvehicle", ["on_vehicle.json"], format_experiment),
         ("onvehicle_eth_ucy", ["on_vehicle_eth_ucy.json"], format_experiment),
         ("onvehicle_seeds", ["on_vehicle.json", "on_vehicle_seed1.json", "on_vehicle_seed2.json"], format_seed_check),
