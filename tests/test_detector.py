@@ -4,6 +4,8 @@ boxes, letterbox undo, NMS, class and score filtering, bad models and images, an
 import csv
 import json
 import os
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -229,6 +231,19 @@ def test_read_image_encodings_and_refusals():
     short.data = short.data[:-1]
     with pytest.raises(DataError, match=rf"{where}: image 6x4 rgb8 with step 18 has 71 bytes"):
         read_image(short, where)
+    np.testing.assert_array_equal(read_image(compressed, "x", (6, 4)), rgb)  # the size its camera_info says
+    with pytest.raises(DataError, match=rf"{where}: image is 6x4, its camera_info says 1928x1208"):
+        read_image(raw_image(rgb, "rgb8"), where, (1928, 1208))
+    # a PNG declaring 30000 x 30000 pixels: refused from its header (before: OpenCV decoded one of 2.5 MiB,
+    # all zeros, in 21 s and 5.2 GiB)
+    bomb = bytearray(png.reshape(-1).tobytes())
+    bomb[16:24] = struct.pack(">II", 12000, 12000)
+    bomb[29:33] = struct.pack(">I", zlib.crc32(bytes(bomb[12:29])))  # the IHDR chunk's CRC over type and data
+    compressed.data = np.frombuffer(bytes(bomb), np.uint8)
+    with pytest.raises(DataError, match=rf"{where}: CompressedImage is 12000x12000, its camera_info says 6x4"):
+        read_image(compressed, where, (6, 4))
+    with pytest.raises(DataError, match=rf"{where}: CompressedImage is 12000x12000, more than 64 Mpixel"):
+        read_image(compressed, where)
     compressed.data = compressed.data[:20]
     with pytest.raises(DataError, match=rf"{where}: CompressedImage \(format 'png'\) cannot be decoded"):
         read_image(compressed, where)

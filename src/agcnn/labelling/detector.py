@@ -17,7 +17,9 @@ harmless after an end-to-end export's own). Scores outside [0, 1] are refused (a
 
 from __future__ import annotations
 
+import io
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 import onnxruntime as ort
+import PIL.Image
 
 from .rosio import BagError
 
@@ -163,16 +166,43 @@ class OnnxDetector:
         return PersonBoxes(np.column_stack([centres, sizes[keep]]).reshape(-1, 4), scores[keep], classes[keep])
 
 
-def read_image(message: Any, where: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an Image (rgb8, bgr8, mono8) or CompressedImage (any format OpenCV decodes)."""
-    if message.__msgtype__ == COMPRESSED_IMAGE:
-        decoded = cv2.imdecode(np.asarray(message.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+MAX_IMAGE_PIXELS = 64 << 20  # 64 Mpixel (8192 × 8192): far above any vehicle camera, 192 MiB as RGB
+
+
+def _compressed_size(data: np.ndarray, where: str, image_format: str) -> tuple[int, int]:
+    """(width, height) a CompressedImage's header declares, read without decoding its pixels (Pillow)."""
+    try:
+        with warnings.catch_warnings():  # Pillow's own bomb warning: MAX_IMAGE_PIXELS below is the limit here
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(io.BytesIO(data.tobytes())) as image:
+                return image.size
+    except (OSError, PIL.Image.DecompressionBombError) as error:  # UnidentifiedImageError is an OSError
+        raise BagError(f"{where}: CompressedImage (format {image_format!r}) cannot be decoded: {error}") from None
+
+
+def read_image(message: Any, where: str, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an Image (rgb8, bgr8, mono8) or CompressedImage (PNG, JPEG, any format Pillow reads
+    the header of and OpenCV decodes). ``size`` (width, height), its camera_info's, is checked before any pixel is
+    decoded, as is ``MAX_IMAGE_PIXELS``: a few kilobytes of PNG can declare gigabytes of pixels."""
+    compressed = message.__msgtype__ == COMPRESSED_IMAGE
+    if compressed:
+        data = np.asarray(message.data, dtype=np.uint8)
+        width, height = _compressed_size(data, where, message.format)
+    elif message.encoding not in ENCODINGS:
+        raise BagError(f"{where}: image encoding {message.encoding!r} not supported; use one of {sorted(ENCODINGS)}")
+    else:
+        width, height = int(message.width), int(message.height)
+    kind = "CompressedImage" if compressed else "image"
+    if size is not None and (width, height) != size:
+        raise BagError(f"{where}: {kind} is {width}x{height}, its camera_info says {size[0]}x{size[1]}")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise BagError(f"{where}: {kind} is {width}x{height}, more than {MAX_IMAGE_PIXELS >> 20} Mpixel; not decoded")
+    if compressed:
+        decoded = cv2.imdecode(data, cv2.IMREAD_COLOR)
         if decoded is None:
             raise BagError(f"{where}: CompressedImage (format {message.format!r}) cannot be decoded")
         return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
-    if message.encoding not in ENCODINGS:
-        raise BagError(f"{where}: image encoding {message.encoding!r} not supported; use one of {sorted(ENCODINGS)}")
-    channels, height, width, step = ENCODINGS[message.encoding], int(message.height), int(message.width), int(message.step)
+    channels, step = ENCODINGS[message.encoding], int(message.step)
     raw = np.asarray(message.data, dtype=np.uint8)
     if height <= 0 or width <= 0 or step < width * channels or len(raw) != step * height:
         raise BagError(f"{where}: image {width}x{height} {message.encoding} with step {step} has {len(raw)} bytes")

@@ -108,11 +108,8 @@ class ImageBuffer:
         stamp = self.stamps[camera][i]
         where = f"{self.topics[camera]} at t={stamp} ns"
         if self.decoded.get(camera, (None,))[0] != stamp:
-            self.decoded[camera] = (stamp, read_image(self.messages[camera][i], where))
-        image = self.decoded[camera][1]
-        if image.shape[:2] != (height, width):
-            raise BagError(f"{where}: image is {image.shape[1]}x{image.shape[0]}, its camera_info says {width}x{height}")
-        return stamp, image
+            self.decoded[camera] = (stamp, read_image(self.messages[camera][i], where, (width, height)))
+        return stamp, self.decoded[camera][1]
 
     def patches(self, camera: int, t: int, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
         """uint8 patches (K, 3, H, W) of ``boxes`` in the image of ``camera`` nearest to ``t`` (see ``image``)."""
