@@ -85,6 +85,20 @@ def test_heading_frame_model_is_rotation_equivariant(head):
         assert torch.allclose(cov_moved, rotation @ cov @ rotation.T, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("head", ["probabilistic", "deterministic"])
+def test_heading_frame_model_is_permutation_equivariant(head):
+    """The deployment default's network: reordering the pedestrians reorders their forecasts, and nothing else."""
+    model = _trained_like(ModelConfig(**{**HEADING.to_dict(), "head": head}))
+    obs, order = _scene(6), torch.tensor([3, 0, 5, 1, 4, 2])
+    with torch.inference_mode():
+        raw, raw_reordered = run_network(model, obs, None), run_network(model, obs[:, order], None)
+    mean, cov = position_moments(raw, model.config)
+    mean_reordered, cov_reordered = position_moments(raw_reordered, model.config)
+    assert torch.allclose(mean[:, :, order], mean_reordered, atol=1e-5)
+    if head == "probabilistic":
+        assert torch.allclose(cov[:, :, order], cov_reordered, atol=1e-5)
+
+
 def test_world_frame_model_is_not_rotation_equivariant():
     model = _trained_like(ModelConfig(equivariant=True))
     obs, rotation = _scene(), _rotation(1.1)
