@@ -55,7 +55,8 @@ class ImageBuffer:
         self.stamps: list[deque[int]] = [deque() for _ in topics]
         self.messages: list[deque[Any]] = [deque() for _ in topics]
         self.ended = False  # the bag has no more messages: every sweep can be labelled
-        self.decoded: dict[int, tuple[int, np.ndarray]] = {}  # camera → (stamp, image) of its last decode
+        # camera → ((stamp, width, height), image) of its last decode: read_image checks the camera_info size
+        self.decoded: dict[int, tuple[tuple[int, int, int], np.ndarray]] = {}
 
     def add(self, topic: str, message: Any) -> None:
         camera, t = self.camera[topic], stamp_ns(message.header)
@@ -107,8 +108,9 @@ class ImageBuffer:
         i = self.nearest(camera, t)
         stamp = self.stamps[camera][i]
         where = f"{self.topics[camera]} at t={stamp} ns"
-        if self.decoded.get(camera, (None,))[0] != stamp:
-            self.decoded[camera] = (stamp, read_image(self.messages[camera][i], where, (width, height)))
+        key = (stamp, width, height)
+        if self.decoded.get(camera, (None,))[0] != key:
+            self.decoded[camera] = (key, read_image(self.messages[camera][i], where, (width, height)))
         return stamp, self.decoded[camera][1]
 
     def patches(self, camera: int, t: int, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
