@@ -2,6 +2,7 @@
 boxes, letterbox undo, NMS, class and score filtering, bad models and images, and `agcnn label --detector`."""
 
 import csv
+import io
 import json
 import os
 import struct
@@ -11,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnx
+import PIL.Image
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
@@ -234,8 +236,16 @@ def test_read_image_encodings_and_refusals():
     np.testing.assert_array_equal(read_image(compressed, "x", (6, 4)), rgb)  # the size its camera_info says
     with pytest.raises(DataError, match=rf"{where}: image is 6x4, its camera_info says 1928x1208"):
         read_image(raw_image(rgb, "rgb8"), where, (1928, 1208))
-    # a PNG declaring 30000 x 30000 pixels: refused from its header (before: OpenCV decoded one of 2.5 MiB,
-    # all zeros, in 21 s and 5.2 GiB)
+    # a JPEG whose EXIF says "rotate 90°": the pixels stay as the calibrated camera saw them (before: turned to 4x6)
+    exif = PIL.Image.Exif()
+    exif[0x0112] = 6  # Orientation
+    jpeg = io.BytesIO()
+    PIL.Image.fromarray(rgb).save(jpeg, "JPEG", exif=exif)
+    turned = rosio.msg("sensor_msgs/msg/CompressedImage", header=rosio.header(5, "camera_0"), format="jpeg",
+                       data=np.frombuffer(jpeg.getvalue(), np.uint8))
+    assert read_image(turned, "x", (6, 4)).shape == (4, 6, 3)
+    # a PNG declaring 12000 x 12000 pixels: refused from its header (before: OpenCV decoded every such image; one of
+    # 30000 x 30000, 2.5 MiB of zeros, took 21 s and 5.2 GiB; Pillow itself refuses those above 179 Mpixel)
     bomb = bytearray(png.reshape(-1).tobytes())
     bomb[16:24] = struct.pack(">II", 12000, 12000)
     bomb[29:33] = struct.pack(">I", zlib.crc32(bytes(bomb[12:29])))  # the IHDR chunk's CRC over type and data

@@ -197,10 +197,13 @@ def read_image(message: Any, where: str, size: tuple[int, int] | None = None) ->
         raise BagError(f"{where}: {kind} is {width}x{height}, its camera_info says {size[0]}x{size[1]}")
     if width * height > MAX_IMAGE_PIXELS:
         raise BagError(f"{where}: {kind} is {width}x{height}, more than {MAX_IMAGE_PIXELS >> 20} Mpixel; not decoded")
-    if compressed:
-        decoded = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if compressed:  # the pixels as the calibrated sensor saw them: an EXIF orientation would turn them
+        decoded = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if decoded is None:
             raise BagError(f"{where}: CompressedImage (format {message.format!r}) cannot be decoded")
+        if decoded.shape[:2] != (height, width):
+            raise BagError(f"{where}: CompressedImage decodes to {decoded.shape[1]}x{decoded.shape[0]}, its header "
+                           f"says {width}x{height}")
         return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
     channels, step = ENCODINGS[message.encoding], int(message.step)
     raw = np.asarray(message.data, dtype=np.uint8)
