@@ -13,7 +13,7 @@ import pytest
 from agcnn.cli import main
 from agcnn.data import DataError
 from agcnn.labelling import rosio
-from agcnn.labelling.pipeline import LabelConfig, label_bag
+from agcnn.labelling.pipeline import LabelConfig, label_bag, loss_warnings
 
 CITR = Path(os.environ.get("AGCNN_CITR", "/work/shared/datasets/citr"))
 pytestmark = pytest.mark.skipif(not CITR.is_dir(), reason="needs the CITR data (AGCNN_CITR)")
@@ -96,12 +96,13 @@ def test_label_writes_dataset_tracks_rejections_and_a_marker_bag_then_trains(log
 
 
 def rewrite(log: Path, target: Path, edit) -> Path:
-    """A copy of the log's bag with each (topic, time, message) passed through ``edit`` (None drops it)."""
+    """A copy of the log's bag with each (topic, time, message) passed through ``edit``: a message, None (dropped)
+    or a list of (topic, time, message) written in its place."""
     with rosio.BagReader(log / "bag") as reader, rosio.BagWriter(target) as writer:
         for topic, time_ns, message in reader.messages(reader.topics):
             edited = edit(topic, time_ns, message)
-            if edited is not None:
-                writer.write(topic, time_ns, edited)
+            for written in edited if isinstance(edited, list) else [] if edited is None else [(topic, time_ns, edited)]:
+                writer.write(*written)
     return target
 
 
@@ -291,3 +292,94 @@ def test_a_stamp_from_an_unset_clock_is_refused_not_a_year_long_log(log, tmp_pat
 def test_labels_at_a_rate_the_lidar_does_not_reach_every_frame_are_refused(log, tmp_path):
     with pytest.raises(DataError, match=r"/velodyne_points: the sweeps come every 100 ms \(10 Hz.*labels are made at 5 Hz"):
         label_bag(log / "bag", config=LabelConfig(rate_hz=5.0), progress=False)
+
+
+def test_a_calibration_changing_mid_log_or_swapped_detection_topics_are_refused(log, tmp_path):
+    with rosio.BagReader(log / "bag") as reader:
+        start = min(t for _, t, _ in reader.messages(["/velodyne_points"]))
+
+    def recalibrated(topic, t, m):  # before: every box projected with the first calibration, labels 2 m off
+        if topic == "/camera_1/camera_info":
+            later = rosio.camera_info(rosio.stamp_ns(m.header), m.header.frame_id, np.asarray(m.k).reshape(3, 3) / 2,
+                                      np.asarray(m.d), m.width // 2, m.height // 2)
+            later.k[8] = 1.0
+            return [(topic, t, m), (topic, start + 1_500_000_000, later)]
+        return m
+
+    fails(rewrite(log, tmp_path / "info.bag", recalibrated), tmp_path, "/camera_1/camera_info at t=",
+          "differs from the log's first camera_info")
+    other = {"/camera_0/detections": "/camera_1/detections", "/camera_1/detections": "/camera_0/detections"}
+    swapped = rewrite(log, tmp_path / "swapped.bag", lambda topic, t, m: [(other.get(topic, topic), t, m)])
+    fails(swapped, tmp_path, "/camera_0/detections at t=", "detections in frame 'camera_1', but camera camera_0's "
+          "camera_info is in 'camera_0'")
+
+
+def test_odometry_on_another_clock_is_refused_and_sparse_odometry_is_not_interpolated(log, tmp_path):
+    def later_clock(topic, t, m):
+        if topic == "/odom":
+            m.header.stamp.sec += 3600
+        return m
+
+    fails(rewrite(log, tmp_path / "clock.bag", later_clock), tmp_path, "/velodyne_points: none of its 30 sweeps",
+          "has a measured pose on /odom", "90 poses")
+    with rosio.BagReader(log / "bag") as reader:
+        start = min(t for _, t, _ in reader.messages(["/velodyne_points"]))
+    # poses 1.5 s apart (0.67 Hz): before, every sweep between them was interpolated (labels up to 0.3 m off)
+    sparse = rewrite(log, tmp_path / "sparse.bag", lambda topic, t, m: m if topic != "/odom" or (
+        rosio.stamp_ns(m.header) - start) % 1_500_000_000 == 0 else None)
+    result = label_bag(sparse, config=LabelConfig(), progress=False)
+    assert result.counts["sweeps"] == 2 and result.counts["sweeps_without_pose"] == 28  # at 0 and 1.5 s only
+    assert loss_warnings(result.counts, 3)[0].startswith("28 of 30 sweeps have no measured pose")
+
+
+def test_a_lidar_doubling_its_rate_mid_log_is_refused(log, tmp_path):
+    state = {"sweeps": 0}
+
+    def doubled(topic, t, m):  # after the 21 sweeps whose rate is checked first
+        if topic != "/velodyne_points":
+            return m
+        state["sweeps"] += 1
+        if state["sweeps"] <= 21:
+            return m
+        copy = rosio.pointcloud2(rosio.stamp_ns(m.header) + 50_000_000, m.header.frame_id, rosio.read_pointcloud2(m))
+        return [(topic, t, m), (topic, t + 50_000_000, copy)]
+
+    fails(rewrite(log, tmp_path / "bag", doubled), tmp_path, "8 of 39 sweeps fall in the frame of the sweep before",
+          "from t=", "faster than the label rate 10 Hz")
+
+
+def test_boxes_before_suppression_or_larger_than_the_image(log, tmp_path):
+    def unsuppressed(topic, t, m):
+        if topic == "/camera_0/detections" and m.detections:
+            m.detections = m.detections * 1001
+        return m
+
+    fails(rewrite(log, tmp_path / "many.bag", unsuppressed), tmp_path, "/camera_0/detections at t=",
+          "detections in one frame, more than 1000")
+    changed = {"boxes": 0}
+
+    def huge(topic, t, m):  # before: such a box took the largest cluster in view and made a track of it
+        if topic == "/camera_0/detections" and m.detections:
+            changed["boxes"] += 1
+            m.detections[0].bbox.size_x = 1e9
+        return m
+
+    result = label_bag(rewrite(log, tmp_path / "huge.bag", huge), config=LabelConfig(), progress=False)
+    assert result.counts["rejected_bad_box_size"] == 30 < changed["boxes"]  # one per sweep: its nearest frame
+
+
+def test_loss_warnings_name_what_lost_the_data():
+    counts = {"sweeps": 30, "sweeps_without_pose": 0, "camera_frames_missing": 0, "points": 1000, "nan_points": 10,
+              "detections_used": 50, "rejected": 5, "rejected_low_score": 5}
+    assert loss_warnings(counts, 3) == []
+    assert loss_warnings({**counts, "sweeps_without_pose": 4}, 3) == [
+        "4 of 34 sweeps have no measured pose (sweeps_without_pose): check the odometry's rate and stamps against "
+        "the lidar's"]
+    assert "46 of 90 camera frames" in loss_warnings({**counts, "camera_frames_missing": 46}, 3)[0]
+    assert loss_warnings({**counts, "camera_frames_missing": 45}, 3) == []
+    unused = {**counts, "detections_used": 0, "rejected": 9, "rejected_no_lidar_points": 6, "rejected_low_score": 3}
+    assert loss_warnings(unused, 3) == ["no detection was used: 6 of 9 were rejected as no_lidar_points "
+                                        "(rejected.csv): are the boxes in pixels of the camera_info's image?"]
+    assert loss_warnings({**unused, "nan_points": 1000}, 3) == [  # no point at all: the boxes are not the cause
+        "the 30 sweeps with a pose hold no finite point (1000 NaN returns): check the lidar topic and its "
+        "PointCloud2 fields"]

@@ -126,6 +126,9 @@ def test_covers_needs_a_measured_pose_close_on_both_sides():
         slow = PoseTrack(np.arange(0, 10_001, period) * ms, np.zeros((10_000 // period + 1, 3)),
                          Rotation.identity(10_000 // period + 1))
         assert slow.covers(sweeps, 100 * ms).all(), period  # a slow odometry is interpolated, not a hole
+    sparse = PoseTrack(np.arange(0, 10_001, 1500) * ms, np.zeros((7, 3)), Rotation.identity(7))  # 0.67 Hz
+    covered = sparse.covers(sweeps, 100 * ms)  # poses 1.5 s apart are not a pose track (MAX_POSE_INTERVAL_S 1.1)
+    assert covered.sum() == 7 and (sweeps[covered] % (1500 * ms) == 0).all()  # the sweeps at a pose only
 
 
 def test_fill_gaps_matches_the_grid_version_and_joins_tracker_ids_to_label_ids():

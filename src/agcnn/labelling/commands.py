@@ -131,6 +131,7 @@ def cmd_label(args: argparse.Namespace) -> None:
             print(f"updated {args.readme}")
         return
     from .output import atomic_folder, copy_bag_with_markers, forecast_tracks, track_markers, write_result
+    from .pipeline import loss_warnings
 
     if len(args.log) != 1:
         raise ValueError(f"give one bag (or log folder) to label, got {len(args.log)}: run agcnn label once per bag")
@@ -157,6 +158,8 @@ def cmd_label(args: argparse.Namespace) -> None:
                                                 forecasts=forecasts))
     print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
           f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
+    for warning in loss_warnings(summary["counts"], len(topics.cameras)):
+        print(f"agcnn label: warning: {warning}", file=sys.stderr)
     empty = [phase for phase, rows in summary["phase_rows"].items() if not rows]
     if empty:
         print(f"agcnn label: warning: no walk starts in the {' or '.join(empty)} part of this log (a track stays in "

@@ -5,6 +5,7 @@ detections are not read: the pipeline runs a detector on the camera images it st
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -47,6 +48,12 @@ class LogInputs:
     world_frame: str = "map"  # the odometry's frame (its header's frame_id): what the labels' x, y are in
 
 
+def _calibration(info: Any) -> tuple:
+    """What a CameraInfo says about the camera's projection, comparable between messages."""
+    return (tuple(info.k), tuple(info.d), int(info.width), int(info.height), info.distortion_model,
+            info.header.frame_id)
+
+
 def _chain(tf: dict[str, tuple[str, np.ndarray]], frame: str, base: str, where: str) -> np.ndarray:
     """4x4 transform frame → base through the static transforms."""
     matrix, current, path = np.eye(4), frame, [frame]
@@ -86,13 +93,23 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         t: [] for t in needed if needed[t] == DETECTIONS}
     odom: list[tuple[int, float, float, float, tuple[float, float, float, float], str, str]] = []
     tf: dict[str, tuple[str, np.ndarray]] = {}
+    detection_frames: dict[str, tuple[int, str]] = {}  # topic → (time, header.frame_id) of its first named frame
     lidar_frame = None
     for topic, time_ns, message in reader.messages([t for t in needed if t != topics.lidar]):
         if needed[topic] == CAMERA_INFO:
-            infos.setdefault(topic, (time_ns, message))
+            first = infos.setdefault(topic, (time_ns, message))[1]
+            if _calibration(message) != _calibration(first):  # the boxes would be projected with the first one
+                raise BagError(f"{topic} at t={time_ns} ns: the calibration (k, d, size, distortion model or frame) "
+                               f"differs from the log's first camera_info at t={infos[topic][0]} ns; one log needs "
+                               "one calibration per camera")
         elif needed[topic] == DETECTIONS:
             t = stamp_ns(message.header)  # parsed as it streams: only the arrays are kept, not the decoded message
             detections[topic].append((t, read_detections(message, f"{topic} at t={t} ns")))
+            if message.header.frame_id:  # an empty frame_id says nothing; a named one must stay the same
+                seen = detection_frames.setdefault(topic, (t, message.header.frame_id))
+                if seen[1] != message.header.frame_id:
+                    raise BagError(f"{topic} at t={t} ns: detections in frame {message.header.frame_id!r}, but "
+                                   f"those at t={seen[0]} ns are in {seen[1]!r}")
         elif needed[topic] == ODOMETRY:
             p = message.pose.pose
             q = p.orientation
@@ -130,6 +147,10 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
         else:
             det_topic = topics.detections_topic(camera)
             frames = detections[det_topic]
+            named = detection_frames.get(det_topic)
+            if named is not None and named[1] != model.frame_id:  # another camera's boxes (swapped topics)
+                raise BagError(f"{det_topic} at t={named[0]} ns: detections in frame {named[1]!r}, but camera "
+                               f"{camera}'s camera_info is in {model.frame_id!r}")
         frame_times = np.array([t for t, _ in frames], dtype=np.int64)
         check_increasing(frame_times, det_topic)
         parsed = [p for _, p in frames]

@@ -41,6 +41,8 @@ from .world import fill_gaps, label_track_ids, smooth, to_world
 
 CLASSIFIERS = ("cnn", "geometric", "none")
 RATE_SWEEPS = 21  # the lidar rate is checked on the median interval of the first sweeps (sync.check_rate)
+SHARED_FRAME_SHARE = 0.05  # more of the sweeps sharing a frame number with the one before: a lidar too fast
+MAX_BOX_SIZE = 2.0  # a box wider (taller) than this many image widths (heights) is a bad_box_size
 # times are offsets from LabelResult.first_ns (exact in float64 for 100 days of log)
 DETECTION_COLUMNS = ("sweep_offset_ns", "frame", "image_offset_ns", "camera", "cx", "cy", "w", "h", "score", "x", "y",
                      "sensor_x", "sensor_y", "probability", "thickness", "width", "height", "points", "pedestrian",
@@ -120,9 +122,11 @@ class Labeller:
         self.counts = {"sweeps": 0, "sweeps_without_pose": 0, "odometry_dropped": inputs.odometry_dropped,
                        "points": 0, "nan_points": 0,
                        "camera_frames_missing": 0, "lidar_only_clusters": 0, "detector_runs": 0, "most_sweeps_waiting": 0,
-                       "most_images_buffered": 0}
+                       "most_images_buffered": 0, "sweeps_sharing_a_frame": 0}
         self.first_ns: int | None = None
         self.last_ns: int | None = None
+        self.last_frame: int | None = None
+        self.first_shared_ns: int | None = None  # the first sweep whose frame number the sweep before had
 
     def points(self, cloud: np.ndarray) -> np.ndarray:
         """Finite, non-ground points below ``max_height`` and within range, in base_link (M, 3)."""
@@ -168,7 +172,8 @@ class Labeller:
             ("non_finite", ~(np.isfinite(boxes).all(1) & np.isfinite(scores))),  # a broken detector output
             ("not_" + self.config.person_class, np.array([c != self.config.person_class for c in classes],
                                                           dtype=bool).reshape(-1)),
-            ("bad_box_size", (boxes[:, 2] <= 0) | (boxes[:, 3] <= 0)),
+            ("bad_box_size", (boxes[:, 2] <= 0) | (boxes[:, 3] <= 0) | (boxes[:, 2] > MAX_BOX_SIZE * cam.width)
+             | (boxes[:, 3] > MAX_BOX_SIZE * cam.height)),  # a box of no person: it would take the largest cluster
             ("outside_image", (boxes[:, 0] < 0) | (boxes[:, 0] >= cam.width) | (boxes[:, 1] < 0)
              | (boxes[:, 1] >= cam.height)),
             ("low_score", scores < self.config.min_score),
@@ -294,6 +299,10 @@ class Labeller:
         self.last_ns = t
         self.counts["sweeps"] += 1
         frame = round((t - self.first_ns) * 1e-9 * self.config.rate_hz)
+        if frame == self.last_frame:  # the later sweep's rows replace the earlier's when the tracks are filled
+            self.counts["sweeps_sharing_a_frame"] += 1
+            self.first_shared_ns = self.first_shared_ns or t
+        self.last_frame = frame
         points = self.points(cloud)
         sweep = self.candidates(t, points)
         count = len(sweep.camera)
@@ -426,4 +435,41 @@ def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig
         while pending:
             labeller.step(*pending.popleft())
         bar.close()
+        _check_coverage(labeller, topics, first_stamps[0], previous)
     return labeller.result(time.perf_counter() - start, time.process_time() - start_cpu)
+
+
+def loss_warnings(counts: dict[str, int], cameras: int) -> list[str]:
+    """What cost a labelled log much of its data, each with what to check (``counts``: a LabelResult's)."""
+    warnings = []
+    sweeps = counts["sweeps"] + counts["sweeps_without_pose"]
+    if counts["sweeps_without_pose"] > 0.1 * sweeps:
+        warnings.append(f"{counts['sweeps_without_pose']} of {sweeps} sweeps have no measured pose "
+                        "(sweeps_without_pose): check the odometry's rate and stamps against the lidar's")
+    if counts["camera_frames_missing"] > 0.5 * counts["sweeps"] * cameras:
+        warnings.append(f"{counts['camera_frames_missing']} of {counts['sweeps'] * cameras} camera frames a sweep "
+                        "needed had no detections near it (camera_frames_missing): check the detection stamps")
+    if counts["sweeps"] and counts["points"] == counts["nan_points"]:
+        warnings.append(f"the {counts['sweeps']} sweeps with a pose hold no finite point ({counts['nan_points']} NaN "
+                        "returns): check the lidar topic and its PointCloud2 fields")
+        return warnings  # every box is then rejected as no_lidar_points: nothing to say about the boxes
+    reasons = {k.removeprefix("rejected_"): v for k, v in counts.items() if k.startswith("rejected_")}
+    if counts["detections_used"] == 0 and reasons:
+        worst = max(reasons, key=lambda reason: reasons[reason])
+        warnings.append(f"no detection was used: {reasons[worst]} of {counts['rejected']} were rejected as {worst} "
+                        "(rejected.csv): are the boxes in pixels of the camera_info's image?")
+    return warnings
+
+
+def _check_coverage(labeller: Labeller, topics: Topics, first_ns: int, last_ns: int | None) -> None:
+    """Raise where the log could not be labelled as a whole: no sweep with a measured pose (two clocks), or many
+    sweeps sharing a frame number (a lidar faster than the label rate after its first sweeps)."""
+    counts, poses = labeller.counts, labeller.inputs.poses
+    if counts["sweeps"] == 0:
+        raise BagError(f"{topics.lidar}: none of its {counts['sweeps_without_pose']} sweeps (t={first_ns} … "
+                       f"{last_ns} ns) has a measured pose on {topics.odom} (t={int(poses.times_ns[0])} … "
+                       f"{int(poses.times_ns[-1])} ns, {len(poses.times_ns)} poses); stamped by different clocks?")
+    if counts["sweeps_sharing_a_frame"] > SHARED_FRAME_SHARE * counts["sweeps"]:
+        raise BagError(f"{topics.lidar}: {counts['sweeps_sharing_a_frame']} of {counts['sweeps']} sweeps fall in the "
+                       f"frame of the sweep before, from t={labeller.first_shared_ns} ns: the lidar comes faster "
+                       f"than the label rate {labeller.config.rate_hz:g} Hz there")

@@ -199,9 +199,16 @@ def read_camera_info(message: Any, where: str = "") -> CameraModel:
     return CameraModel(k=k, d=d, width=int(message.width), height=int(message.height), frame_id=message.header.frame_id)
 
 
+MAX_DETECTIONS = 1000  # boxes in one camera frame; more is a detector's output before non-maximum suppression
+
+
 def read_detections(message: Any, where: str = "") -> tuple[np.ndarray, np.ndarray, list[str]]:
     """(N, 4) boxes (centre x, centre y, width, height), (N,) scores of each first hypothesis, and class ids; a
-    non-finite box or score comes through as it is (the pipeline rejects that detection, not the log)."""
+    non-finite box or score comes through as it is (the pipeline rejects that detection, not the log). More than
+    ``MAX_DETECTIONS`` boxes is a BagError: each box costs a frustum mask over the sweep."""
+    if len(message.detections) > MAX_DETECTIONS:
+        raise BagError(f"{where}: {len(message.detections)} detections in one frame, more than {MAX_DETECTIONS}: "
+                       "boxes before non-maximum suppression? label from the detector's filtered output")
     boxes = np.array([[d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y]
                       for d in message.detections], dtype=np.float64).reshape(-1, 4)
     if any(not d.results for d in message.detections):

@@ -12,6 +12,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from ..data import DataError
 from .sync import check_gaps, check_increasing
 
+MAX_POSE_INTERVAL_S = 1.1  # the longest interval between two poses a sweep's pose is interpolated across
+
 
 @dataclass
 class PoseTrack:
@@ -41,13 +43,15 @@ class PoseTrack:
         """Mask of the times that ``at`` interpolates between measured poses: a pose within ``hold_ns`` (1 ms), or
         poses before and after them that lie no further apart than two sweeps (``sweep_ns``) or three of the
         odometry's median intervals, whichever is longer (so 5 Hz or 1 Hz odometry is interpolated, a hole in it
-        is not). Never past either end of the odometry, where ``at`` would hold the last pose."""
+        is not), and never more than ``MAX_POSE_INTERVAL_S`` apart (slower odometry is not a pose track: a
+        vehicle turning between two poses 1.5 s apart put labels up to 0.3 m off). Never past either end of the
+        odometry, where ``at`` would hold the last pose."""
         before = np.searchsorted(self.times_ns, times_ns, side="right") - 1
         after = np.searchsorted(self.times_ns, times_ns, side="left")
         inside = (before >= 0) & (after < len(self.times_ns))
         previous, following = self.times_ns[before.clip(0)], self.times_ns[after.clip(max=len(self.times_ns) - 1)]
         nearest = np.minimum(np.abs(times_ns - previous), np.abs(following - times_ns))
-        longest = max(2 * sweep_ns, 3 * self._median_step_ns)
+        longest = min(max(2 * sweep_ns, 3 * self._median_step_ns), int(MAX_POSE_INTERVAL_S * 1e9))
         return (inside & (following - previous <= longest)) | (nearest <= hold_ns)
 
     def at(self, times_ns: np.ndarray) -> tuple[np.ndarray, Rotation]:
