@@ -81,6 +81,17 @@ def test_bad_input(tmp_path):
     uncalibrated = rosio.camera_info(0, "camera_0", np.zeros((3, 3)), np.zeros(4), 1928, 1208)
     with pytest.raises(rosio.BagError, match="not calibrated"):
         rosio.read_camera_info(uncalibrated)
+    good = np.array([[900.0, 0, 960], [0, 900, 600], [0, 0, 1]])
+    assert rosio.read_camera_info(rosio.camera_info(0, "camera_0", good, np.zeros(4), 1928, 1208)).k[0, 0] == 900
+    skewed, scaled = good.copy(), 2 * good  # a skew OpenCV's fisheye model would drop; a homogeneous scale of 2
+    skewed[0, 1] = 5.0
+    for k in (skewed, scaled):
+        with pytest.raises(rosio.BagError, match=r"is not \[fx, 0, cx, 0, fy, cy, 0, 0, 1\]"):
+            rosio.read_camera_info(rosio.camera_info(0, "camera_0", k, np.zeros(4), 1928, 1208))
+    tiny = good.copy()
+    tiny[0, 0] = 1e-300  # before: overflow warnings and every box projected to infinity
+    with pytest.raises(rosio.BagError, match=r"fx = 1e-300, fy = 900 px are outside \[1, 1e\+06\]"):
+        rosio.read_camera_info(rosio.camera_info(0, "camera_0", tiny, np.zeros(4), 1928, 1208))
     with rosio.BagWriter(tmp_path / "bag") as writer:
         writer.write("/odom", 1, rosio.odometry(1, 0, 0, 0))
     with rosio.BagReader(tmp_path / "bag") as reader:

@@ -186,6 +186,9 @@ class CameraModel:
     frame_id: str
 
 
+FOCAL_RANGE = (1.0, 1e6)  # focal lengths in pixels a camera_info may give
+
+
 def read_camera_info(message: Any, where: str = "") -> CameraModel:
     if message.distortion_model != "equidistant":
         raise BagError(f"{where}: distortion_model {message.distortion_model!r}, expected 'equidistant'")
@@ -194,6 +197,12 @@ def read_camera_info(message: Any, where: str = "") -> CameraModel:
         raise BagError(f"{where}: equidistant model needs 4 distortion coefficients, got {len(d)}")
     if not (np.isfinite(k).all() and np.isfinite(d).all()) or k[0, 0] <= 0 or k[1, 1] <= 0:
         raise BagError(f"{where}: camera not calibrated (k = {k.reshape(-1).tolist()})")
+    if k[0, 1] != 0 or k[1, 0] != 0 or k[2, 0] != 0 or k[2, 1] != 0 or k[2, 2] != 1:  # OpenCV's fisheye reads none
+        raise BagError(f"{where}: k = {k.reshape(-1).tolist()} is not [fx, 0, cx, 0, fy, cy, 0, 0, 1]: a skew or a "
+                       "scaled last row would be ignored by the projection")
+    if not (FOCAL_RANGE[0] <= k[0, 0] <= FOCAL_RANGE[1] and FOCAL_RANGE[0] <= k[1, 1] <= FOCAL_RANGE[1]):
+        raise BagError(f"{where}: focal lengths fx = {k[0, 0]:.6g}, fy = {k[1, 1]:.6g} px are outside "
+                       f"[{FOCAL_RANGE[0]:g}, {FOCAL_RANGE[1]:g}]: k is not in pixels")
     if message.width <= 0 or message.height <= 0:
         raise BagError(f"{where}: image size {message.width}x{message.height}")
     return CameraModel(k=k, d=d, width=int(message.width), height=int(message.height), frame_id=message.header.frame_id)
