@@ -14,6 +14,7 @@ from agcnn.data import (
     load_files,
     load_split,
     make_batch,
+    parse_number,
     read_trajectory_file,
     resolve_data_root,
 )
@@ -96,6 +97,9 @@ def test_standard_counts_match_reference_loader(data_root):
         ("10\t1\t2.0\n", "expected 4 columns"),
         ("10\t1\tabc\t2.0\n", "not a number"),
         ("10\t1\tnan\t2.0\n", "non-finite"),
+        ("10\t1\t1_000\t2.0\n", "not a number"),  # float() reads 1000
+        ("10\t1\t\u0661\u0662\t2.0\n", "not a number"),  # Arabic-Indic digits: float() reads 12
+        ("10\t1\t0x10\t2.0\n", "not a number"),
         ("0\t1\t1.0\t1.0\n", "duplicate row for frame 0 ped 1"),
     ],
 )
@@ -104,6 +108,27 @@ def test_bad_rows_name_file_and_line(tmp_path, line, message):
     path.write_text("0\t1\t1.0\t1.0\n0\t2\t1.0\t1.0\n" + line)
     with pytest.raises(DataError, match=rf"bad.txt:3: .*{message}|bad.txt:3: {message}"):
         read_trajectory_file(path)
+
+
+def test_parse_number_takes_decimal_text_only():
+    assert [parse_number(t) for t in ("3", "-2.5", "+.5", "7.", "1e-3", "-1.5E+02", " 4.25 ")] == [
+        3.0, -2.5, 0.5, 7.0, 0.001, -150.0, 4.25]
+    assert np.isnan(parse_number("NaN")) and parse_number("-inf") == -np.inf  # the callers refuse them by name
+    for text in ("1_000", "\u0661\u0662", "0x10", "", "1e", "1.2.3", "--1", "infinit"):
+        with pytest.raises(ValueError, match="not a decimal number"):
+            parse_number(text)
+
+
+def test_a_citr_file_with_a_digit_separator_is_refused_by_line(tmp_path):
+    from agcnn.vehicle import read_citr
+
+    path = tmp_path / "clip_traj_ped_filtered.csv"
+    path.write_text("id,frame,label,x_est,y_est\n1,101,ped,24.2,19.7\n1,102,ped,2_4.2,19.7\n1,103,ped\n")
+    with pytest.raises(DataError, match=r"clip_traj_ped_filtered\.csv:3: not a number"):
+        read_citr(path, ("id", "frame", "x_est", "y_est"))
+    path.write_text("id,frame,label,x_est,y_est\n1,101,ped,24.2,19.7\n1,103,ped\n")  # a short row
+    with pytest.raises(DataError, match=r"clip_traj_ped_filtered\.csv:3: not a number"):
+        read_citr(path, ("id", "frame", "x_est", "y_est"))
 
 
 def test_missing_and_empty_splits(tmp_path):

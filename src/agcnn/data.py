@@ -12,6 +12,7 @@ import hashlib
 import math
 import operator
 import os
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,19 @@ def resolve_data_root(data: str | os.PathLike | None) -> Path:
     return path
 
 
+# a decimal number as text files write it: ASCII digits, an optional fraction and exponent; ``float`` alone also takes
+# '1_000' and other scripts' digits ('١٢'), which no writer of these files means as a coordinate
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE)
+
+
+def parse_number(text: str) -> float:
+    """``float(text)`` for a plain ASCII decimal number, spaces around it allowed (or nan/inf, for the caller's
+    finiteness check); ValueError for anything else."""
+    if _NUMBER.fullmatch(text.strip()) is None:
+        raise ValueError(f"not a decimal number: {text!r}")
+    return float(text)
+
+
 COLUMNS = {"frame": "frame", "ped_id": "ped_id", "ped": "ped_id", "id": "ped_id", "track_id": "ped_id",
            "pedestrian": "ped_id", "x": "x", "y": "y", "sample": "sample"}  # header names → columns
 
@@ -49,7 +63,7 @@ def _header(fields: list[str], where: str) -> dict[str, int] | None:
     """Column indices of a header line (None: the line holds numbers); errors on unknown or missing names."""
     def number(text: str) -> bool:
         try:
-            float(text)
+            parse_number(text)
         except ValueError:
             return False
         return True
@@ -110,7 +124,7 @@ def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
                 continue  # a sampled future of agcnn predict's CSV, not a trajectory row
             fields = [fields[columns[name]] for name in ("frame", "ped_id", "x", "y")]
         try:
-            values = [float(v) for v in fields]
+            values = [parse_number(v) for v in fields]
         except ValueError:
             raise DataError(f"{where}: not a number in {line!r}") from None
         if not all(math.isfinite(v) for v in values):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import DataError
+from .data import DataError, parse_number
 
 HIDDEN_REASONS = ("visible", "fov", "range", "pedestrian", "vehicle", "dropout")
 
@@ -225,8 +225,8 @@ def read_citr(path: str | os.PathLike, columns: tuple[str, ...]) -> np.ndarray:
         rows = []
         for lineno, record in enumerate(reader, start=2):
             try:
-                values = [float(record[c]) for c in columns]
-            except (TypeError, ValueError):
+                values = [parse_number(record[c]) for c in columns]
+            except (AttributeError, ValueError):  # a short row's missing fields are None
                 raise DataError(f"{path}:{lineno}: not a number in {record}") from None
             if not all(math.isfinite(v) for v in values):
                 raise DataError(f"{path}:{lineno}: non-finite value")
