@@ -194,3 +194,15 @@ def test_predict_cli_writes_nothing_for_a_non_finite_forecast(tmp_path, capsys):
     assert main(["predict", "--input", str(scene), "--out", str(tmp_path / "out")]) == 2
     assert "agcnn predict: error: the forecast of pedestrian(s)" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["jump.txt"]  # no CSV, JSON or PNG with NaN in it
+
+
+def test_one_neighbour_weighs_the_same_at_any_distance():
+    """NPA's softmax runs over the other pedestrians only (the paper's definition, README "Near Pedestrian
+    Attention"): one neighbour gets weight 1 at 3 m and at 40 m alike, and the lone walker's forecast moves."""
+    predictor = Predictor.from_checkpoint("zara1-heading-probabilistic")
+    walker = np.stack([0.4 * np.arange(8), np.zeros(8)], -1)[None]  # 1 m/s east
+    alone = predictor.predict(walker).point[0, -1]
+    ends = [predictor.predict(np.concatenate([walker, np.stack([np.zeros(8), np.full(8, d)], -1)[None]])).point[0, -1]
+            for d in (3.0, 40.0)]
+    assert np.abs(ends[0] - ends[1]).max() < 1e-4
+    assert 0.3 < np.linalg.norm(ends[0] - alone) < 0.5

@@ -6,7 +6,7 @@ import torch
 
 from agcnn.checkpoint import load_checkpoint
 from agcnn.model import AttentionalGCNN, ModelConfig
-from agcnn.predictor import GapWarning, InputError, Predictor, interpolate
+from agcnn.predictor import GapWarning, InputError, Predictor, TrackJumpWarning, interpolate
 
 OFFSETS = np.array([0.0, 2.0, -2.5, 4.0])  # lateral offsets (m) of four parallel 1 m/s walkers
 
@@ -102,6 +102,56 @@ def test_unix_time_stamps_are_ready_at_the_same_frame_as_small_ones(shipped):
     assert first == {0.0: 28, 1.7e9: 28}
 
 
+def test_a_reused_track_id_restarts_instead_of_teleporting(shipped):
+    """Track 5 leaves at x = 10 m and, 0.5 s later, the tracker gives id 5 to another person at (30, 5). Before, the
+    two made one track: its forecast ran at about 35 m/s. Now the jump restarts the track, with a warning, and once
+    the new person's history is long enough they are forecast at their own 1 m/s."""
+    model, meta = shipped
+    predictor = Predictor(model, meta, num_samples=1)
+    for frame in range(101):  # 10 s at 10 Hz; a second walker keeps the scene going
+        t = frame / 10
+        assert predictor.update(t, {5: (t, 0.0), 7: (t, -3.0)}) is not None
+    predictor.update(10.5, {7: (10.5, -3.0)})  # 5 missed for 0.5 s (under max_gap): still one track
+    with pytest.warns(TrackJumpWarning, match=r"track\(s\) \[5\] moved faster than max_speed \(10 m/s\)"):
+        out = predictor.update(10.6, {5: (30.0, 5.0), 7: (10.6, -3.0)})
+    assert 5 not in out and predictor.tracks[5] == 1  # the new person's first detection only
+    for frame in range(1, 29):
+        t = 10.6 + frame / 10
+        out = predictor.update(t, {5: (30.0 + frame / 10, 5.0), 7: (t, -3.0)})
+    speed = np.linalg.norm(out[5].point[0, -1] - out[5].point[0, 0]) / (0.4 * 11)
+    assert speed == pytest.approx(1.0, rel=0.15)
+
+
+def test_detection_noise_at_a_high_rate_is_not_a_jump(shipped):
+    """A 1.5 m/s walker seen at 100 Hz with 10 cm of detection noise moves up to ~30 m/s from frame to frame: the
+    0.5 m slack keeps it one track."""
+    model, meta = shipped
+    predictor, rng = Predictor(model, meta, num_samples=1), np.random.default_rng(0)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TrackJumpWarning)
+        for frame in range(400):
+            t = frame / 100
+            out = predictor.update(t, {"a": (1.5 * t + rng.normal(0, 0.1), rng.normal(0, 0.1)), "b": (0.0, 3.0)})
+    assert "a" in out and predictor.tracks["a"] > 300
+
+
+def test_a_max_gap_of_exactly_the_frame_interval_bridges_every_frame(shipped):
+    """max_gap 0.1 s at 10 Hz (stamps summed from a Unix time) or 0.4 s at 2.5 Hz: before, float rounding of the
+    stamps dropped most tracks at most frames, and nothing was forecast."""
+    model, meta = shipped
+    for rate, base in ((10.0, 1.7e9), (10.0, 3.5), (2.5, 1.7e9)):
+        predictor, stamp, forecast = Predictor(model, meta, max_gap=1 / rate), base, 0
+        for frame in range(int(8 * rate)):
+            stamp = base if frame == 0 else stamp + 1 / rate
+            forecast += len(predictor.update(stamp, _walkers(stamp - base)))
+        assert forecast == 4 * (int(8 * rate) - int(2.8 * rate)), (rate, base)
+    for name, value in (("max_gap", 0.0), ("max_speed", 0.0), ("max_speed", float("inf"))):
+        with pytest.raises(ValueError, match=f"{name} must be a positive finite number"):
+            Predictor(model, meta, **{name: value})
+
+
 def test_vanished_tracks_are_dropped_past_max_gap_and_young_ones_wait():
     predictor = Predictor(AttentionalGCNN(ModelConfig(head="deterministic")).eval(), time_step=0.4, max_gap=0.5)
     for frame in range(28):
@@ -142,7 +192,7 @@ def test_a_failed_inference_changes_nothing_and_can_be_retried(shipped):
 
 def test_a_non_finite_track_is_flagged_not_returned(shipped):
     model, meta = shipped
-    predictor = Predictor(model, meta)
+    predictor = Predictor(model, meta, max_speed=1e9)  # the default would restart the jumping track
     for frame in range(30):
         tracks = _walkers(frame / 10)
         if frame == 29:

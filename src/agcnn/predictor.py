@@ -67,6 +67,14 @@ class NonFiniteForecastError(ValueError):
     """The network's forecast (path, samples or covariances) is not finite for some pedestrians."""
 
 
+JUMP_SLACK = 0.5  # meters of detection noise a track's jump may add to what ``max_speed`` allows
+
+
+class TrackJumpWarning(UserWarning):
+    """``Predictor.update``: a track's new detection lies further from its last one than ``max_speed`` allows (a
+    tracker reusing an id for another person), so that track restarted from the new detection."""
+
+
 class GapWarning(UserWarning):
     """``Predictor.update``: a frame came more than ``max_gap`` after the previous one, so every track restarted."""
 
@@ -391,7 +399,9 @@ class Predictor:
     """A trained model ready for deployment; sampling, backend and streaming timing are fixed at construction.
 
     ``time_step``: seconds per model step (default: the checkpoint metadata's ``time_step``, else 0.4 s with
-    a warning); ``max_gap``: the longest a track may go undetected (seconds) and still be bridged.
+    a warning); ``max_gap``: the longest a track may go undetected (seconds) and still be bridged;
+    ``max_speed``: the fastest (m/s) a track may move between two of its detections and stay one walker (a faster
+    jump restarts it, with a ``TrackJumpWarning``: a tracker reusing an id).
 
     ``noise``: where the standard normals come from, ``"torch"`` (``gaussian.standard_normal`` on a
     ``torch.Generator``: the evaluator's draws for the same seed) or ``"numpy"`` (``numpy_normal`` on a
@@ -413,6 +423,7 @@ class Predictor:
         time_step: float | None = None,
         max_gap: float = 1.0,
         noise: str | None = None,
+        max_speed: float = 10.0,
     ):
         if sampler is not None and sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
@@ -441,13 +452,13 @@ class Predictor:
         if sampler == "design" and self.probabilistic:  # the model's fitted points (effective_sampler checked them)
             self._design = np.asarray(self.config.sample_design, dtype=np.float64)
         self._time_step = time_step if time_step is not None else self.metadata.get("time_step")
-        for name, value in (("time_step", self._time_step), ("max_gap", max_gap)):
+        for name, value, unit in (("time_step", self._time_step, "seconds"), ("max_gap", max_gap, "seconds"),
+                                  ("max_speed", max_speed, "m/s")):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                      or not 0 <= value < math.inf):
-                raise ValueError(f"{name} must be a finite number of seconds, got {value!r}")
-        if self._time_step == 0:
-            raise ValueError("time_step must be positive")
+                                      or not 0 < value < math.inf):
+                raise ValueError(f"{name} must be a positive finite number of {unit}, got {value!r}")
         self.max_gap = float(max_gap)
+        self.max_speed = float(max_speed)
         self._end_to_end = EndToEnd(self.model, checked=True, heading_frame=sampler == "design")
         self._onnx: OnnxForecaster | None = None
         if backend == "onnx":
@@ -626,18 +637,44 @@ class Predictor:
         column = np.full((len(all_ids), 1, 2), np.nan)
         column[rows, 0] = xy
         _, last_seen = first_and_last(state.times, history)
-        if len(state.times) and timestamp - state.times[-1] > self.max_gap and len(state.ids):
+        # a ten-thousandth of a step of tolerance, as for readiness: a max_gap of exactly the frame interval must not
+        # depend on how the stamps round
+        max_gap = self.max_gap + 1e-4 * self.time_step
+        self._restart_jumps(timestamp, ids, rows, xy, history, last_seen, len(state.ids))
+        if len(state.times) and timestamp - state.times[-1] > max_gap and len(state.ids):
             warnings.warn(GapWarning(
                 f"frames came further apart than max_gap ({self.max_gap:g} s): every track restarts, as after a "
                 "sensor blackout; if the sensor's frames are this far apart, construct the Predictor with a "
                 "max_gap above its frame interval"), stacklevel=3)
-        history[timestamp - last_seen > self.max_gap] = np.nan  # gone longer than a bridgeable gap: forgotten
+        history[timestamp - last_seen > max_gap] = np.nan  # gone longer than a bridgeable gap: forgotten
         times = np.append(state.times, timestamp)
         history = np.concatenate([history, column], axis=1)
         keep_frames = times >= timestamp - (self.config.obs_len - 1) * self.time_step - self.max_gap
         history, times = history[:, keep_frames], times[keep_frames]
         alive = ~np.isnan(history[..., 0]).all(1)
         return _Tracks([t for t, a in zip(all_ids, alive) if a], times, history[alive])
+
+    def _restart_jumps(self, timestamp: float, ids: list, rows: np.ndarray, xy: np.ndarray, history: np.ndarray,
+                       last_seen: np.ndarray, known: int) -> None:
+        """Forget, in ``history``, the earlier detections of every track whose new detection ``xy`` lies more than
+        ``max_speed`` × the time since its last one (+ ``JUMP_SLACK`` of detection noise) from it: another person
+        under a reused id, who starts afresh. ``rows``: each detection's track row; rows from ``known`` on are new."""
+        old = np.flatnonzero(rows < known)
+        if not len(old):
+            return
+        tracks = rows[old]
+        seen = ~np.isnan(history[tracks, :, 0])  # (k, F)
+        last = history[tracks, seen.shape[1] - 1 - seen[:, ::-1].argmax(1)]  # (k, 2): NaN for a track never seen
+        reach = self.max_speed * (timestamp - last_seen[tracks]) + JUMP_SLACK
+        jumped = np.linalg.norm(xy[old] - last, axis=1) > reach  # False where ``last`` is NaN
+        if not jumped.any():
+            return
+        history[tracks[jumped]] = np.nan
+        named = [ids[i] for i in old[jumped][:5].tolist()]
+        warnings.warn(TrackJumpWarning(
+            f"track(s) {named}{' …' if jumped.sum() > 5 else ''} moved faster than max_speed ({self.max_speed:g} "
+            "m/s) since their last detection: restarted as new walkers (a tracker reusing an id for another person?)"),
+            stacklevel=4)
 
     def _histories(self, state: _Tracks, timestamp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rows of the tracks ready to forecast, their (N, T_obs, 2) histories on the model's time grid ending
