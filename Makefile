@@ -83,9 +83,9 @@ $(SEED_RUNS): seed%: setup
 # each split's L_cde α as the shipped heading-deterministic model chose it on validation (agcnn info <split>-heading-deterministic)
 SHIPPED_ALPHA = eth:1.0 hotel:0.5 univ:1.0 zara1:1.0 zara2:1.0
 
-single-path-ablations: setup  ## the single path's validation ablations (README table): wider, longer, noisy training (~30 min)
+single-path-ablations: setup  ## the single path's validation ablations (README table): wider, longer, noisy training, NPA with self (~37 min)
 	for run in "width32 --width 32" "120_epochs --epochs 120" "noise_0.02 --augment-noise 0.02" \
-			"noise_0.05 --augment-noise 0.05"; do \
+			"noise_0.05 --augment-noise 0.05" "npa_self --graph-kernel npa-self"; do \
 		set -- $$run; name=$$1; shift; \
 		for pair in $(SHIPPED_ALPHA); do \
 			$(TRAIN) --splits $${pair%%:*} --head deterministic --variant heading \

@@ -27,6 +27,23 @@ def test_npa_hand_computed():
     assert literal[0].tolist() == pytest.approx([0.0, math.e / (math.e + math.e**3), math.e**3 / (math.e + math.e**3)], abs=1e-6)
 
 
+def test_npa_self_hand_computed_and_a_far_neighbour_is_as_good_as_none():
+    pos, mask = _scene([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]])
+    a = edge_weights(pos, mask, "npa-self")[0, 0]
+    e1, e2, e3 = math.exp(-1), math.exp(-2), math.exp(-3)
+    assert a[0].tolist() == pytest.approx([0.0, e1 / (1 + e1 + e3), e3 / (1 + e1 + e3)], abs=1e-6)
+    assert a[1].tolist() == pytest.approx([e1 / (1 + e1 + e2), 0.0, e2 / (1 + e1 + e2)], abs=1e-6)
+    # under npa one neighbour weighs 1 at 3 m and at 100 m; under npa-self its weight falls with the distance, and at
+    # 100 m the walker's normalised graph row is the lone walker's
+    for kernel, at_3, at_100 in (("npa", 1.0, 1.0), ("npa-self", math.exp(-3) / (1 + math.exp(-3)), 0.0)):
+        weights = [edge_weights(*_scene([[0.0, 0.0], [d, 0.0]]), kernel)[0, 0, 0, 1].item() for d in (3.0, 100.0)]
+        assert weights == pytest.approx([at_3, at_100], abs=1e-7), kernel
+    for normalisation in ("symmetric", "laplacian"):
+        far = normalise(edge_weights(*_scene([[0.0, 0.0], [100.0, 0.0]]), "npa-self"), None, normalisation)[0, 0]
+        alone = normalise(edge_weights(*_scene([[0.0, 0.0]]), "npa-self"), None, normalisation)[0, 0]
+        assert far[0, 0].item() == pytest.approx(alone[0, 0].item(), abs=1e-7) and abs(far[0, 1].item()) < 1e-30
+
+
 def test_symmetric_normalisation_hand_computed():
     a = torch.tensor([[[[0.0, 1.0, 0.0], [1.0, 0.0, 3.0], [0.0, 3.0, 0.0]]]])
     mask = torch.ones(1, 3, dtype=torch.bool)

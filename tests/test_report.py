@@ -175,8 +175,9 @@ def test_single_path_ablation_table_gives_the_change_and_applies_the_one_percent
                 "splits": {s: {"heading-deterministic": row} for s in SPLIT_LABELS}}
 
     velocity_window = {"splits": {s: {"val": {"1": {"ade": 0.5, "fde": 1.1}}} for s in SPLIT_LABELS}}
-    # shipped ADE + FDE 1.5; the four ablations: 0.99 × (1 % lower: adopted), 0.995 ×, 1.0 ×, 1.1 ×
-    ablations = [results(0.495, 0.99), results(0.4975, 0.995), results(0.5, 1.0), results(0.55, 1.1)]
+    # shipped ADE + FDE 1.5; the five ablations: 0.99 × (1 % lower: adopted), 0.995 ×, 1.0 ×, 1.1 ×, 0.9996 ×
+    ablations = [results(0.495, 0.99), results(0.4975, 0.995), results(0.5, 1.0), results(0.55, 1.1),
+                 results(0.4998, 0.9996)]
     just_under = format_single_path_ablations(velocity_window, results(0.5, 1.0), results(0.496, 0.9905),
                                               *ablations[1:]).splitlines()[4]
     assert just_under.endswith("| no |") and "| -0.90 % |" in just_under
@@ -185,8 +186,9 @@ def test_single_path_ablation_table_gives_the_change_and_applies_the_one_percent
     assert lines[0] == "| Constant velocity | 0.500/1.100 | +6.67 % | " + "1.100 | " * 5 + "– |"
     assert lines[1].endswith("| 0.500/1.000 | +0.00 % | " + "1.000 | " * 5 + "– |")
     verdicts = [line.rsplit("|", 2)[1].strip() for line in lines[2:]]
-    assert verdicts == ["yes", "no", "no", "no"]
+    assert verdicts == ["yes", "no", "no", "no", "no"]
     assert "| -1.00 % |" in lines[2] and "| -0.50 % |" in lines[3] and "| +10.00 % |" in lines[5]
+    assert "| -0.04 % |" in lines[6]
 
 
 def test_allocator_comparison_pairs_the_rows_from_a_thousand_pedestrians_and_names_each_allocator():

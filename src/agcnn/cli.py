@@ -353,7 +353,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             augment_noise=args.augment_noise,
             nll_on=args.nll_on,
             fit_correlation=args.fit_step_correlation,
-            overrides={"normalisation": args.normalisation, "layout": args.layout,
+            overrides={"graph_kernel": args.graph_kernel, "normalisation": args.normalisation, "layout": args.layout,
                        "velocity_prior": args.velocity_prior, "width": args.width,
                        "velocity_estimate": args.velocity_estimate, "obs_len": args.obs_len,
                        "pred_len": args.pred_len},
@@ -642,6 +642,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity-estimate", choices=["last", "lsq"], default=None,
                    help="velocity of the prior and the heading frame: last displacement or least-squares slope "
                         "(None: the variant's)")
+    p.add_argument("--graph-kernel", choices=["npa", "npa-self", "npa-literal", "stgcnn"],
+                   help="ablation: the edge kernel (None: the variant's; npa-self: NPA with the pedestrian itself in "
+                        "the softmax, so far neighbours weigh nothing)")
     p.add_argument("--normalisation", choices=["symmetric", "laplacian"],
                    help="ablation: graph normalisation (None: the variant's)")
     p.add_argument("--layout", choices=["transpose", "reference"], help="ablation: ST-GCNN → TXP hand-over "

@@ -6,6 +6,10 @@ Nodes are per-step displacements (zero at the first observed step). Edge kernels
                  pedestrian a softmax over the *other* pedestrians of ``-d_ij``
                  (Euclidean distance at that step), so closer neighbours get more
                  attention. Rows sum to 1 (0 for a pedestrian alone).
+``npa-self``     NPA with the pedestrian itself (distance 0) in the softmax's denominator,
+                 ``exp(-d_ij) / (1 + Σ_k exp(-d_ik))``: a far neighbour's weight falls to 0,
+                 as being alone (under ``npa`` one neighbour weighs 1 at any distance). An
+                 ablation; rows sum to less than 1.
 ``npa-literal``  the paper's Eq. 2 as printed, softmax of ``+d_ij``: farther
                  neighbours get more attention. Kept only as an ablation.
 ``stgcnn``       Social-STGCNN's kernel ``1 / ||v_i - v_j||`` of the displacements
@@ -42,7 +46,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-KERNELS = ("npa", "npa-literal", "stgcnn")
+KERNELS = ("npa", "npa-self", "npa-literal", "stgcnn")
 _NO_EDGE = -1e9
 NORMALISATIONS = ("symmetric", "laplacian")
 # k of the default sparse graph: the smallest of 4, 8, 16, 32 whose mean μ-path change against the dense graph is
@@ -112,6 +116,9 @@ def edge_weights(positions: torch.Tensor, mask: torch.Tensor | None, kernel: str
     valid = torch.eye(count, device=pos.device) == 0
     if mask is not None:
         valid = valid & mask[:, None, :, None] & mask[:, None, None, :]
+    if kernel == "npa-self":  # the pedestrian itself (distance 0) in the softmax's denominator, not among the edges
+        near = torch.exp(-_pairwise_distance(pos)).masked_fill(~valid, 0.0)
+        return near / (1.0 + near.sum(dim=-1, keepdim=True))
     if kernel in ("npa", "npa-literal"):
         dist = _pairwise_distance(pos)
         logits = -dist if kernel == "npa" else dist

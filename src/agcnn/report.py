@@ -475,6 +475,8 @@ SINGLE_PATH_ABLATIONS = (  # (validation results file, what it changes in the sh
     ("ablation_heading_deterministic_120_epochs_val.json", "120 epochs (`--epochs 120`)"),
     ("ablation_heading_deterministic_noise_0.02_val.json", "observation noise σ 0.02 m in training (`--augment-noise 0.02`)"),
     ("ablation_heading_deterministic_noise_0.05_val.json", "observation noise σ 0.05 m in training (`--augment-noise 0.05`)"),
+    ("ablation_heading_deterministic_npa_self_val.json",
+     "NPA with the pedestrian itself in the softmax (`--graph-kernel npa-self`: far neighbours weigh nothing)"),
 )
 ADOPTION_GAIN = 0.01  # the rule fixed before the runs: at least 1 % lower five-split ADE + FDE
 
