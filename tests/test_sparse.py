@@ -26,16 +26,17 @@ def _scenes(batch: int, count: int, seed: int = 0) -> tuple[torch.Tensor, torch.
     return positions, mask
 
 
+@pytest.mark.parametrize("kernel", ["npa", "npa-self"])
 @pytest.mark.parametrize("normalisation", ["symmetric", "laplacian"])
-def test_sparse_equals_dense_when_every_neighbour_is_kept(normalisation):
+def test_sparse_equals_dense_when_every_neighbour_is_kept(normalisation, kernel):
     positions, mask = _scenes(3, 9)
-    nodes, dense = build_graph(positions, mask, "npa", normalisation)
-    sparse_nodes, sparse = build_sparse_graph(positions, mask, 8, "npa", normalisation)  # k = N - 1
+    nodes, dense = build_graph(positions, mask, kernel, normalisation)
+    sparse_nodes, sparse = build_sparse_graph(positions, mask, 8, kernel, normalisation)  # k = N - 1
     assert torch.equal(nodes, sparse_nodes)
     features = torch.randn(3, 5, 8, 9)
     assert torch.allclose(aggregate(features, sparse), aggregate(features, dense), atol=1e-6)
     torch.manual_seed(0)
-    model = AttentionalGCNN(ModelConfig(normalisation=normalisation)).eval()
+    model = AttentionalGCNN(ModelConfig(normalisation=normalisation, graph_kernel=kernel)).eval()
     with torch.no_grad():
         assert torch.allclose(model(nodes, sparse, mask), model(nodes, dense, mask), atol=1e-5)
 
@@ -72,7 +73,7 @@ def test_run_network_switches_to_the_sparse_graph_above_the_threshold():
     with sparse_threshold(None):
         assert graph_neighbours(10_000, "npa") is None
     assert graph_neighbours(SPARSE_ABOVE + 1, "npa") == SPARSE_NEIGHBOURS  # restored
-    with pytest.raises(ValueError, match="needs the npa kernel"):
+    with pytest.raises(ValueError, match="needs an NPA kernel"):
         build_sparse_graph(torch.zeros(1, 3, 8, 2), None, 2, "stgcnn")
 
 

@@ -22,7 +22,7 @@ Normalisations:
                  actually feeds its network (NetworkX's normalised Laplacian of the
                  graph with unit self-loops); needed to reproduce its weights.
 
-Sparse graph (``build_sparse_graph``, NPA only): each pedestrian keeps its k nearest neighbours at
+Sparse graph (``build_sparse_graph``, the NPA kernels ``npa`` and ``npa-self``): each pedestrian keeps its k nearest neighbours at
 the last observed step, found in linear time by a k-d tree (SciPy's ``cKDTree``), and attends to
 them at every observed step with NPA over their distances at that step. NPA weights fall as
 exp(−d), so the dropped far neighbours weigh little (``results/sparse_graph.json``). The
@@ -47,6 +47,7 @@ import torch
 from scipy.spatial import cKDTree
 
 KERNELS = ("npa", "npa-self", "npa-literal", "stgcnn")
+SPARSE_KERNELS = ("npa", "npa-self")  # the kernels whose weights fall with distance: a k-nearest graph keeps them
 _NO_EDGE = -1e9
 NORMALISATIONS = ("symmetric", "laplacian")
 # k of the default sparse graph: the smallest of 4, 8, 16, 32 whose mean μ-path change against the dense graph is
@@ -69,7 +70,7 @@ class SparseAdjacency(NamedTuple):
 def sparse_applies(count: int, kernel: str) -> bool:
     """Whether a scene of ``count`` pedestrians gets the sparse graph outside an ONNX export (plain Python:
     the ONNX Runtime hot path asks it without calling PyTorch)."""
-    return _sparse_above is not None and kernel == "npa" and count > _sparse_above
+    return _sparse_above is not None and kernel in SPARSE_KERNELS and count > _sparse_above
 
 
 def graph_neighbours(count: int, kernel: str) -> int | None:
@@ -186,12 +187,14 @@ def neighbour_rows(values: torch.Tensor, neighbour: torch.Tensor) -> torch.Tenso
 
 
 def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours: int,
-                 normalisation: str = "symmetric") -> SparseAdjacency:
-    """NPA over the ``neighbours`` nearest pedestrians of each one (at the last observed step), normalised
-    as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1. ``positions`` (B, N, T, 2).
+                 normalisation: str = "symmetric", kernel: str = "npa") -> SparseAdjacency:
+    """NPA (``npa`` or ``npa-self``) over the ``neighbours`` nearest pedestrians of each one (at the last observed
+    step), normalised as ``normalise`` does: the dense graph's numbers where ``neighbours`` ≥ N − 1.
+    ``positions`` (B, N, T, 2).
 
-    An NPA row sums to 1, so every pedestrian with a neighbour has degree 1 + 1 = 2 at every step and
-    D̃^-1/2 (A + I) D̃^-1/2 = (A + I) / 2 (a pedestrian alone: degree 1, Â = [1]). The weights are computed in place,
+    An ``npa`` row sums to 1, so every pedestrian with a neighbour has degree 1 + 1 = 2 at every step and
+    D̃^-1/2 (A + I) D̃^-1/2 = (A + I) / 2 (a pedestrian alone: degree 1, Â = [1]); an ``npa-self`` row sums to less,
+    so each weight is divided by the square roots of both ends' degrees, gathered. The weights are computed in place,
     one (B, N, K, T) block at a time (10 MB each at N = 10,000: fresh blocks cost page faults), so they carry no
     gradient to the positions: they are data to the network, whose parameters and node features (displacements)
     keep theirs. The dense graph keeps the weights' gradient too."""
@@ -205,6 +208,19 @@ def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours:
         every_slot = bool(edge.all())  # more pedestrians than slots, no padding: no masking
         if not every_slot:
             dist.masked_fill_(~edge[..., None], -_NO_EDGE)
+        real = torch.ones(edge.shape[:2], dtype=torch.bool, device=edge.device) if mask is None else mask
+        if kernel == "npa-self":  # the pedestrian itself at distance 0 in the denominator: every exp ≤ 1 already
+            weight = dist.neg_().exp_()  # an empty slot's 1e9 m gives exactly 0
+            weight.div_(weight.sum(dim=2, keepdim=True).add_(1.0))
+            degree = weight.sum(dim=2).add_(1.0)  # (B, N, T): 1 + the row's sum, as normalise's row sums
+            scale = degree.rsqrt()
+            weight.mul_(scale[:, :, None]).mul_(neighbour_rows(scale, candidates))
+            self_weight = real[..., None].to(weight.dtype) / degree
+            if normalisation == "symmetric":
+                return SparseAdjacency(candidates, weight, self_weight)
+            if normalisation == "laplacian":
+                return SparseAdjacency(candidates, weight.neg_(), real[..., None].to(weight.dtype) - self_weight)
+            raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
         # softmax over the slots of −d, shifted by the nearest slot's distance (every exp ≤ 1, the nearest's = 1):
         # the numbers of torch.softmax, which over the middle dimension of this layout is several times slower
         nearest = dist.amin(dim=2, keepdim=True) if dist.shape[2] else dist  # k = 0: no slot, a self-only graph
@@ -213,7 +229,6 @@ def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours:
             weight.masked_fill_(~edge[..., None], 0.0)
         weight.mul_(0.5 / weight.sum(dim=2, keepdim=True).clamp_(min=1.0))  # a lone row sums to 0 and stays 0
         has_edge = edge.any(dim=2)  # (B, N)
-        real = torch.ones_like(has_edge) if mask is None else mask
         self_weight = (real.to(weight.dtype) / (1.0 + has_edge.to(weight.dtype)))[..., None]
         self_weight = self_weight.expand(*edge.shape[:2], positions.shape[2])
     if normalisation == "symmetric":
@@ -261,9 +276,10 @@ def build_sparse_graph(
     normalisation: str = "symmetric",
 ) -> tuple[torch.Tensor, SparseAdjacency]:
     """``build_graph`` with the sparse ``neighbours``-nearest NPA graph (see the module docstring)."""
-    if kernel != "npa":
-        raise ValueError(f"the sparse graph needs the npa kernel (its weights fall with distance), got {kernel!r}")
+    if kernel not in SPARSE_KERNELS:
+        raise ValueError(f"the sparse graph needs an NPA kernel {SPARSE_KERNELS} (its weights fall with distance), "
+                         f"got {kernel!r}")
     if mask is not None:
         positions = positions * mask[:, :, None, None]
     nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
-    return nodes, sparse_graph(positions, mask, neighbours, normalisation)
+    return nodes, sparse_graph(positions, mask, neighbours, normalisation, kernel)
