@@ -425,3 +425,12 @@ def test_post_training_fits_check_the_data_and_every_model_before_writing(tmp_pa
     assert "is one of the fitted checkpoints" in _one_error_line(capsys, "fit-tail")
     assert main(["fit-tail", str(own), "--data", str(tmp_path / "data"), "--out", str(out)]) == 0
     assert load_checkpoint(out / own.name)[1]["data_fingerprint"]["train"] == train_print
+
+
+def test_an_experiment_without_json_writes_beside_its_runs_not_over_the_committed_results(tmp_path, data_root,
+                                                                                         monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a results/ here would be what the default once replaced
+    assert main(["experiment", "velocity-window", "--data", str(data_root), "--out", "runs/vw"]) == 0
+    written = json.loads((tmp_path / "runs" / "vw" / "velocity_window.json").read_text())
+    assert set(written["splits"]) == {"eth", "hotel", "univ", "zara1", "zara2"}
+    assert not (tmp_path / "results").exists()

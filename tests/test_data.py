@@ -132,9 +132,12 @@ def test_a_citr_file_with_a_digit_separator_is_refused_by_line(tmp_path):
 
 
 def test_missing_and_empty_splits(tmp_path):
-    with pytest.raises(DataError, match="missing split folder"):
+    with pytest.raises(DataError, match=r"missing split folder \S+ \(expected <data>/<split>/\{train,val,test\}/\*\.txt\)$"):
         load_split(tmp_path, "zara1", "test")
     (tmp_path / "zara1" / "test").mkdir(parents=True)
+    # what agcnn label leaves when no walk starts in the validation part: say so, not only "missing"
+    with pytest.raises(DataError, match=r"zara1 has test only: agcnn label writes a part only when a walk starts"):
+        load_split(tmp_path, "zara1", "val")
     with pytest.raises(DataError, match=r"holds no \.txt files"):
         load_split(tmp_path, "zara1", "test")
     write_rows(tmp_path / "zara1" / "test" / "short.txt", [(0, 1, 0.0, 0.0), (10, 1, 1.0, 0.0)])

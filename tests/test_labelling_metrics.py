@@ -89,3 +89,15 @@ def test_a_missing_trackeval_is_reported_before_any_labelling(tmp_path, monkeypa
     monkeypatch.setattr(experiment, "log_folders", lambda root: pytest.fail("labelled before checking TrackEval"))
     with pytest.raises(ImportError, match="pip install --no-deps trackeval"):
         experiment.run_experiment(tmp_path, tmp_path / "out", part="tracking", progress=False)
+
+
+def test_classifier_shares_pool_counts_so_a_log_without_posters_does_not_make_them_nan():
+    from agcnn.labelling.experiment import pool_classifier_rows
+
+    def row(posters, rejected, pedestrians, kept):
+        return {"cnn": {"posters_rejected": rejected, "pedestrians_kept": kept, "posters": posters,
+                        "pedestrians": pedestrians}}
+
+    pooled = pool_classifier_rows([row(0, 0, 10, 9), row(4, 3, 6, 6)])["cnn"]  # before: the first log's NaN share
+    assert pooled == {"poster_rejected": 0.75, "pedestrians_kept": 15 / 16, "posters": 4, "pedestrians": 16}
+    assert pool_classifier_rows([row(0, 0, 0, 0)])["cnn"]["poster_rejected"] is None

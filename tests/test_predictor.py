@@ -206,3 +206,11 @@ def test_one_neighbour_weighs_the_same_at_any_distance():
             for d in (3.0, 40.0)]
     assert np.abs(ends[0] - ends[1]).max() < 1e-4
     assert 0.3 < np.linalg.norm(ends[0] - alone) < 0.5
+
+
+def test_the_errors_and_warnings_the_readme_names_import_from_the_package():
+    import agcnn
+    from agcnn import predictor
+
+    for name in ("InputError", "RoundedInputError", "NonFiniteForecastError", "GapWarning", "TrackJumpWarning"):
+        assert getattr(agcnn, name) is getattr(predictor, name) and name in agcnn.__all__

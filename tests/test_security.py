@@ -164,6 +164,10 @@ def test_modified_weights_or_a_missing_digest_are_refused(tmp_path):
     assert main(["upgrade-checkpoint", str(path), "--time-step", "0.1"]) == 0
     model, meta = load_checkpoint(path)
     assert meta["time_step"] == 0.1
+    assert main(["upgrade-checkpoint", str(path), "--time-step", "0.1"]) == 0  # the same value again: a no-op
+    with pytest.raises(CheckpointError, match=r"already records time_step 0\.1; upgrade-checkpoint only adds"):
+        upgrade_checkpoint(path, time_step=0.4)  # before: silently replaced, and every forecast mistimed
+    assert load_checkpoint(path)[1]["time_step"] == 0.1
     assert torch.equal(model.state_dict()["txpcnn.output.bias"], blob["model"]["txpcnn.output.bias"])
     with pytest.raises(CheckpointError, match="do not match"):  # upgrading never launders a tampered file
         tampered = read_checkpoint(path)

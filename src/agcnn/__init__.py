@@ -2,6 +2,15 @@
 
 __version__ = "0.1.0"
 
-from .predictor import Prediction, Predictor
+from .predictor import (
+    GapWarning,
+    InputError,
+    NonFiniteForecastError,
+    Prediction,
+    Predictor,
+    RoundedInputError,
+    TrackJumpWarning,
+)
 
-__all__ = ["Prediction", "Predictor", "__version__"]
+__all__ = ["GapWarning", "InputError", "NonFiniteForecastError", "Prediction", "Predictor", "RoundedInputError",
+           "TrackJumpWarning", "__version__"]

@@ -209,5 +209,9 @@ def upgrade_checkpoint(path: str | os.PathLike, **metadata: Any) -> dict:
     if DIGEST_KEY in blob:
         _check_digest(blob, path)
     _build(blob, path)
+    changed = [key for key, value in metadata.items() if blob.get(key) is not None and blob[key] != value]
+    if changed:  # a recorded time step is the one the model was trained on: another one would mistime every forecast
+        raise CheckpointError(f"{path}: already records " + ", ".join(f"{k} {blob[k]!r}" for k in changed)
+                              + "; upgrade-checkpoint only adds what a file lacks (retrain for another rate)")
     save_atomic({**blob, **metadata}, path)
     return read_checkpoint(path)

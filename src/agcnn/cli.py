@@ -301,7 +301,8 @@ def cmd_download(args: argparse.Namespace) -> None:
     path = extract_archive(Path(args.archive), out, anchors) if args.archive else download_eth_ucy(out, anchors=anchors)
     print(f"ETH/UCY splits in {path}; use --data {path} or export {DATA_ENV}={path}")
     if anchors is not None:
-        print(f"official Social-STGCNN weights in {anchors}; use --anchors {anchors} or export AGCNN_ANCHORS={anchors}")
+        print(f"official Social-STGCNN weights in {anchors}: agcnn evaluate --anchors {anchors}; the tests read "
+              f"export AGCNN_ANCHORS={anchors}")
 
 
 DEFAULT_ALPHAS = [0.25, 0.5, 0.75, 1.0]  # the L_cde weights the deterministic head searches unless told
@@ -379,6 +380,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         stride=args.frame_stride,
     )
     print(format_table(results))
+    if args.anchors is None:  # said, not silent: the table then lacks the official weights' rows
+        print("agcnn evaluate: note: no --anchors DIR, so the official Social-STGCNN weights are left out",
+              file=sys.stderr)
     if args.json:
         _write_json(results, Path(args.json))
 
@@ -531,7 +535,8 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     args.epochs = args.epochs or EXPERIMENT_EPOCHS.get(args.name)
     args.seed = 0 if args.seed is None else args.seed
     if args.json is None:  # main checked a given --json; the default is checked here, before any work too
-        args.json = EXPERIMENT_RESULTS[args.name]
+        # beside the runs, never over the committed results/ (make's targets name those with --json)
+        args.json = str(Path(args.out) / Path(EXPERIMENT_RESULTS[args.name]).name)
         check_result_file(Path(args.json))
     if args.name == "on-vehicle":
         check_result_file(Path(args.json).with_suffix(".png"), "png")
@@ -689,7 +694,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--splits", type=_splits, default="all", help="comma list or 'all'")
     p.add_argument("--models", default="pretrained",
                    help="'pretrained' (the shipped models) or a folder of <split>-<name>.pt / <split>-<name>/final.pt")
-    p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth (None: skip them)")
+    p.add_argument("--anchors", help="folder of official Social-STGCNN weights <split>/val_best.pth (None: left "
+                                     "out, with a note)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sampling seeds, metrics averaged")
     p.add_argument("--samples", type=POSITIVE_INT, default=20, help="samples per pedestrian (best-of-N)")
     p.add_argument("--sampler", choices=["mc", "qmc", "quantized"], default=None,
@@ -806,8 +812,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2],
                    help="labelling: training seeds of the on-vehicle models (rows are means over them)")
     p.add_argument("--out", default="runs/on-vehicle", help="folder for the run directories")
-    p.add_argument("--json", help="None: results/<experiment>.json (on_vehicle, on_vehicle_cross, velocity_window, "
-                                  "labelling)")
+    p.add_argument("--json", help="results file (None: <--out>/<experiment>.json, e.g. runs/on-vehicle/on_vehicle.json; "
+                                  "make's targets write results/<experiment>.json, which agcnn report reads)")
     p.add_argument("--part", choices=["all", "tracking", "on-vehicle"], default="all",
                    help="labelling: run one part (tracking/classifier/speed, or the on-vehicle model) and update "
                         "its keys of the --json file")

@@ -336,7 +336,10 @@ def split_files(root: str | os.PathLike, split: str, phase: str) -> list[Path]:
     the folder is missing or holds none."""
     folder = Path(root) / split / phase
     if not folder.is_dir():
-        raise DataError(f"missing split folder {folder} (expected <data>/<split>/{{train,val,test}}/*.txt)")
+        present = [p for p in PHASES if (Path(root) / split / p).is_dir()]
+        why = (f"; {folder.parent} has {', '.join(present)} only: agcnn label writes a part only when a walk "
+               "starts in it (its warning named the empty part), so label a longer log or several" if present else "")
+        raise DataError(f"missing split folder {folder} (expected <data>/<split>/{{train,val,test}}/*.txt){why}")
     files = sorted(p for p in folder.glob("*.txt") if p.is_file())
     if not files:
         raise DataError(f"split folder {folder} holds no .txt files")

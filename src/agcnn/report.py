@@ -802,8 +802,8 @@ def format_labelling(results: dict) -> str:
     lines += ["", "| classifier | poster detections rejected | pedestrian detections kept |", "|---|---|---|"]
     for method, label in LABELLING_METHODS.items():
         c = results["classifier"][method]
-        lines.append(f"| {label} | {100 * c['poster_rejected']:.1f} % of {c['posters']} | "
-                     f"{100 * c['pedestrians_kept']:.1f} % of {c['pedestrians']} |")
+        shares = ["–" if c[key] is None else f"{100 * c[key]:.1f} %" for key in ("poster_rejected", "pedestrians_kept")]
+        lines.append(f"| {label} | {shares[0]} of {c['posters']} | {shares[1]} of {c['pedestrians']} |")
     ov = results.get("on_vehicle")
     if ov is None:  # experiment labelling --part tracking only
         return "\n".join(lines)

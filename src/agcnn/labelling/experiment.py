@@ -248,11 +248,22 @@ def classifier_rows(result: LabelResult, truth: Truth, rule: object) -> dict:
     shape = result.detections[:, [col["thickness"], col["width"], col["height"]]]
     decisions = {"cnn": result.detections[:, col["pedestrian"]] > 0, "geometric": rule(shape),  # type: ignore[operator]
                  "none": np.ones(len(source), dtype=bool)}
-    return {name: {"poster_rejected": float((~keep[source == 1]).mean()),
-                   "clutter_rejected": float((~keep[source == 2]).mean()),
-                   "pedestrians_kept": float(keep[source == 0].mean()),
+    return {name: {"posters_rejected": int((~keep[source == 1]).sum()), "pedestrians_kept": int(keep[source == 0].sum()),
                    "posters": int((source == 1).sum()), "pedestrians": int((source == 0).sum())}
-            for name, keep in decisions.items()}
+            for name, keep in decisions.items()}  # counts: a log without posters pools as it is, not as NaN
+
+
+def pool_classifier_rows(rows: list[dict]) -> dict:
+    """``classifier_rows`` of several logs pooled: each method's shares over all their detections (None where
+    there were none to share)."""
+    pooled = {}
+    for name in rows[0]:
+        total = {key: sum(row[name][key] for row in rows) for key in rows[0][name]}
+        pooled[name] = {
+            "poster_rejected": total["posters_rejected"] / total["posters"] if total["posters"] else None,
+            "pedestrians_kept": total["pedestrians_kept"] / total["pedestrians"] if total["pedestrians"] else None,
+            "posters": total["posters"], "pedestrians": total["pedestrians"]}
+    return pooled
 
 
 PARTS = ("all", "tracking", "on-vehicle")
@@ -296,14 +307,7 @@ def run_experiment(data: Path, out: Path, weights: Path | None = None, epochs: i
         speed[method] = {"sweeps": sweeps, "cpu_seconds": cpu, "sweeps_per_second": sweeps / cpu,
                          "wall_seconds": sum(r.seconds for _, r in runs)}
         if method == "cnn":
-            rows = [classifier_rows(r, t, rule) for (_, r), t in zip(runs, truths)]
-            for name in rows[0]:  # pooled over logs, weighted by counts
-                posters = sum(x[name]["posters"] for x in rows)
-                peds = sum(x[name]["pedestrians"] for x in rows)
-                classifier[name] = {
-                    "poster_rejected": sum(x[name]["poster_rejected"] * x[name]["posters"] for x in rows) / posters,
-                    "pedestrians_kept": sum(x[name]["pedestrians_kept"] * x[name]["pedestrians"] for x in rows) / peds,
-                    "posters": posters, "pedestrians": peds}
+            classifier = pool_classifier_rows([classifier_rows(r, t, rule) for (_, r), t in zip(runs, truths)])
     if part != "on-vehicle":
         results.update({"tracking": tracking, "classifier": classifier, "speed": speed})
     if part == "tracking":
