@@ -216,21 +216,17 @@ def sparse_graph(positions: torch.Tensor, mask: torch.Tensor | None, neighbours:
             scale = degree.rsqrt()
             weight.mul_(scale[:, :, None]).mul_(neighbour_rows(scale, candidates))
             self_weight = real[..., None].to(weight.dtype) / degree
-            if normalisation == "symmetric":
-                return SparseAdjacency(candidates, weight, self_weight)
-            if normalisation == "laplacian":
-                return SparseAdjacency(candidates, weight.neg_(), real[..., None].to(weight.dtype) - self_weight)
-            raise ValueError(f"unknown normalisation {normalisation!r}; choose from {NORMALISATIONS}")
-        # softmax over the slots of −d, shifted by the nearest slot's distance (every exp ≤ 1, the nearest's = 1):
-        # the numbers of torch.softmax, which over the middle dimension of this layout is several times slower
-        nearest = dist.amin(dim=2, keepdim=True) if dist.shape[2] else dist  # k = 0: no slot, a self-only graph
-        weight = torch.sub(nearest, dist).exp_()
-        if not every_slot:
-            weight.masked_fill_(~edge[..., None], 0.0)
-        weight.mul_(0.5 / weight.sum(dim=2, keepdim=True).clamp_(min=1.0))  # a lone row sums to 0 and stays 0
-        has_edge = edge.any(dim=2)  # (B, N)
-        self_weight = (real.to(weight.dtype) / (1.0 + has_edge.to(weight.dtype)))[..., None]
-        self_weight = self_weight.expand(*edge.shape[:2], positions.shape[2])
+        else:
+            # softmax over the slots of −d, shifted by the nearest slot's distance (every exp ≤ 1, the nearest's = 1):
+            # the numbers of torch.softmax, which over the middle dimension of this layout is several times slower
+            nearest = dist.amin(dim=2, keepdim=True) if dist.shape[2] else dist  # k = 0: no slot, a self-only graph
+            weight = torch.sub(nearest, dist).exp_()
+            if not every_slot:
+                weight.masked_fill_(~edge[..., None], 0.0)
+            weight.mul_(0.5 / weight.sum(dim=2, keepdim=True).clamp_(min=1.0))  # a lone row sums to 0 and stays 0
+            has_edge = edge.any(dim=2)  # (B, N)
+            self_weight = (real.to(weight.dtype) / (1.0 + has_edge.to(weight.dtype)))[..., None]
+            self_weight = self_weight.expand(*edge.shape[:2], positions.shape[2])
     if normalisation == "symmetric":
         return SparseAdjacency(candidates, weight, self_weight)
     if normalisation == "laplacian":
