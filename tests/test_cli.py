@@ -434,3 +434,34 @@ def test_an_experiment_without_json_writes_beside_its_runs_not_over_the_committe
     written = json.loads((tmp_path / "runs" / "vw" / "velocity_window.json").read_text())
     assert set(written["splits"]) == {"eth", "hotel", "univ", "zara1", "zara2"}
     assert not (tmp_path / "results").exists()
+
+
+def test_predict_keeps_large_ids_exact_names_the_pedestrians_it_drops_and_times_by_the_window(tmp_path, capsys):
+    """Unix-time frames and 7-digit track ids were written with 6 digits (ids 1234567 and 1234568 became one); a
+    pedestrian missing from one observed frame vanished without a word; the forecast frames followed the whole
+    file's median step, not the observed window's."""
+    from agcnn.data import read_trajectory_file
+
+    start = 1_700_000_000
+    rows = [(start + 10 * f, p, 0.4 * f, float(p % 10)) for f in range(20) for p in (1234567, 1234568, 9)
+            if not (p == 9 and f == 3)]
+    scene = write_rows(tmp_path / "ids.txt", rows)
+    assert main(["predict", "--input", str(scene), "--start-frame", str(start), "--samples", "2",
+                 "--out", str(tmp_path / "ids")]) == 0
+    assert "not forecast (missing from some of the 8 observed frames): pedestrian(s) 9" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "ids.json").read_text())
+    assert summary["ped_ids"] == [1234567, 1234568] and summary["unforecast_ped_ids"] == [9]
+    assert summary["frames"][:2] == [start + 80, start + 90]
+    assert f"{start + 80},1234567," in (tmp_path / "ids.csv").read_text()
+    back = read_trajectory_file(tmp_path / "ids.csv")  # agcnn predict's own CSV reads back: its point rows
+    assert set(back[:, 1]) == {1234567, 1234568} and len(back) == 24
+
+    # observed frames 0..50 at 10, then 90 and 130: the model reads 8 equal steps; said, and the forecast frames
+    # follow the window's median gap (10), not the file's
+    frames = [10 * f for f in range(6)] + [90, 130] + [130 + 40 * f for f in range(1, 13)]
+    uneven = write_rows(tmp_path / "uneven.txt", [(fr, p, 0.4 * i, float(p)) for i, fr in enumerate(frames)
+                                                  for p in (1, 2)])
+    assert main(["predict", "--input", str(uneven), "--start-frame", "0", "--out", str(tmp_path / "uneven")]) == 0
+    err = capsys.readouterr().err
+    assert "the observed frames 0..130 are not evenly spaced (gaps 10, 10, 10, 10, 10, 40, 40)" in err
+    assert json.loads((tmp_path / "uneven.json").read_text())["frames"][0] == 140

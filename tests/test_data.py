@@ -100,6 +100,7 @@ def test_standard_counts_match_reference_loader(data_root):
         ("10\t1\t1_000\t2.0\n", "not a number"),  # float() reads 1000
         ("10\t1\t\u0661\u0662\t2.0\n", "not a number"),  # Arabic-Indic digits: float() reads 12
         ("10\t1\t0x10\t2.0\n", "not a number"),
+        ("10\t12345678901234567\t1.0\t2.0\n", r"ped_id 12345678901234567 is not below 2\^53"),  # reads as ...68
         ("0\t1\t1.0\t1.0\n", "duplicate row for frame 0 ped 1"),
     ],
 )

@@ -311,9 +311,17 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
     assert float(meta["agcnn.time_step"]) == 0.4 and "design points (K, 1, 1, 2) float32" in meta["agcnn.interface"]
     design = np.asarray(json.loads(meta["agcnn.model_config"])["sample_design"], np.float32)[:, None, None, :]
     histories = WALKERS + np.array([333_000.0, 6_250_000.0])  # UTM-sized: the file takes float64
-    path, samples, _, check = session.run(None, {"positions": histories, "normal": design})
+    path, samples, raw, check = session.run(None, {"positions": histories, "normal": design})
     want = Predictor.from_checkpoint(backend="onnx", num_samples=len(design)).predict(histories)
     assert np.isfinite(check) and np.array_equal(path, want.point) and np.array_equal(samples, want.samples)
+    # raw, read as the interface says for this model (each position's Gaussian, position_scale 1 here), gives
+    # Predictor's position covariances
+    assert "each future position's Gaussian" in meta["agcnn.interface"] and "N >= 1" in meta["agcnn.interface"]
+    sx, sy, rho = np.exp(raw[..., 2]), np.exp(raw[..., 3]), np.tanh(raw[..., 4])  # (T, N)
+    cov = np.stack([np.stack([sx * sx, rho * sx * sy], -1), np.stack([rho * sx * sy, sy * sy], -1)], -2)
+    scale = json.loads(meta["agcnn.model_config"]).get("position_scale")
+    cov = cov * (1.0 if scale is None else np.asarray(scale)[:, None, None, None])
+    assert np.allclose(cov.transpose(1, 0, 2, 3), want.position_cov, rtol=1e-4, atol=1e-7)
     default = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
     other_path, other_samples, _, _ = default.run(None, {"positions": histories, "normal": design})
     assert np.abs(other_path - want.point).max() < 1e-5 and np.abs(other_samples - want.samples).max() < 1e-5

@@ -47,6 +47,9 @@ def resolve_data_root(data: str | os.PathLike | None) -> Path:
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE)
 
 
+EXACT_IDS = 2.0**53  # frame and pedestrian ids are read as float64: integers below this are exact
+
+
 def parse_number(text: str) -> float:
     """``float(text)`` for a plain ASCII decimal number, spaces around it allowed (or nan/inf, for the caller's
     finiteness check); ValueError for anything else."""
@@ -129,6 +132,9 @@ def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
             raise DataError(f"{where}: not a number in {line!r}") from None
         if not all(math.isfinite(v) for v in values):
             raise DataError(f"{where}: non-finite value in {line!r}")
+        if abs(values[0]) >= EXACT_IDS or abs(values[1]) >= EXACT_IDS:  # two such ids could read as one
+            raise DataError(f"{where}: frame {fields[0]} or ped_id {fields[1]} is not below 2^53, where float64 "
+                            "integers stop being exact; renumber them")
         key = (values[0], values[1])
         if key in keys:
             raise DataError(f"{where}: duplicate row for frame {fields[0]} ped {fields[1]} (first at line {keys[key]})")

@@ -150,11 +150,18 @@ def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step
                  + ("; agcnn's Predictor feeds this sampler 'quantized' the K k-means centres of the 2-D standard "
                     "normal, turned by one random angle per scene, as (K, 1, 1, 2)" if config.sampler == "quantized"
                     else ""))
+        what = ("each future position's Gaussian" if config.uncertainty == "positions" else
+                "each step displacement's Gaussian, the steps' noise correlated by step_correlation")
         interface = (f"positions (N, T_obs, 2) float64 world positions, normal = {draws} -> path (N, T_pred, 2) "
                      "float64 mean path, samples (K, N, T_pred, 2) float64, raw (T_pred, N, 5) float32 "
-                     "(mu offsets, log sigma x, log sigma y, atanh rho), check")
+                     f"(mu offsets, log sigma x, log sigma y, atanh rho: {what}, in agcnn.model_config's "
+                     "terms: before its position_scale, which multiplies the covariances, and without its "
+                     "position_tail), check")
     interface += ("; check is a float64 scalar, finite when every input and output number is finite "
-                  f"(T_obs = {config.obs_len}, T_pred = {config.pred_len})")
+                  f"(T_obs = {config.obs_len}, T_pred = {config.pred_len}); N >= 1 (ONNX Runtime can crash on an "
+                  "empty scene: skip the call); one non-finite position makes every output NaN (drop that "
+                  "track first); positions must not have been rounded by float32 (agcnn's Predictor refuses "
+                  "those, the file cannot tell)")
     proto = onnx.load(str(path))
     props = {"agcnn.interface": interface, "agcnn.model_config": json.dumps(config.to_dict()),
              "agcnn.weights_sha256": weights_digest(model.state_dict())}

@@ -6,6 +6,7 @@ import argparse
 import csv
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 
 from .checkpoint import resolve_checkpoint
-from .data import DataError, read_trajectory_file
+from .data import DataError, FrameWarning, read_trajectory_file
 from .files import OutputError, atomic_output, check_outputs
 from .metrics import ade_fde
 from .plot import plot_scene
@@ -37,6 +38,12 @@ def demo_scene(obs_len: int = 8, pred_len: int = 12) -> np.ndarray:
     return np.asarray(sorted(rows))
 
 
+def number_text(value: float) -> str:
+    """A frame or pedestrian id as the file could have written it: an integer in full, else the shortest exact
+    decimal (``:g`` kept 6 digits: ids 1234567 and 1234568 became one)."""
+    return str(int(value)) if float(value).is_integer() else repr(float(value))
+
+
 @dataclass
 class Window:
     """The observed window of a scene file and what follows it."""
@@ -45,6 +52,7 @@ class Window:
     observed: np.ndarray  # (N, T_obs, 2)
     truth: np.ndarray | None  # (N, T_pred, 2) positions in the following frames, NaN where absent; None: no frames
     future_frames: np.ndarray  # (T_pred,) frame ids of the forecast steps
+    incomplete_ids: np.ndarray  # pedestrians seen in some observed frames but not all: not forecast
 
     @property
     def scored(self) -> np.ndarray:
@@ -70,6 +78,14 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     grid = np.full((len(frames), len(peds), 2), np.nan)  # (frame, pedestrian) → position
     grid[np.searchsorted(frames, data[:, 0]), np.searchsorted(peds, data[:, 1])] = data[:, 2:4]
     window = grid[begin : begin + obs_len]
+    observed_frames = frames[begin : begin + obs_len]
+    gaps = np.diff(observed_frames)
+    step = float(np.median(gaps)) if len(gaps) else 1.0  # the observed window's own step, not the file's
+    if len(gaps) and not np.allclose(gaps, step, rtol=1e-6, atol=0.0):
+        warnings.warn(FrameWarning(
+            f"{source}: the observed frames {number_text(observed_frames[0])}..{number_text(observed_frames[-1])} are "
+            f"not evenly spaced (gaps {', '.join(number_text(g) for g in gaps)}): the model reads them as equal "
+            f"steps, and the forecast frames follow the median gap {number_text(step)}"), stacklevel=2)
     present = np.isfinite(window).all(axis=(0, 2))
     if not present.any():
         raise DataError(f"{source}: no pedestrian is present in all {obs_len} observed frames")
@@ -77,11 +93,11 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     truth = None if len(future) == 0 else np.full((pred_len, int(present.sum()), 2), np.nan)
     if truth is not None:
         truth[: len(future)] = future
-    step = np.median(np.diff(frames)) if len(frames) > 1 else 1.0
     last = frames[begin + obs_len - 1]
+    seen = np.isfinite(window).all(axis=2).any(axis=0)
     return Window(ped_ids=peds[present], observed=window[:, present].swapaxes(0, 1),
                   truth=None if truth is None else truth.swapaxes(0, 1),
-                  future_frames=last + step * np.arange(1, pred_len + 1))
+                  future_frames=last + step * np.arange(1, pred_len + 1), incomplete_ids=peds[seen & ~present])
 
 
 def output_paths(prefix: str) -> list[Path]:
@@ -102,12 +118,12 @@ def _write_csv(path: Path, peds: np.ndarray, frames: np.ndarray, prediction: Pre
         writer.writerow(["frame", "ped_id", "x", "y", "sample"])
         for i, pid in enumerate(peds):
             for t, frame in enumerate(frames):
-                writer.writerow([f"{frame:g}", f"{pid:g}", f"{prediction.point[i, t, 0]:.4f}",
+                writer.writerow([number_text(frame), number_text(pid), f"{prediction.point[i, t, 0]:.4f}",
                                  f"{prediction.point[i, t, 1]:.4f}", "point"])
                 if prediction.samples is not None:
                     for k in range(len(prediction.samples)):
                         x, y = prediction.samples[k, i, t]
-                        writer.writerow([f"{frame:g}", f"{pid:g}", f"{x:.4f}", f"{y:.4f}", k])
+                        writer.writerow([number_text(frame), number_text(pid), f"{x:.4f}", f"{y:.4f}", k])
 
 
 def run_predict(args: argparse.Namespace) -> None:
@@ -130,7 +146,7 @@ def run_predict(args: argparse.Namespace) -> None:
     summary: dict = {"source": source, "model": args.model, "head": predictor.config.head,
                      "ped_ids": peds.tolist(), "frames": window.future_frames.tolist(),
                      "point": prediction.point.tolist(), "scored_ped_ids": peds[scored].tolist(),
-                     "unscored_ped_ids": peds[~scored].tolist()}
+                     "unscored_ped_ids": peds[~scored].tolist(), "unforecast_ped_ids": window.incomplete_ids.tolist()}
     if prediction.samples is not None and prediction.position_cov is not None:
         summary["samples"] = prediction.samples.tolist()
         summary["position_cov"] = prediction.position_cov.tolist()
@@ -142,8 +158,11 @@ def run_predict(args: argparse.Namespace) -> None:
     if window.truth is None:
         notes.append("no frames follow the observed window: nothing to score")
     elif not scored.all():
-        missing = ", ".join(f"{p:g}" for p in peds[~scored])
+        missing = ", ".join(number_text(p) for p in peds[~scored])
         notes.append(f"not scored (lack the {pred_len} following frames): pedestrian(s) {missing}")
+    if len(window.incomplete_ids):  # neither forecast nor anyone's neighbour: say so
+        missing = ", ".join(number_text(p) for p in window.incomplete_ids)
+        notes.append(f"not forecast (missing from some of the {obs_len} observed frames): pedestrian(s) {missing}")
     if window.truth is not None and scored.any():
         point, truth = torch.as_tensor(prediction.point[scored]), torch.as_tensor(window.truth[scored])
         ade, fde = ade_fde(point.transpose(0, 1), truth.transpose(0, 1))
