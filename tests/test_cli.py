@@ -345,6 +345,13 @@ def test_fit_design_writes_a_design_model_and_refuses_to_overwrite(tmp_path, cap
     assert main(["fit-design", str(run), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out3")]) == 0
     assert "the quantized design → the fitted one" in capsys.readouterr().out
     assert [p.name for p in (tmp_path / "out3").iterdir()] == ["s-heading-probabilistic.pt"]  # what --models finds
+    smoke = tmp_path / "smoke.pt"  # a --limit-scenes run: its fingerprints are of part of the split; said so
+    save_atomic({"model_config": model.config.to_dict(), "model": model.state_dict(),
+                 "train_config": {"split": "s", "min_peds": 2, "limit_scenes": 8},
+                 "data_fingerprint": {"train": "0123456789abcdef"}}, smoke)
+    assert main(["fit-design", str(smoke), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out4")]) == 2
+    assert "it was trained with --limit-scenes 8 (a smoke test): the fits read whole splits" in _one_error_line(
+        capsys, "fit-design")
 
 
 def test_fit_tail_writes_a_tailed_model_and_refuses_what_has_no_density(tmp_path, capsys):

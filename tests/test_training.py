@@ -228,6 +228,34 @@ def _subset_scenes(data_root, count):
                    scene_files=scenes.scene_files[:count])
 
 
+def test_one_training_per_run_folder_and_a_fresh_start_forgets_the_old_run(tmp_path, data_root, monkeypatch):
+    import os
+    import subprocess
+
+    from agcnn import train as training
+    from agcnn.files import OutputError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train.lock").write_text(f"{os.getpid()} {os.uname().nodename}")  # a live training holds the folder
+    with pytest.raises(OutputError, match=r"being trained by another agcnn train \(process \d+ on "):
+        train(_config(epochs=1), data_root, run, progress=False)
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    (run / "train.lock").write_text(f"{gone.pid} {os.uname().nodename}")  # left by a killed run: taken over
+    train(_config(epochs=1), data_root, run, progress=False)
+    assert (run / "last.pt").exists() and not (run / "train.lock").exists()
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "optimisation_step", interrupted)  # --no-resume, stopped in its first step
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(epochs=1), data_root, run, resume=False, progress=False)
+    # before: last.pt stayed, so the next plain run resumed the old run, with its log gone
+    assert not (run / "last.pt").exists() and not (run / "log.jsonl").exists() and not (run / "train.lock").exists()
+
+
 def test_train_config_rejects_bad_fields():
     with pytest.raises(ValueError, match="nll_on must be one of"):
         TrainConfig(nll_on="position")
@@ -238,6 +266,13 @@ def test_train_config_rejects_bad_fields():
     for bad in (-0.01, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="augment_noise is a σ in meters"):
             TrainConfig(augment_noise=bad)
+    with pytest.raises(ValueError, match="augment_scale scales the rotated scenes of augment: it needs augment on"):
+        TrainConfig(augment=False, augment_scale=2.0)  # before: recorded, never applied
+    with pytest.raises(ValueError, match="nll_on='positions' is for the probabilistic head"):
+        TrainConfig(model=ModelConfig(head="deterministic"), nll_on="positions")
+    for seed in (-1, 2**64 + 1):  # before: an overflow error after the data had loaded
+        with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\^63\)"):
+            TrainConfig(seed=seed)
 
 
 def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path):

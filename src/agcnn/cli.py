@@ -43,7 +43,10 @@ def _splits(value: str) -> list[str]:
     names = list(SPLITS) if value == "all" else value.split(",")
     unknown = [n for n in names if n not in SPLITS]
     if unknown:
-        raise argparse.ArgumentTypeError(f"unknown split(s) {unknown}; choose from {SPLITS} or 'all'")
+        raise argparse.ArgumentTypeError(
+            f"unknown split(s) {unknown}; choose from {SPLITS} or 'all' (the ETH/UCY protocol; a model trained on "
+            "another dataset has its test numbers from agcnn train in its final.pt, and agcnn experiment on-vehicle "
+            "--dataset scores on-vehicle data)")
     return names
 
 
@@ -190,6 +193,7 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
     from .files import OutputError, check_outputs
 
     torch.set_num_threads(args.threads)
+    data_loading.STRICT_FRAMES = args.strict_frames
     if args.in_place == (args.out is not None):
         raise ValueError("give --out DIR (new files) or --in-place (rewrite the checkpoints you trust)")
     root = resolve_data_root(args.data)
@@ -228,8 +232,12 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
             data[-1][phase] = scene_sets[key]
             found = scene_sets[key].fingerprint()
             if phase in recorded and recorded[phase] != found:  # other files, or a run on --limit-scenes
+                limited = recipe.get("limit_scenes") is not None
+                why = (f"it was trained with --limit-scenes {recipe['limit_scenes']} (a smoke test): the fits read "
+                       "whole splits" if limited else "fit it on its own data (the same files, and --strict-frames "
+                       "as it was trained)")
                 raise CheckpointError(f"{source}: trained on other {split} {phase} data than {root} holds "
-                                      f"(fingerprint {recorded[phase]}, the data {found}): fit it on its own data")
+                                      f"(fingerprint {recorded[phase]}, the data {found}): {why}")
     results = {}
     for source, out, (model, blob), own in zip(sources, outs, loaded, data, strict=True):
         record, line = fit(model, own.__getitem__, source, out)
@@ -318,6 +326,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     if args.alpha is not None and args.head != "deterministic":
         raise ValueError("--alpha weighs the deterministic head's L_cde; the probabilistic head is trained on its "
                          "NLL (use --head deterministic)")
+    if args.ship and args.ship_to:
+        raise ValueError("give --ship (the package's pretrained models) or --ship-to DIR, not both")
     root = resolve_data_root(args.data)
     ship = Path(args.ship_to) if args.ship_to else args.ship
     if ship:  # every split's install target, before the first split trains
@@ -612,6 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0, help="seed of the fit's sample of training pedestrians")
         p.add_argument("--json", help="write every fit and its validation numbers here")
         p.add_argument("--threads", type=POSITIVE_INT, default=1, help="PyTorch CPU threads")
+        p.add_argument("--strict-frames", action="store_true",
+                       help="cut windows at holes and uneven frame ids, as a model trained with --strict-frames was")
         p.set_defaults(func=func)
 
     p = sub.add_parser("download", help="fetch the public ETH/UCY splits (needs internet, or --archive)")

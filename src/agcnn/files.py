@@ -169,3 +169,38 @@ def overlaps(a: Path, b: Path) -> bool:
     """Whether one of the two folders equals or contains the other (after resolving links)."""
     a, b = a.resolve(), b.resolve()
     return a == b or a.is_relative_to(b) or b.is_relative_to(a)
+
+
+@contextmanager
+def run_lock(folder: Path) -> Iterator[None]:
+    """Hold ``folder/train.lock`` (this process's id and host) while a training writes the run folder: a second
+    training of the same folder is refused instead of resuming from, and overwriting, the files of the first. A lock
+    left by a process that no longer runs on this host is taken over."""
+    lock, mine = folder / "train.lock", f"{os.getpid()} {os.uname().nodename}"
+    try:
+        descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        owner = lock.read_text(errors="replace").split()
+        pid = int(owner[0]) if owner and owner[0].isdigit() else None
+        if pid is None or owner[1:] != [os.uname().nodename] or _alive(pid):
+            raise OutputError(f"{folder} is being trained by another agcnn train (process {' on '.join(owner)}, "
+                              f"{lock}): wait for it, or give this run another --out") from None
+        lock.unlink(missing_ok=True)  # its process is gone (killed): this run takes over (and may resume it)
+        descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    with os.fdopen(descriptor, "w") as handle:
+        handle.write(mine)
+    try:
+        yield
+    finally:
+        if lock.read_text(errors="replace") == mine:
+            lock.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True

@@ -76,6 +76,12 @@ def model_config(head: str, variant: str = "agcnn", **overrides) -> ModelConfig:
     return ModelConfig(head=head, **fields)
 
 
+def _say(line: str) -> None:
+    """Print ``line`` once: on rank 0 of a torchrun launch (every rank runs the same search)."""
+    if distributed.setup().is_main:
+        print(line)
+
+
 def search_alpha(
     root: Path, config: TrainConfig, alphas: list[float], epochs: int, out_dir: Path, resume: bool, label: str
 ) -> tuple[float, list[dict]]:
@@ -87,7 +93,7 @@ def search_alpha(
         best_path = train(trial, root, out_dir / f"alpha-{alpha:g}", resume=resume, label=f"{label} α={alpha:g}")
         val = read_checkpoint(best_path)["val"]
         trials.append({"alpha": alpha, "epochs": epochs, "val_ade": val["ade"], "val_fde": val["fde"]})
-        print(f"{label}: α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
+        _say(f"{label}: α={alpha:g}: val ADE/FDE {val['ade']:.3f}/{val['fde']:.3f}")
     best = min(trials, key=lambda t: t["val_ade"] + t["val_fde"])
     return best["alpha"], trials
 
@@ -141,7 +147,7 @@ def train_and_ship(
     alphas = alphas or [config.alpha]
     if head == "deterministic":
         if len(alphas) > 1:
-            print(f"{label}: searching α over {alphas} ({alpha_epochs} epochs each)")
+            _say(f"{label}: searching α over {alphas} ({alpha_epochs} epochs each)")
             alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, label)
         else:
             alpha = alphas[0]
@@ -225,6 +231,8 @@ def check_ship_target(path: Path) -> None:
         raise OutputError(f"{path} is a symbolic link; refusing to install a model through it")
     if path.is_dir():
         raise OutputError(f"{path} is a directory")
+    if path.parent.exists() and not path.parent.is_dir():  # before: found only after training, as [Errno 17]
+        raise OutputError(f"--ship-to {path.parent} is a file, not a folder")
     if path.exists():
         try:
             blob = read_checkpoint(path, verify=False)

@@ -7,6 +7,7 @@ import math
 import time
 import warnings
 from collections.abc import Iterator
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from .batching import (
 )
 from .checkpoint import read_checkpoint, save_atomic
 from .data import SceneSet, load_split
-from .files import write_text_atomic
+from .files import run_lock, write_text_atomic
 from .losses import (
     NonFiniteLossError,
     cde_loss,
@@ -72,6 +73,13 @@ class TrainConfig:
             raise ValueError(f"augment_scale must be at least 1 (factors in [1/s, s]), got {self.augment_scale}")
         if self.augment_noise is not None and not 0.0 <= self.augment_noise < math.inf:
             raise ValueError(f"augment_noise is a σ in meters, finite and at least 0, got {self.augment_noise}")
+        if self.augment_scale is not None and not self.augment:  # it would be recorded but never applied
+            raise ValueError("augment_scale scales the rotated scenes of augment: it needs augment on")
+        if self.nll_on != "steps" and self.model.head != "probabilistic":  # L_cde has no NLL
+            raise ValueError(f"nll_on={self.nll_on!r} is for the probabilistic head; the {self.model.head} head "
+                             "trains on L_cde")
+        if not 0 <= self.seed < 2**63:  # torch's generators take a 64-bit seed
+            raise ValueError(f"seed must be an integer in [0, 2^63), got {self.seed}")
 
     @property
     def learning_rate(self) -> float:
@@ -230,74 +238,76 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
     prepare_seconds = time.perf_counter() - prepare_start
 
-    torch.manual_seed(config.seed)
-    model = AttentionalGCNN(mc).to(context.device)
-    optimizer = make_optimizer(config, model)
-    generator = torch.Generator().manual_seed(config.seed)
-    start_epoch, best = 0, {"score": math.inf, "epoch": -1}
+    with run_lock(out_dir) if context.is_main else nullcontext():  # one training per run folder
+        torch.manual_seed(config.seed)
+        model = AttentionalGCNN(mc).to(context.device)
+        optimizer = make_optimizer(config, model)
+        generator = torch.Generator().manual_seed(config.seed)
+        start_epoch, best = 0, {"score": math.inf, "epoch": -1}
 
-    if resume and last_path.exists():
-        state = read_checkpoint(last_path)  # weights only: a planted last.pt cannot run code
-        written = TrainConfig.from_dict(state["train_config"])  # fields added since take their defaults
-        if written != config:
-            raise ValueError(f"{last_path} was written with another configuration ({_changes(written, config)}); "
-                             "use a new --out or --no-resume")
-        data = {"train": train_set.fingerprint(), "val": val_set.fingerprint()}
-        if state.get("data_fingerprint") != data:
-            raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
-                             f"now {data}); use a new --out or --no-resume")
-        if state.get("threads") not in (None, torch.get_num_threads()):
-            warnings.warn(f"{last_path} was trained on {state['threads']} thread(s) and continues on "
-                          f"{torch.get_num_threads()}: the result will differ in rounding from an uninterrupted run "
-                          f"(--threads {state['threads']} keeps it)", stacklevel=2)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"])
-        start_epoch, best = state["epoch"] + 1, state["best"]
-        if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
-            kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
-                    if _logged_epoch(line) < start_epoch]  # (or half-wrote that line)
-            write_text_atomic(log_path, "".join(f"{line}\n" for line in kept))
-    elif log_path.exists() and context.is_main:
-        log_path.unlink()
+        if resume and last_path.exists():
+            state = read_checkpoint(last_path)  # weights only: a planted last.pt cannot run code
+            written = TrainConfig.from_dict(state["train_config"])  # fields added since take their defaults
+            if written != config:
+                raise ValueError(f"{last_path} was written with another configuration ({_changes(written, config)}); "
+                                 "use a new --out or --no-resume")
+            data = {"train": train_set.fingerprint(), "val": val_set.fingerprint()}
+            if state.get("data_fingerprint") != data:
+                raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
+                                 f"now {data}); use a new --out or --no-resume")
+            if state.get("threads") not in (None, torch.get_num_threads()):
+                warnings.warn(f"{last_path} was trained on {state['threads']} thread(s) and continues on "
+                              f"{torch.get_num_threads()}: the result will differ in rounding from an uninterrupted run "
+                              f"(--threads {state['threads']} keeps it)", stacklevel=2)
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            generator.set_state(state["generator"])
+            start_epoch, best = state["epoch"] + 1, state["best"]
+            if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
+                kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
+                        if _logged_epoch(line) < start_epoch]  # (or half-wrote that line)
+                write_text_atomic(log_path, "".join(f"{line}\n" for line in kept))
+        elif context.is_main:  # a fresh start: an interrupted one must not leave the old run to be resumed
+            last_path.unlink(missing_ok=True)
+            log_path.unlink(missing_ok=True)
 
-    base = {
-        "train_config": config.to_dict(),
-        "model_config": mc.to_dict(),
-        "parameters": count_parameters(model),
-        "library_version": __version__,
-        "data_fingerprint": {"train": train_set.fingerprint(), "val": val_set.fingerprint()},
-        "prepare_seconds": prepare_seconds,
-        "threads": torch.get_num_threads(),  # the numbers depend on it: reproducible for a seed and thread count
-    }
-    network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
-    bar = tqdm(range(start_epoch, config.epochs), desc=label or f"{config.split}/{mc.head}",
-               disable=not (progress and context.is_main), initial=start_epoch, total=config.epochs)
-    for epoch in bar:
-        epoch_start = time.perf_counter()
-        model.train()
-        for group in optimizer.param_groups:
-            group["lr"] = epoch_learning_rate(config, epoch)
-        losses = []
-        for index, (batch, share) in enumerate(epoch_batches(train_data, config, generator, context)):
-            # DDP averages: weighting each rank's loss by its share × the ranks gives the global batch's gradient
-            loss = optimisation_step(network, model, optimizer, batch, config, share * context.world_size,
-                                     where=f"epoch {epoch}, batch {index}")
-            losses.append(loss.detach() * share)
-        train_loss = float(distributed.sum_over_ranks(torch.stack(losses), context).mean())
-        if not context.is_main:  # rank 0 alone validates and writes
-            continue
-        val = validation_score(model, val_batches, config.nll_on)
-        if val["score"] < best["score"]:
-            best = {"epoch": epoch, **val}
-            save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
-        record = {"epoch": epoch, "train_loss": train_loss,
-                  **{f"val_{k}": v for k, v in val.items()}, "best_epoch": best["epoch"],
-                  "seconds": time.perf_counter() - epoch_start, "threads": base["threads"]}
-        with open(log_path, "a", encoding="utf-8") as log:
-            log.write(json.dumps(record) + "\n")
-        save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                     "generator": generator.get_state(), "epoch": epoch, "best": best}, last_path)
-        bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
-    distributed.barrier(context)  # every rank sees the finished checkpoints
-    return best_path
+        base = {
+            "train_config": config.to_dict(),
+            "model_config": mc.to_dict(),
+            "parameters": count_parameters(model),
+            "library_version": __version__,
+            "data_fingerprint": {"train": train_set.fingerprint(), "val": val_set.fingerprint()},
+            "prepare_seconds": prepare_seconds,
+            "threads": torch.get_num_threads(),  # the numbers depend on it: reproducible for a seed and thread count
+        }
+        network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
+        bar = tqdm(range(start_epoch, config.epochs), desc=label or f"{config.split}/{mc.head}",
+                   disable=not (progress and context.is_main), initial=start_epoch, total=config.epochs)
+        for epoch in bar:
+            epoch_start = time.perf_counter()
+            model.train()
+            for group in optimizer.param_groups:
+                group["lr"] = epoch_learning_rate(config, epoch)
+            losses = []
+            for index, (batch, share) in enumerate(epoch_batches(train_data, config, generator, context)):
+                # DDP averages: weighting each rank's loss by its share × the ranks gives the global batch's gradient
+                loss = optimisation_step(network, model, optimizer, batch, config, share * context.world_size,
+                                         where=f"epoch {epoch}, batch {index}")
+                losses.append(loss.detach() * share)
+            train_loss = float(distributed.sum_over_ranks(torch.stack(losses), context).mean())
+            if not context.is_main:  # rank 0 alone validates and writes
+                continue
+            val = validation_score(model, val_batches, config.nll_on)
+            if val["score"] < best["score"]:
+                best = {"epoch": epoch, **val}
+                save_atomic({**base, "model": model.state_dict(), "epoch": epoch, "val": val}, best_path)
+            record = {"epoch": epoch, "train_loss": train_loss,
+                      **{f"val_{k}": v for k, v in val.items()}, "best_epoch": best["epoch"],
+                      "seconds": time.perf_counter() - epoch_start, "threads": base["threads"]}
+            with open(log_path, "a", encoding="utf-8") as log:
+                log.write(json.dumps(record) + "\n")
+            save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                         "generator": generator.get_state(), "epoch": epoch, "best": best}, last_path)
+            bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
+        distributed.barrier(context)  # every rank sees the finished checkpoints
+        return best_path
