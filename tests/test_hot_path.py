@@ -309,6 +309,8 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
                                    disabled_optimizers=["NchwcTransformer"])  # the README's snippet
     meta = session.get_modelmeta().custom_metadata_map
     assert float(meta["agcnn.time_step"]) == 0.4 and "design points (K, 1, 1, 2) float32" in meta["agcnn.interface"]
+    # every fixed size is a number in the file's shape information (the exporter had left samples' as names)
+    assert [o.shape for o in session.get_outputs()] == [["N", 12, 2], ["K", "N", 12, 2], [12, "N", 5], []]
     design = np.asarray(json.loads(meta["agcnn.model_config"])["sample_design"], np.float32)[:, None, None, :]
     histories = WALKERS + np.array([333_000.0, 6_250_000.0])  # UTM-sized: the file takes float64
     path, samples, raw, check = session.run(None, {"positions": histories, "normal": design})

@@ -163,6 +163,13 @@ def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step
                   "track first); positions must not have been rounded by float32 (agcnn's Predictor refuses "
                   "those, the file cannot tell)")
     proto = onnx.load(str(path))
+    # the fixed sizes of each output, where the exporter left a symbolic name a C++ caller cannot read as a size
+    fixed = {"path": {1: config.pred_len, 2: 2}, "samples": {2: config.pred_len, 3: 2}, "raw": {0: config.pred_len, 2: 5}}
+    for output in proto.graph.output:
+        for axis, size in fixed.get(output.name, {}).items():
+            dim = output.type.tensor_type.shape.dim[axis]
+            if not dim.HasField("dim_value"):
+                dim.dim_value = size
     props = {"agcnn.interface": interface, "agcnn.model_config": json.dumps(config.to_dict()),
              "agcnn.weights_sha256": weights_digest(model.state_dict())}
     if time_step is not None:
