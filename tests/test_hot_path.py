@@ -243,8 +243,8 @@ def test_an_onnx_file_of_another_model_is_refused(tmp_path):
 def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
     """Above ``SPARSE_ABOVE`` pedestrians the exported (dense) graph is not run: the forecast is the PyTorch
     backend's sparse one for the same numpy normals, and ONNX Runtime is not called; small scenes stay on ORT."""
+    from agcnn.benchmarks.scaling import crowd
     from agcnn.graph import SPARSE_ABOVE
-    from agcnn.scaling import crowd
 
     model = _model()
     onnx = Predictor(model, backend="onnx", time_step=0.4, seed=3)
@@ -259,7 +259,7 @@ def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
 
 
 def test_runtime_floor_times_both_runtimes_and_the_report_states_it():
-    from agcnn.benchmark import format_benchmark, runtime_floor
+    from agcnn.benchmarks.latency import format_benchmark, runtime_floor
 
     floor = runtime_floor(repeats=5)
     assert set(floor) == {"onnxruntime_one_node", "numpy_one_op"}
@@ -274,7 +274,7 @@ def test_runtime_floor_times_both_runtimes_and_the_report_states_it():
 def test_optimised_node_count_is_what_onnx_runtime_runs(tmp_path):
     import onnx
 
-    from agcnn.benchmark import optimised_nodes
+    from agcnn.benchmarks.latency import optimised_nodes
     from agcnn.export import export_onnx
 
     path = export_onnx(_model(ModelConfig(head="deterministic")), tmp_path / "model.onnx", 20)

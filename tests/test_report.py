@@ -192,7 +192,7 @@ def test_single_path_ablation_table_gives_the_change_and_applies_the_one_percent
 
 
 def test_allocator_comparison_pairs_the_rows_from_a_thousand_pedestrians_and_names_each_allocator():
-    from agcnn.scaling import format_allocator_comparison
+    from agcnn.benchmarks.scaling import format_allocator_comparison
 
     def study(ms: float, environment: dict) -> dict:
         rows = [{"graph": graph, "backend": backend, "pedestrians": n, "cpu_median_ms": ms * n / 1000,

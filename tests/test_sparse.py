@@ -138,8 +138,8 @@ def test_the_default_k_is_the_smallest_the_training_scenes_accept():
 
     from conftest import REPO
 
+    from agcnn.benchmarks.scaling import choose_neighbours
     from agcnn.graph import SPARSE_NEIGHBOURS
-    from agcnn.scaling import choose_neighbours
 
     change = {"neighbours": [4, 8, 16], "splits": {"a": {"4": {"mean_m": 2e-3}, "8": {"mean_m": 5e-4}, "16": {"mean_m": 0}},
                                                    "b": {"4": {"mean_m": 1e-4}, "8": {"mean_m": 1e-3}, "16": {"mean_m": 0}}}}

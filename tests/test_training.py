@@ -288,7 +288,7 @@ def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path)
 
 
 def test_step_flops_counts_a_convolution_forward_and_backward_by_hand():
-    from agcnn.benchmark import _step_flops
+    from agcnn.benchmarks.training import _step_flops
 
     conv = torch.nn.Conv2d(8, 12, (3, 3), padding=1)
     x = torch.randn(4, 8, 5, 7, requires_grad=True)
@@ -299,7 +299,7 @@ def test_step_flops_counts_a_convolution_forward_and_backward_by_hand():
 
 
 def test_training_arithmetic_counts_the_epoch_it_times(data_root):
-    from agcnn.benchmark import training_arithmetic
+    from agcnn.benchmarks.training import training_arithmetic
 
     result = training_arithmetic(data_root, "univ", epochs=1, repeats=2)
     scenes = load_split(data_root, "univ", "train")

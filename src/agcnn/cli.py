@@ -424,14 +424,14 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_benchmark(args: argparse.Namespace) -> None:
-    from .benchmark import format_benchmark, run_benchmark
+    from .benchmarks.latency import format_benchmark, run_benchmark
     from .checkpoint import load_checkpoint
 
     root = resolve_data_root(args.data)
     if args.training:
         _benchmark_training(Path(args.training), root)
         return
-    if args.scaling or args.sparse_accuracy:  # the large-crowd studies (scaling.py), each its own JSON
+    if args.scaling or args.sparse_accuracy:  # the large-crowd studies (benchmarks/scaling.py), each its own JSON
         _benchmark_scaling(args, root)
         return
     split = args.splits[0]
@@ -448,7 +448,7 @@ TRAINING_ARITHMETIC_SPLITS = ("zara1", "eth")  # the split the README times trai
 
 
 def _benchmark_training(path: Path, root: Path) -> None:
-    from .benchmark import format_training_arithmetic, training_arithmetic
+    from .benchmarks.training import format_training_arithmetic, training_arithmetic
 
     load = os.getloadavg()[0]  # 1-minute: other jobs on the machine
     # one thread (as the latency benchmarks), and the threads `agcnn train` uses by default (TORCH_THREADS)
@@ -461,8 +461,8 @@ def _benchmark_training(path: Path, root: Path) -> None:
 
 
 def _benchmark_scaling(args: argparse.Namespace, root: Path) -> None:
+    from .benchmarks.scaling import latency_vs_n, plot_latency, sparse_change
     from .checkpoint import DEFAULT_MODEL, load_checkpoint
-    from .scaling import latency_vs_n, plot_latency, sparse_change
 
     if args.sparse_accuracy:
         change = sparse_change(root, phase=args.sparse_phase)

@@ -51,7 +51,7 @@ SPARSE_KERNELS = ("npa", "npa-self")  # the kernels whose weights fall with dist
 _NO_EDGE = -1e9
 NORMALISATIONS = ("symmetric", "laplacian")
 # k of the default sparse graph: the smallest of 4, 8, 16, 32 whose mean μ-path change against the dense graph is
-# at most 1e-3 m on every split's training scenes (results/sparse_graph_train.json; scaling.choose_neighbours)
+# at most 1e-3 m on every split's training scenes (results/sparse_graph_train.json; benchmarks.scaling.choose_neighbours)
 SPARSE_NEIGHBOURS = 32
 SPARSE_ABOVE = 64  # the sparse graph is the default for scenes with more pedestrians than this
 _sparse_above: int | None = SPARSE_ABOVE  # what ``graph_neighbours`` applies (``sparse_threshold``)

@@ -641,8 +641,9 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
     protocol is not what its name says, is an error naming it and the section, and the README is left as it was."""
     if not results_dir.is_dir():
         raise ValueError(f"{results_dir} is not a folder of results (--results)")
-    from .benchmark import format_benchmark, format_training_arithmetic
-    from .scaling import format_allocator_comparison, format_scaling
+    from .benchmarks.latency import format_benchmark
+    from .benchmarks.scaling import format_allocator_comparison, format_scaling
+    from .benchmarks.training import format_training_arithmetic
 
     sections: list[tuple[str, list[str], Callable[..., str]]] = [  # (marker, result files, formatter of their contents)
         ("table1", ["eth_ucy.json"], format_table),

@@ -20,13 +20,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import DEFAULT_KIND, load_checkpoint
-from .data import SPLITS, batch_order, load_split, make_batch
-from .export import export_onnx
-from .forecast import point_forecast
-from .graph import SPARSE_ABOVE, SPARSE_NEIGHBOURS, build_graph, build_sparse_graph, sparse_threshold
-from .model import AttentionalGCNN
-from .predictor import Predictor
+from ..checkpoint import DEFAULT_KIND, load_checkpoint
+from ..data import SPLITS, batch_order, load_split, make_batch
+from ..export import export_onnx
+from ..forecast import point_forecast
+from ..graph import SPARSE_ABOVE, SPARSE_NEIGHBOURS, build_graph, build_sparse_graph, sparse_threshold
+from ..model import AttentionalGCNN
+from ..predictor import Predictor
 
 SIZES = (10, 30, 100, 300, 1000, 3000, 10000)
 DENSE_LIMIT = {"torch": 3000, "onnx": 1000}  # beyond these the dense N×N graph takes seconds and gigabytes

@@ -9,8 +9,6 @@ each in PyTorch eager (inference mode) and ONNX Runtime.
 The zara1 scenes and the streaming update are also timed interleaved with other work
 (``other_work`` between two calls, as on a vehicle computer, where the forecast's code and
 data have left the caches by its next call), beside the tight loop where they stay hot.
-
-``training_arithmetic`` measures what a training epoch computes and how fast this machine computes it.
 """
 
 from __future__ import annotations
@@ -26,25 +24,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
-from tqdm import tqdm
 
-from . import distributed
-from .batching import GraphBatch, PreparedScenes
-from .checkpoint import ETH_UCY_TIME_STEP
-from .data import SceneSet, batch_order, load_split, make_batch
-from .export import OnnxForecaster, export_network_onnx, export_onnx, open_session
-from .forecast import run_network, sample_forecast
-from .graph import build_graph
-from .model import AttentionalGCNN, count_parameters
-from .pipeline import model_config
-from .predictor import Predictor
-from .train import TrainConfig, epoch_batches, make_optimizer, optimisation_step
+from ..checkpoint import ETH_UCY_TIME_STEP
+from ..data import SceneSet, batch_order, make_batch
+from ..export import OnnxForecaster, export_network_onnx, export_onnx, open_session
+from ..forecast import run_network, sample_forecast
+from ..graph import build_graph
+from ..model import AttentionalGCNN, count_parameters
+from ..predictor import Predictor
 
 INTERLEAVE_BYTES = 64 << 20  # the buffer ``other_work`` sweeps: twice the 32 MiB last-level cache of the dev machine
 
 
-def _time(fn: Callable[[], object], repeats: int, warmup: int = 20) -> dict[str, float]:
+def time_call(fn: Callable[[], object], repeats: int, warmup: int = 20) -> dict[str, float]:
     for _ in range(warmup):
         fn()
     times = []
@@ -108,10 +100,10 @@ def latency_table(model: AttentionalGCNN, onnx_path: Path, sizes: tuple[int, ...
 
         feeds = {"nodes": nodes.numpy(), "adjacency": adjacency.numpy()}
         timings = {
-            ("model-only", "torch"): _time(torch_model_only, repeats),
-            ("model-only", "onnxruntime"): _time(functools.partial(network_session.session.run, None, feeds), repeats),
-            ("end-to-end", "torch"): _time(functools.partial(torch_predictor.predict, history), repeats),
-            ("end-to-end", "onnxruntime"): _time(functools.partial(onnx_predictor.predict, history), repeats),
+            ("model-only", "torch"): time_call(torch_model_only, repeats),
+            ("model-only", "onnxruntime"): time_call(functools.partial(network_session.session.run, None, feeds), repeats),
+            ("end-to-end", "torch"): time_call(functools.partial(torch_predictor.predict, history), repeats),
+            ("end-to-end", "onnxruntime"): time_call(functools.partial(onnx_predictor.predict, history), repeats),
         }
         for (path, backend), timing in timings.items():
             rows.append({"head": config.head, "pedestrians": count, "path": path, "backend": backend,
@@ -201,7 +193,7 @@ def runtime_floor(repeats: int = 300) -> dict:
     buffer = np.zeros(INTERLEAVE_BYTES // 8)
     out = {}
     for name, call in calls.items():
-        tight = _time(call, repeats)
+        tight = time_call(call, repeats)
         interleaved = [_seconds(call, buffer) for _ in range(repeats)]
         out[name] = {"median_ms": tight["median_ms"], "interleaved": _summary(interleaved)}
     return out
@@ -321,7 +313,7 @@ def format_benchmark(results: dict) -> str:
             lines.append(f"ONNX Runtime's default session (blocked NCHWc convolutions) against `Predictor`'s (NCHWc off), "
                          f"the same zara1 scenes in turn, medians: tight {default['median_ms']:.3f} against "
                          f"{ours['median_ms']:.3f} ms, interleaved {default['interleaved']['median_ms']:.3f} against "
-                         f"{ours['interleaved']['median_ms']:.3f} ms (`benchmark.layout_comparison`).")
+                         f"{ours['interleaved']['median_ms']:.3f} ms (`benchmarks.latency.layout_comparison`).")
         lines.append("")
     if "runtime_floor" in results:  # files written before it have none
         floor = results["runtime_floor"]
@@ -330,89 +322,10 @@ def format_benchmark(results: dict) -> str:
                      f"numbers) takes {ort_floor['median_ms']:.3f} ms in the tight loop and "
                      f"{ort_floor['interleaved']['median_ms']:.3f} ms interleaved; one NumPy operation "
                      f"{numpy_floor['median_ms']:.3f} and {numpy_floor['interleaved']['median_ms']:.3f} ms "
-                     f"(medians; `benchmark.runtime_floor`).")
+                     f"(medians; `benchmarks.latency.runtime_floor`).")
         lines.append("")
     lines.append(f"Peak resident memory of the benchmark process: {results['peak_rss_mib']:.0f} MiB.")
     if "load_average" in results:
         load = results["load_average"]
         lines.append(f"1-minute load average of the machine: {load['start']:.2f} at the start, {load['end']:.2f} at the end.")
     return "\n".join(lines)
-
-
-def _step_flops(step: Callable[[], object]) -> int:
-    """Floating-point operations of one call of ``step``, as torch's ``FlopCounterMode`` counts them: the
-    convolutions and matrix products, forward and backward (element-wise work is not counted)."""
-    counter = FlopCounterMode(display=False)
-    with counter:
-        step()
-    return int(counter.get_total_flops())
-
-
-def training_arithmetic(data_root: Path, split: str = "zara1", head: str = "probabilistic", variant: str = "agcnn",
-                        epochs: int = 5, repeats: int = 20, threads: int = 1) -> dict:
-    """What one training epoch of ``split`` computes and how fast this machine computes it, on ``threads`` threads.
-
-    The recipe's training steps (augmentation, graphs, forward, backward, clipping, optimizer; no validation or
-    checkpoints): the FLOPs of every step of one epoch, the padded share of its pedestrian slots, the median time
-    of ``epochs`` epochs, and the rate of the epoch's largest step repeated ``repeats`` times, where the fixed cost
-    of a step is spread over the most arithmetic: the rate this machine runs the arithmetic itself at. The epoch's
-    FLOPs at that rate are what any loop of the same arithmetic takes, however little it spends per step."""
-    torch.set_num_threads(threads)
-    config = TrainConfig(split=split, model=model_config(head, variant))
-    mc = config.model
-    data = PreparedScenes(load_split(data_root, split, "train", mc.obs_len, mc.pred_len, config.min_peds),
-                          mc.graph_kernel, mc.normalisation)
-    torch.manual_seed(config.seed)
-    model = AttentionalGCNN(mc).train()
-    optimizer = make_optimizer(config, model)
-    generator = torch.Generator().manual_seed(config.seed)
-    context = distributed.Context()  # one process
-
-    def step(batch: GraphBatch) -> torch.Tensor:
-        return optimisation_step(model, model, optimizer, batch, config)
-
-    batches = list(epoch_batches(data, config, generator, context))
-    flops = [_step_flops(functools.partial(step, batch)) for batch, _ in batches]
-    real = sum(int(batch.mask.sum()) for batch, _ in batches)
-    slots = sum(batch.mask.numel() for batch, _ in batches)
-    seconds = []
-    for _ in tqdm(range(epochs), desc=f"training epochs of {split}/{head}"):
-        start = time.perf_counter()
-        for batch, _ in epoch_batches(data, config, generator, context):
-            step(batch)
-        seconds.append(time.perf_counter() - start)
-    largest = int(np.argmax(flops))
-    largest_seconds = _time(functools.partial(step, batches[largest][0]), repeats, warmup=3)["median_ms"] / 1e3
-    epoch_flops, epoch_seconds = sum(flops), statistics.median(seconds)
-    peak_rate = flops[largest] / largest_seconds
-    return {
-        "split": split, "head": head, "variant": variant, "threads": threads, "parameters": count_parameters(model),
-        "scenes": len(data), "batches": len(batches), "batch_size": config.batch_size,
-        "real_slot_share": real / slots, "epoch_gflop": epoch_flops / 1e9, "epoch_seconds": epoch_seconds,
-        "epoch_seconds_runs": seconds, "achieved_gflops": epoch_flops / epoch_seconds / 1e9,
-        "largest_step": {"scenes": int(batches[largest][0].mask.shape[0]),
-                         "slots": int(batches[largest][0].mask.shape[1]), "gflop": flops[largest] / 1e9,
-                         "seconds": largest_seconds, "gflops": peak_rate / 1e9},
-        "arithmetic_seconds_per_epoch": epoch_flops / peak_rate,
-        "load_average": os.getloadavg()[0],
-    }
-
-
-def format_training_arithmetic(results: dict, epochs: int = 150) -> str:
-    """Markdown table: per run, the epoch's arithmetic, its time and rate, and ``epochs`` epochs at both rates."""
-    rows = [f"| training steps | threads | FLOP per epoch (convolutions and products, forward and backward) | "
-            "real share of the padded slots | training steps of one epoch | rate | largest step repeated | "
-            f"{epochs} epochs at the epoch's rate | {epochs} epochs at the largest step's rate |",
-            "|---|---|---|---|---|---|---|---|---|"]
-    for run in results["runs"]:
-        big = run["largest_step"]
-        rows.append(f"| `{run['split']}` {run['head']} ({run['variant']}, {run['batches']} batches of "
-                    f"{run['batch_size']}) | {run['threads']} | {run['epoch_gflop']:.2f} G | "
-                    f"{100 * run['real_slot_share']:.0f} % | "
-                    f"{1e3 * run['epoch_seconds']:.0f} ms | {run['achieved_gflops']:.1f} GFLOP/s | "
-                    f"{big['scenes']} scenes × {big['slots']} slots: {big['gflops']:.1f} GFLOP/s | "
-                    f"{epochs * run['epoch_seconds']:.0f} s | {epochs * run['arithmetic_seconds_per_epoch']:.0f} s |")
-    load = results["load_average"]
-    rows.append(f"\nPyTorch {results['torch']}; 1-minute load average of the machine: {load['start']:.2f} at the start, "
-                f"{load['end']:.2f} at the end.")
-    return "\n".join(rows)
