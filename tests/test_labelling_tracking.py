@@ -143,7 +143,7 @@ def test_fill_gaps_matches_the_grid_version_and_joins_tracker_ids_to_label_ids()
     rows = np.column_stack([frames[f] + 5, ids[t], positions[f, t]])[rng.permutation(len(f))]
     filled, interpolated, tracks = fill_gaps(rows, max_gap=3)
     expected = build_tracks(positions, seen, 3, first_frame=5)  # the dense frames × tracks grid of before
-    assert (interpolated, tracks) == expected[1:] and np.array_equal(filled, expected[0])
+    assert (interpolated, tracks) == (expected[1], len(expected[2])) and np.array_equal(filled, expected[0])
     label = label_track_ids(rows, 3, rows[:, 0], rows[:, 1])
     joined = {(int(a), int(b)) for a, b in zip(rows[:, 0], label, strict=True)}
     assert joined == {(int(a), int(b)) for a, b in filled[:, :2]} & joined and (label > 0).all()

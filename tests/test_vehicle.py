@@ -56,8 +56,8 @@ def test_interpolation_fills_only_short_gaps():
     visible = np.ones((frames, 1), dtype=bool)
     visible[3:5] = False  # gap of 2: filled
     visible[7:11] = False  # gap of 4: track breaks
-    rows, interpolated, tracks = build_tracks(positions, visible, max_gap=3)
-    assert tracks == 2 and interpolated == 2
+    rows, interpolated, owners = build_tracks(positions, visible, max_gap=3)
+    assert owners.tolist() == [0, 0] and interpolated == 2  # two tracks of the one pedestrian
     first = rows[rows[:, 1] == 1]
     assert first[:, 0].tolist() == [0, 1, 2, 3, 4, 5, 6]
     assert np.allclose(first[:, 2], np.arange(7))  # linear fill
@@ -192,6 +192,20 @@ def test_a_walk_that_crosses_a_cut_stays_in_the_phase_where_it_starts():
     phases = np.array([0, 0, 1, 1, 2, 1, 2, 2, 0])  # by time
     tracks = np.array([7, 7, 7, 8, 8, 9, 9, 3, 3])
     assert track_phases(phases, tracks).tolist() == [0, 0, -1, 1, -1, 1, -1, -1, 0]  # row order does not matter
+
+
+def test_both_views_split_a_walk_where_it_first_appears_however_often_the_vehicle_lost_it():
+    """The vehicle loses walker 5 (present from validation on) and finds it again after the test cut: its visible
+    rows were two tracks, and the second went to test while the first sat in validation. Walker 6 is first seen
+    by the vehicle in test but walks from validation: it must not be a test walk either."""
+    from agcnn.onvehicle import start_phases, track_phases
+
+    full_phases, full_walks = np.array([1, 1, 2, 2, 1, 2]), np.array([5, 5, 5, 5, 6, 6])
+    starts = start_phases(full_phases, full_walks)
+    assert [a.tolist() for a in starts] == [[5, 6], [1, 1]]
+    visible_phases, visible_walks = np.array([1, 2, 2, 2]), np.array([5, 5, 5, 6])  # walk 5 as two tracks, 6 late
+    assert track_phases(visible_phases, visible_walks).tolist() == [1, -1, -1, 2]  # alone, 6 would be a test walk
+    assert track_phases(visible_phases, visible_walks, starts).tolist() == [1, -1, -1, -1]
 
 
 def test_session_offsets_put_clips_one_after_another():

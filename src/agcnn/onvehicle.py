@@ -25,7 +25,7 @@ import numpy as np
 
 from .data import PHASES, DataError, read_trajectory_file
 from .files import OutputError, refuse_overlap
-from .vehicle import HIDDEN_REASONS, SensorConfig, citr_clip, resample, synthetic_platform, vehicle_view
+from .vehicle import HIDDEN_REASONS, SensorConfig, VehicleView, citr_clip, resample, synthetic_platform, vehicle_view
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
 
@@ -36,14 +36,24 @@ def phase_of(frames: np.ndarray, total: int) -> np.ndarray:
     return np.searchsorted(edges, frames, side="right")
 
 
-def track_phases(phases: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+def start_phases(phases: np.ndarray, walks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The walks of a time-ordered split (sorted ids) and the phase each one's first row is in."""
+    ids, walk = np.unique(walks, return_inverse=True)
+    first = np.full(len(ids), len(PHASES))
+    np.minimum.at(first, walk, phases)
+    return ids, first
+
+
+def track_phases(phases: np.ndarray, tracks: np.ndarray, starts: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> np.ndarray:
     """The phase of each row of a time-ordered split (``phases``, by ``phase_of``) as the phase where the row's
-    track starts, -1 (dropped) for the rows of a track past the cut it crossed: a walk that crosses from training
-    into validation, or from validation into test, stays in its first phase, so no walk is in two phases."""
-    _, track = np.unique(tracks, return_inverse=True)
-    first = np.full(int(track.max()) + 1 if len(track) else 0, len(PHASES))
-    np.minimum.at(first, track, phases)
-    return np.where(phases == first[track], phases, -1)
+    walk (``tracks``) starts, -1 (dropped) for the rows of a walk past the cut it crossed: a walk that crosses from
+    training into validation, or from validation into test, stays in its first phase, so no walk is in two phases.
+    ``starts`` (``start_phases`` of another view of the same walks, e.g. the full view's): where each walk starts
+    there, so two views of one recording split every walk alike."""
+    ids, first = start_phases(phases, tracks) if starts is None else starts
+    start = first[np.searchsorted(ids, tracks)]
+    return np.where(phases == start, phases, -1)
 
 
 def session_offsets(sessions: list[str], frames: list[int]) -> tuple[list[int], list[int]]:
@@ -72,10 +82,13 @@ def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
     return np.column_stack([frame, ped_ids[ped], positions[frame, ped]])
 
 
-def _write_clip(out: Path, name: str, clip: str, rows_visible: np.ndarray, rows_full: np.ndarray,
-                offset: int, total: int) -> None:
-    for rows, folder in ((rows_visible, name), (rows_full, f"{name}-full")):
-        phases = track_phases(phase_of(offset + rows[:, 0], total), rows[:, 1])
+def _write_clip(out: Path, name: str, clip: str, view: VehicleView, rows_full: np.ndarray, offset: int,
+                total: int) -> None:
+    """Both views of a clip, split by time: each walk (pedestrian) in the phase where it first appears in the
+    recording (the full view), in both datasets, however often the vehicle lost and found it."""
+    starts = start_phases(phase_of(offset + rows_full[:, 0], total), rows_full[:, 1])
+    for rows, walks, folder in ((view.rows, view.walks, name), (rows_full, rows_full[:, 1], f"{name}-full")):
+        phases = track_phases(phase_of(offset + rows[:, 0], total), walks, starts)
         for index, phase in enumerate(PHASES):
             part = rows[phases == index]
             if len(part):
@@ -166,7 +179,7 @@ def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -
     for index, (session, clip, ped_ids, positions, platform, kind) in enumerate(clips):
         view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
         # the full view carries the same sensor noise: the two datasets differ only in who is seen
-        _write_clip(out, name, clip, view.rows, _full_rows(view.noisy, ped_ids), offsets[index], totals[index])
+        _write_clip(out, name, clip, view, _full_rows(view.noisy, ped_ids), offsets[index], totals[index])
         frame, ped = np.nonzero(view.reason > 0)
         hidden_rows.extend(zip([clip] * len(frame), frame.tolist(), ped_ids[ped].tolist(),
                                [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))

@@ -58,6 +58,7 @@ class VehicleView:
     """Result of the sensor model on F frames and P pedestrians."""
 
     rows: np.ndarray  # (R, 4) frame, track_id, x, y: the on-vehicle tracks (world frame)
+    walks: np.ndarray  # (R,) the pedestrian id of each row's track (one walk may be several tracks)
     noisy: np.ndarray  # (F, P, 2) every pedestrian's position with the sensor noise, NaN where absent
     reason: np.ndarray  # (F, P) index into HIDDEN_REASONS, -1 where the pedestrian is not in the recording
     ped_ids: np.ndarray  # (P,)
@@ -177,24 +178,26 @@ def _crosses_body(sensor: np.ndarray, positions: np.ndarray, platform: Platform,
     return (t_enter < t_exit) & ~np.isnan(px) & outside
 
 
-def build_tracks(positions: np.ndarray, visible: np.ndarray, max_gap: int, first_frame: int = 0) -> tuple[np.ndarray, int, int]:
+def build_tracks(positions: np.ndarray, visible: np.ndarray, max_gap: int, first_frame: int = 0
+                 ) -> tuple[np.ndarray, int, np.ndarray]:
     """Split each pedestrian's visible frames into tracks, interpolating gaps of at most ``max_gap`` frames.
 
-    Returns rows (frame, track_id, x, y), the number of interpolated points and of tracks.
+    Returns rows (frame, track_id, x, y), the number of interpolated points, and each track's pedestrian (the
+    column of ``positions``; track k is ``owners[k - 1]``): a walk broken by a longer gap is several tracks.
     """
-    rows, interpolated, track_id = [], 0, 0
+    rows, interpolated, owners = [], 0, []
     for p in range(positions.shape[1]):
         seen = np.nonzero(visible[:, p])[0]
         if len(seen) == 0:
             continue
         breaks = np.nonzero(np.diff(seen) > max_gap + 1)[0]
         for segment in np.split(seen, breaks + 1):
-            track_id += 1
+            owners.append(p)
             frames = np.arange(segment[0], segment[-1] + 1)
             xy = np.stack([np.interp(frames, segment, positions[segment, p, a]) for a in range(2)], -1)
             interpolated += len(frames) - len(segment)
-            rows.append(np.column_stack([frames + first_frame, np.full(len(frames), track_id), xy]))
-    return (np.concatenate(rows) if rows else np.zeros((0, 4))), interpolated, track_id
+            rows.append(np.column_stack([frames + first_frame, np.full(len(frames), len(owners)), xy]))
+    return (np.concatenate(rows) if rows else np.zeros((0, 4))), interpolated, np.asarray(owners, dtype=np.int64)
 
 
 def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform, config: SensorConfig,
@@ -203,11 +206,12 @@ def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform,
     rng = np.random.default_rng(seed)
     reason = visibility(positions, platform, config, rng)
     noisy = positions + rng.normal(0.0, config.noise_std, positions.shape)
-    rows, interpolated, tracks = build_tracks(noisy, reason == 0, config.max_gap)
+    rows, interpolated, owners = build_tracks(noisy, reason == 0, config.max_gap)
     present = reason >= 0
     summary = {name: float((reason == i).sum() / max(present.sum(), 1)) for i, name in enumerate(HIDDEN_REASONS)}
-    return VehicleView(rows=rows, noisy=noisy, reason=reason, ped_ids=ped_ids, interpolated=interpolated,
-                       tracks=tracks, summary=summary)
+    walks = ped_ids[owners[rows[:, 1].astype(np.int64) - 1]] if len(rows) else np.zeros(0)
+    return VehicleView(rows=rows, walks=walks, noisy=noisy, reason=reason, ped_ids=ped_ids,
+                       interpolated=interpolated, tracks=len(owners), summary=summary)
 
 
 # --- CITR --------------------------------------------------------------------------------------
