@@ -187,6 +187,9 @@ def test_simulate_log_citr_clip(tmp_path):
     assert {int(r["time_ns"]) for r in rows} == set(clouds)
     assert boxes == len(_read_csv(out / "truth" / "detections.csv"))
     assert {r["source"] for r in _read_csv(out / "truth" / "detections.csv")} <= {"person", "poster", "clutter"}
+    # a person box names its pedestrian by ped_id, as pedestrians.csv does (before: the column index, one less)
+    people = {int(r["source_id"]) for r in _read_csv(out / "truth" / "detections.csv") if r["source"] == "person"}
+    assert people and people <= {int(r["ped_id"]) for r in rows if r["visible"] == "1"}
     checked, found_near, total = 0, 0, 0
     for row in rows:
         points, visible = int(row["lidar_points"]), row["visible"] == "1"

@@ -18,6 +18,7 @@ import math
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -83,16 +84,21 @@ def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
 
 
 def _write_clip(out: Path, name: str, clip: str, view: VehicleView, rows_full: np.ndarray, offset: int,
-                total: int) -> None:
+                total: int) -> dict[str, list[int]]:
     """Both views of a clip, split by time: each walk (pedestrian) in the phase where it first appears in the
-    recording (the full view), in both datasets, however often the vehicle lost and found it."""
+    recording (the full view), in both datasets, however often the vehicle lost and found it. Returns the rows
+    written per phase of each view."""
     starts = start_phases(phase_of(offset + rows_full[:, 0], total), rows_full[:, 1])
-    for rows, walks, folder in ((view.rows, view.walks, name), (rows_full, rows_full[:, 1], f"{name}-full")):
+    written = {}
+    for rows, walks, view_name, folder in ((view.rows, view.walks, "visible", name),
+                                           (rows_full, rows_full[:, 1], "full", f"{name}-full")):
         phases = track_phases(phase_of(offset + rows[:, 0], total), walks, starts)
+        written[view_name] = [int((phases == index).sum()) for index in range(len(PHASES))]
         for index, phase in enumerate(PHASES):
             part = rows[phases == index]
             if len(part):
                 _write_rows(out / folder / phase / f"{clip}.txt", part)
+    return written
 
 
 def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
@@ -179,7 +185,7 @@ def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -
     for index, (session, clip, ped_ids, positions, platform, kind) in enumerate(clips):
         view = vehicle_view(positions, ped_ids, platform, config, seed=seed + index)
         # the full view carries the same sensor noise: the two datasets differ only in who is seen
-        _write_clip(out, name, clip, view, _full_rows(view.noisy, ped_ids), offsets[index], totals[index])
+        phase_rows = _write_clip(out, name, clip, view, _full_rows(view.noisy, ped_ids), offsets[index], totals[index])
         frame, ped = np.nonzero(view.reason > 0)
         hidden_rows.extend(zip([clip] * len(frame), frame.tolist(), ped_ids[ped].tolist(),
                                [HIDDEN_REASONS[r] for r in view.reason[frame, ped]]))
@@ -187,11 +193,19 @@ def _build(out: Path, name: str, config: SensorConfig, clips: list, seed: int) -
         per_clip.append({"session": session, "clip": clip, "platform": kind, "frames": int(positions.shape[0]),
                          "phase_frames": np.bincount(phase_of(offsets[index] + np.arange(positions.shape[0]),
                                                                totals[index]), minlength=3).tolist(),
+                         "phase_rows": phase_rows,  # what was written: a walk counts in the part where it starts
                          "pedestrians": len(ped_ids), "tracks": view.tracks, "interpolated": view.interpolated})
         print(f"{clip}: {kind} platform, {len(ped_ids)} pedestrians → {view.tracks} tracks, "
               f"{view.summary['visible']:.0%} visible", flush=True)
     for folder in (name, f"{name}-full"):
         (out / folder).mkdir(parents=True, exist_ok=True)
+    sessions = {c["session"] for c in per_clip}
+    for session in sorted(sessions):  # a part no walk starts in: said, not silent (a session of one short clip)
+        rows = np.sum([c["phase_rows"]["visible"] for c in per_clip if c["session"] == session], axis=0)
+        empty = [phase for phase, count in zip(PHASES, rows, strict=True) if count == 0]
+        if empty:
+            warnings.warn(f"{name} session {session}: no visible walk starts in its {' or '.join(empty)} part, "
+                          f"so it adds nothing there", stacklevel=2)
     with open(out / name / "hidden.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["clip", "frame", "ped_id", "reason"])

@@ -105,7 +105,9 @@ class LogWriter:
         with open(truth / "detections.csv", "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(["time_ns", "camera", "cx", "cy", "w", "h", "score", "source", "source_id"])
-            writer.writerows(self.detections)
+            # a person's source_id is its ped_id, as in pedestrians.csv (the cameras count pedestrian columns)
+            writer.writerows([*row[:-1], int(scene.ped_ids[row[-1]]) if row[-2] == SOURCES[PERSON] else row[-1]]
+                             for row in self.detections)
         (truth / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
