@@ -472,3 +472,10 @@ def test_predict_keeps_large_ids_exact_names_the_pedestrians_it_drops_and_times_
     err = capsys.readouterr().err
     assert "the observed frames 0..130 are not evenly spaced (gaps 10, 10, 10, 10, 10, 40, 40)" in err
     assert json.loads((tmp_path / "uneven.json").read_text())["frames"][0] == 140
+
+    # 10 Hz Unix-time frames written to 0.1 s: evenly spaced, though float64 rounds their gaps at 1.7e9 s
+    unix = write_rows(tmp_path / "unix.txt", [(1_700_000_000 + 0.1 * f, p, 0.1 * f, float(p)) for f in range(20)
+                                               for p in (1, 2)])
+    assert main(["predict", "--input", str(unix), "--model", "onvehicle-probabilistic",
+                 "--start-frame", "1700000000", "--out", str(tmp_path / "unix")]) == 0
+    assert "not evenly spaced" not in capsys.readouterr().err

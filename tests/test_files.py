@@ -370,7 +370,9 @@ def test_ship_to_replaces_only_an_earlier_model(tmp_path, data_root, capsys):
     notes = tmp_path / "notes.txt"  # --ship-to naming a file: before, refused only after training, as [Errno 17]
     notes.write_text("not a folder")
     assert main([*argv[:-1], str(notes)]) == 2
-    assert f"--ship-to {notes} is a file, not a folder" in _error(capsys, "train")
+    assert f"--ship-to {notes}: {notes} is a file, not a folder" in _error(capsys, "train")
+    assert main([*argv[:-1], str(notes / "models")]) == 2  # a folder below a file: before, found after training
+    assert f"{notes} is a file, not a folder" in _error(capsys, "train")
     assert main([*argv, "--ship"]) == 2
     assert "give --ship (the package's pretrained models) or --ship-to DIR, not both" in _error(capsys, "train")
     assert not (tmp_path / "runs").exists() and notes.read_text() == "not a folder"

@@ -168,6 +168,13 @@ def test_modified_weights_or_a_missing_digest_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match=r"already records time_step 0\.1; upgrade-checkpoint only adds"):
         upgrade_checkpoint(path, time_step=0.4)  # before: silently replaced, and every forecast mistimed
     assert load_checkpoint(path)[1]["time_step"] == 0.1
+    fresh = tmp_path / "fresh.pt"  # lacks a time step: would take 0.4, but the other file is refused first
+    blob_fresh = read_checkpoint(path)
+    del blob_fresh["time_step"]
+    torch.save(blob_fresh, fresh)
+    before = fresh.read_bytes()
+    assert main(["upgrade-checkpoint", str(fresh), str(path), "--time-step", "0.4"]) == 2
+    assert fresh.read_bytes() == before  # every file is checked before the first is rewritten
     assert torch.equal(model.state_dict()["txpcnn.output.bias"], blob["model"]["txpcnn.output.bias"])
     with pytest.raises(CheckpointError, match="do not match"):  # upgrading never launders a tampered file
         tampered = read_checkpoint(path)

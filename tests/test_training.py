@@ -229,20 +229,21 @@ def _subset_scenes(data_root, count):
 
 
 def test_one_training_per_run_folder_and_a_fresh_start_forgets_the_old_run(tmp_path, data_root, monkeypatch):
+    import fcntl
     import os
-    import subprocess
 
     from agcnn import train as training
     from agcnn.files import OutputError
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "train.lock").write_text(f"{os.getpid()} {os.uname().nodename}")  # a live training holds the folder
-    with pytest.raises(OutputError, match=r"being trained by another agcnn train \(process \d+ on "):
-        train(_config(epochs=1), data_root, run, progress=False)
-    gone = subprocess.Popen(["true"])
-    gone.wait()
-    (run / "train.lock").write_text(f"{gone.pid} {os.uname().nodename}")  # left by a killed run: taken over
+    with open(run / "train.lock", "w") as held:  # a live training holds the folder's lock
+        held.write(f"4242 {os.uname().nodename}")
+        held.flush()
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(OutputError, match=r"being trained by another agcnn train \(process 4242 on "):
+            train(_config(epochs=1), data_root, run, progress=False)
+    (run / "train.lock").write_text("4242 elsewhere")  # left by a killed run, no lock held: taken over
     train(_config(epochs=1), data_root, run, progress=False)
     assert (run / "last.pt").exists() and not (run / "train.lock").exists()
 
@@ -313,3 +314,20 @@ def test_training_arithmetic_counts_the_epoch_it_times(data_root):
     assert 0 < largest["gflop"] < result["epoch_gflop"]
     assert largest["scenes"] * largest["slots"] == max(len(batch) * int(data.sizes[batch].max()) for batch in order)
     assert result["arithmetic_seconds_per_epoch"] == pytest.approx(result["epoch_gflop"] / largest["gflops"])
+
+
+def test_the_run_folder_stays_locked_through_the_fits_test_and_final_checkpoint(tmp_path, data_root, monkeypatch):
+    """Before, the lock ended with train(): a second run could delete the log while the first tested and wrote
+    final.pt (which then recorded 0 s of training)."""
+    from agcnn import pipeline
+
+    seen = []
+    original = pipeline.evaluate
+
+    def evaluate(*args, **kwargs):  # the test evaluation, after train() has returned
+        seen.append((tmp_path / "runs" / "zara1-probabilistic" / "train.lock").exists())
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "evaluate", evaluate)
+    final = pipeline.train_and_ship(data_root, "zara1", epochs=1, limit_scenes=32, out_dir=tmp_path / "runs")
+    assert seen == [True] and final.exists() and not (final.parent / "train.lock").exists()

@@ -205,6 +205,13 @@ def upgrade_checkpoint(path: str | os.PathLike, **metadata: Any) -> dict:
     validated and its weights must load; a digest already present must match.
     """
     path = Path(path)
+    save_atomic(upgraded(path, **metadata), path)
+    return read_checkpoint(path)
+
+
+def upgraded(path: Path, **metadata: Any) -> dict:
+    """What ``upgrade_checkpoint`` would write, with every check made and nothing written (so a command given
+    several files can check them all first)."""
     blob = read_checkpoint(path, verify=False)
     if DIGEST_KEY in blob:
         _check_digest(blob, path)
@@ -213,5 +220,4 @@ def upgrade_checkpoint(path: str | os.PathLike, **metadata: Any) -> dict:
     if changed:  # a recorded time step is the one the model was trained on: another one would mistime every forecast
         raise CheckpointError(f"{path}: already records " + ", ".join(f"{k} {blob[k]!r}" for k in changed)
                               + "; upgrade-checkpoint only adds what a file lacks (retrain for another rate)")
-    save_atomic({**blob, **metadata}, path)
-    return read_checkpoint(path)
+    return {**blob, **metadata}

@@ -3,6 +3,7 @@ file unless asked, and always atomically (a temporary file beside the target, re
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -173,34 +174,36 @@ def overlaps(a: Path, b: Path) -> bool:
 
 @contextmanager
 def run_lock(folder: Path) -> Iterator[None]:
-    """Hold ``folder/train.lock`` (this process's id and host) while a training writes the run folder: a second
-    training of the same folder is refused instead of resuming from, and overwriting, the files of the first. A lock
-    left by a process that no longer runs on this host is taken over."""
-    lock, mine = folder / "train.lock", f"{os.getpid()} {os.uname().nodename}"
-    try:
-        descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-        owner = lock.read_text(errors="replace").split()
-        pid = int(owner[0]) if owner and owner[0].isdigit() else None
-        if pid is None or owner[1:] != [os.uname().nodename] or _alive(pid):
-            raise OutputError(f"{folder} is being trained by another agcnn train (process {' on '.join(owner)}, "
+    """Hold ``folder/train.lock`` while a training writes the run folder: a second training of the same folder is
+    refused instead of resuming from, and overwriting, the files of the first. The lock is the kernel's (``flock``)
+    on that file, so it ends with its process, however that process ends: a killed run's folder can be resumed.
+    The file names the holder (process id and host) for the refusal's message, and is removed on release. The
+    folder is created if needed, and removed again if the run left it empty (it failed before writing anything)."""
+    lock, mine = folder / "train.lock", f"{os.getpid()} {os.uname().nodename}".encode()
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    while True:
+        descriptor = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(descriptor, 256).decode(errors="replace").strip() or "unknown"
+            os.close(descriptor)
+            raise OutputError(f"{folder} is being trained by another agcnn train (process {owner.replace(' ', ' on ')}, "
                               f"{lock}): wait for it, or give this run another --out") from None
-        lock.unlink(missing_ok=True)  # its process is gone (killed): this run takes over (and may resume it)
-        descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    with os.fdopen(descriptor, "w") as handle:
-        handle.write(mine)
+        try:
+            current = os.stat(lock).st_ino == os.fstat(descriptor).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            break
+        os.close(descriptor)  # its holder removed it between our open and our lock: lock the new one
     try:
+        os.ftruncate(descriptor, 0)
+        os.write(descriptor, mine)
         yield
     finally:
-        if lock.read_text(errors="replace") == mine:
-            lock.unlink()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: alive
-        return True
-    return True
+        lock.unlink(missing_ok=True)  # still holding it: a waiting process then locks a fresh file
+        os.close(descriptor)
+        if created and not any(folder.iterdir()):  # a run that failed before writing anything leaves no folder
+            folder.rmdir()

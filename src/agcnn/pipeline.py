@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from .evaluate import (
     network_forecaster,
     with_calibration,
 )
-from .files import OutputError, atomic_output
+from .files import OutputError, atomic_output, run_lock
 from .model import ModelConfig
 from .train import TrainConfig, train
 
@@ -143,77 +144,80 @@ def train_and_ship(
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale,
                          augment_noise=augment_noise, nll_on=nll_on,
                          min_peds=min_peds, **recipe)
-    search = None
-    alphas = alphas or [config.alpha]
-    if head == "deterministic":
-        if len(alphas) > 1:
-            _say(f"{label}: searching α over {alphas} ({alpha_epochs} epochs each)")
-            alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, label)
-        else:
-            alpha = alphas[0]
-        config = replace(config, alpha=alpha)
-    best_path = train(config, root, run_dir / "main", resume=resume, label=label)
-    if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
-        return best_path
-    model, blob = load_checkpoint(best_path)
-    runs = [run_dir / "main", *(run_dir / f"alpha-{t['alpha']:g}" for t in search or [])]  # this search's trials
-    train_seconds = _logged_seconds(runs) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
-    correlation_fit = None
-    if head == "probabilistic" and fit_correlation and model.config.uncertainty == "steps":
-        val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len, min_peds)
-        correlation, scores = fit_step_correlation(model, val_set)
-        correlation_fit = {"chosen": correlation, "val_position_nll": scores}
-        model = with_calibration(model, step_correlation=correlation)
-        print(f"{label}: step correlation {correlation:g} (validation position NLL "
-              f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
-    design_fit = tail_fit = None
-    if head == "probabilistic" and variant in DESIGN_VARIANTS + TAIL_VARIANTS:  # both fits read the training split
-        train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
-    if head == "probabilistic" and variant in DESIGN_VARIANTS:
-        design, fit = fit_sample_design(model, train_set)
-        model = with_calibration(model, sampler="design", sample_design=design)
-        design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
-        print(f"{label}: sampling design fitted on the training split (best of 20 per pedestrian ADE of its "
-              f"sample, quantized → fitted: {fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
-    if head == "probabilistic" and variant in TAIL_VARIANTS:
-        tail, fit = fit_position_tail(model, train_set)
-        model = with_calibration(model, position_tail=tail)
-        tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
-        print(f"{label}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
-              f"position NLL of its sample, Gaussian → tail: {fit['train_position_nll_before']:.3f} → "
-              f"{fit['train_position_nll_after']:.3f})")
-    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
-    test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
-    final = {
-        **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
-        "threads": blob.get("threads"),  # None: a run begun before checkpoints recorded it
-        "model_config": model.config.to_dict(),
-        "step_correlation_fit": correlation_fit,
-        "design_fit": design_fit,
-        "tail_fit": tail_fit,
-        "model": blob["model"],
-        "name": f"{split}-{name}",
-        # seconds per frame: what the streaming API resamples tracks onto
-        "time_step": ETH_UCY_TIME_STEP if time_step is None else time_step,
-        "seed": seed,
-        "data_fingerprint": {**blob["data_fingerprint"], "test": test_set.fingerprint()},
-        "alpha_search": search,
-        "test": test,
-        "train_seconds": train_seconds,
-    }
-    final_path = run_dir / "final.pt"
-    save_atomic(final, final_path)
-    summary = f"test ADE/FDE {test['ade']:.3f}/{test['fde']:.3f}"
-    if "bon_ped_ade" in test:
-        summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
-    print(f"{label}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
-          f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob.get('threads', '?')} thread(s) → {final_path}")
-    if shipped is not None:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
-        check_ship_target(shipped)
-        with atomic_output(shipped) as tmp:  # renamed into place: never half a file, never through a link
-            shutil.copyfile(final_path, tmp)
-        print(f"  installed as {shipped}")
-    return final_path
+    # one training of this run folder at a time, its fits, test and final.pt included (rank 0 alone writes)
+    with run_lock(run_dir) if distributed.setup().is_main else nullcontext():
+        search = None
+        alphas = alphas or [config.alpha]
+        if head == "deterministic":
+            if len(alphas) > 1:
+                _say(f"{label}: searching α over {alphas} ({alpha_epochs} epochs each)")
+                alpha, search = search_alpha(root, config, alphas, alpha_epochs, run_dir, resume, label)
+            else:
+                alpha = alphas[0]
+            config = replace(config, alpha=alpha)
+        best_path = train(config, root, run_dir / "main", resume=resume, label=label)
+        if not distributed.setup().is_main:  # under torchrun, rank 0 alone tests and ships
+            return best_path
+        model, blob = load_checkpoint(best_path)
+        runs = [run_dir / "main", *(run_dir / f"alpha-{t['alpha']:g}" for t in search or [])]  # this search's trials
+        train_seconds = _logged_seconds(runs) + blob["prepare_seconds"]  # every epoch, α trials and resumes included
+        correlation_fit = None
+        if head == "probabilistic" and fit_correlation and model.config.uncertainty == "steps":
+            val_set = load_split(root, split, "val", config.model.obs_len, config.model.pred_len, min_peds)
+            correlation, scores = fit_step_correlation(model, val_set)
+            correlation_fit = {"chosen": correlation, "val_position_nll": scores}
+            model = with_calibration(model, step_correlation=correlation)
+            print(f"{label}: step correlation {correlation:g} (validation position NLL "
+                  f"{scores['0']:.3f} independent → {scores[f'{correlation:g}']:.3f})")
+        design_fit = tail_fit = None
+        if head == "probabilistic" and variant in DESIGN_VARIANTS + TAIL_VARIANTS:  # both fits read the training split
+            train_set = load_split(root, split, "train", config.model.obs_len, config.model.pred_len, min_peds)
+        if head == "probabilistic" and variant in DESIGN_VARIANTS:
+            design, fit = fit_sample_design(model, train_set)
+            model = with_calibration(model, sampler="design", sample_design=design)
+            design_fit = {"fit": fit}  # as agcnn fit-design records it (that command adds validation before and after)
+            print(f"{label}: sampling design fitted on the training split (best of 20 per pedestrian ADE of its "
+                  f"sample, quantized → fitted: {fit['train_bon_ped_ade_before']:.3f} → {fit['train_bon_ped_ade_after']:.3f})")
+        if head == "probabilistic" and variant in TAIL_VARIANTS:
+            tail, fit = fit_position_tail(model, train_set)
+            model = with_calibration(model, position_tail=tail)
+            tail_fit = {"tail": list(tail), "fit": fit}  # as agcnn fit-tail records it (that command adds validation)
+            print(f"{label}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
+                  f"position NLL of its sample, Gaussian → tail: {fit['train_position_nll_before']:.3f} → "
+                  f"{fit['train_position_nll_after']:.3f})")
+        test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
+        test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
+        final = {
+            **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
+            "threads": blob.get("threads"),  # None: a run begun before checkpoints recorded it
+            "model_config": model.config.to_dict(),
+            "step_correlation_fit": correlation_fit,
+            "design_fit": design_fit,
+            "tail_fit": tail_fit,
+            "model": blob["model"],
+            "name": f"{split}-{name}",
+            # seconds per frame: what the streaming API resamples tracks onto
+            "time_step": ETH_UCY_TIME_STEP if time_step is None else time_step,
+            "seed": seed,
+            "data_fingerprint": {**blob["data_fingerprint"], "test": test_set.fingerprint()},
+            "alpha_search": search,
+            "test": test,
+            "train_seconds": train_seconds,
+        }
+        final_path = run_dir / "final.pt"
+        save_atomic(final, final_path)
+        summary = f"test ADE/FDE {test['ade']:.3f}/{test['fde']:.3f}"
+        if "bon_ped_ade" in test:
+            summary += f", best of 20 {test['bon_ped_ade']:.3f}/{test['bon_ped_fde']:.3f}"
+        print(f"{label}: best on validation after {blob['epoch'] + 1} of {config.epochs} epochs (checkpoint and "
+              f"log epoch {blob['epoch']}), {summary}, {train_seconds:.0f}s on {blob.get('threads', '?')} thread(s) "
+              f"→ {final_path}")
+        if shipped is not None:  # True: the package's shipped models; a folder: a set of models beside them (other seeds)
+            check_ship_target(shipped)
+            with atomic_output(shipped) as tmp:  # renamed into place: never half a file, never through a link
+                shutil.copyfile(final_path, tmp)
+            print(f"  installed as {shipped}")
+        return final_path
 
 
 def ship_target(ship: bool | Path, split: str, name: str) -> Path | None:
@@ -231,8 +235,9 @@ def check_ship_target(path: Path) -> None:
         raise OutputError(f"{path} is a symbolic link; refusing to install a model through it")
     if path.is_dir():
         raise OutputError(f"{path} is a directory")
-    if path.parent.exists() and not path.parent.is_dir():  # before: found only after training, as [Errno 17]
-        raise OutputError(f"--ship-to {path.parent} is a file, not a folder")
+    existing = next(folder for folder in path.parents if folder.exists())  # the nearest folder that exists
+    if not existing.is_dir():  # before: found only after training, as [Errno 17] or [Errno 20]
+        raise OutputError(f"--ship-to {path.parent}: {existing} is a file, not a folder")
     if path.exists():
         try:
             blob = read_checkpoint(path, verify=False)

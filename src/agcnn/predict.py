@@ -81,7 +81,9 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     observed_frames = frames[begin : begin + obs_len]
     gaps = np.diff(observed_frames)
     step = float(np.median(gaps)) if len(gaps) else 1.0  # the observed window's own step, not the file's
-    if len(gaps) and not np.allclose(gaps, step, rtol=1e-6, atol=0.0):
+    # rounding of the frame ids themselves is no gap: Unix-time frames at 1.7e9 s are 2.4e-7 s apart in float64
+    rounding = 8 * float(np.spacing(np.abs(observed_frames).max()))
+    if len(gaps) and not np.allclose(gaps, step, rtol=1e-6, atol=rounding):
         warnings.warn(FrameWarning(
             f"{source}: the observed frames {number_text(observed_frames[0])}..{number_text(observed_frames[-1])} are "
             f"not evenly spaced (gaps {', '.join(number_text(g) for g in gaps)}): the model reads them as equal "
