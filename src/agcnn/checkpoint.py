@@ -204,14 +204,20 @@ def upgrade_checkpoint(path: str | os.PathLike, **metadata: Any) -> dict:
     For files written before digests existed: the file is still read weights-only, its config is
     validated and its weights must load; a digest already present must match.
     """
-    path = Path(path)
-    save_atomic(upgraded(path, **metadata), path)
-    return read_checkpoint(path)
+    return upgrade_checkpoints([path], **metadata)[0]
 
 
-def upgraded(path: Path, **metadata: Any) -> dict:
-    """What ``upgrade_checkpoint`` would write, with every check made and nothing written (so a command given
-    several files can check them all first)."""
+def upgrade_checkpoints(paths: list[str | os.PathLike], **metadata: Any) -> list[dict]:
+    """``upgrade_checkpoint`` of several files, every one checked before the first is rewritten (a refusal
+    changes none); returns each file as read back."""
+    blobs = [_upgraded(Path(path), **metadata) for path in paths]
+    for path, blob in zip(paths, blobs, strict=True):
+        save_atomic(blob, Path(path))
+    return [read_checkpoint(Path(path)) for path in paths]
+
+
+def _upgraded(path: Path, **metadata: Any) -> dict:
+    """What ``upgrade_checkpoint`` writes for ``path``, every check made, nothing written."""
     blob = read_checkpoint(path, verify=False)
     if DIGEST_KEY in blob:
         _check_digest(blob, path)

@@ -175,13 +175,10 @@ def cmd_models(args: argparse.Namespace) -> None:
 
 
 def cmd_upgrade_checkpoint(args: argparse.Namespace) -> None:
-    from .checkpoint import DIGEST_KEY, upgrade_checkpoint, upgraded
+    from .checkpoint import DIGEST_KEY, upgrade_checkpoints
 
     extra = {} if args.time_step is None else {"time_step": args.time_step}
-    for path in args.paths:  # every file checked before the first is rewritten: a refusal changes none
-        upgraded(Path(path), **extra)
-    for path in args.paths:
-        blob = upgrade_checkpoint(Path(path), **extra)
+    for path, blob in zip(args.paths, upgrade_checkpoints(args.paths, **extra), strict=True):
         print(f"{path}: {DIGEST_KEY} {blob[DIGEST_KEY][:16]}…, time_step {_cell(blob.get('time_step'))}")
 
 

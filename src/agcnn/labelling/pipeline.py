@@ -301,7 +301,8 @@ class Labeller:
         frame = round((t - self.first_ns) * 1e-9 * self.config.rate_hz)
         if frame == self.last_frame:  # the later sweep's rows replace the earlier's when the tracks are filled
             self.counts["sweeps_sharing_a_frame"] += 1
-            self.first_shared_ns = self.first_shared_ns or t
+            if self.first_shared_ns is None:
+                self.first_shared_ns = t
         self.last_frame = frame
         points = self.points(cloud)
         sweep = self.candidates(t, points)
