@@ -354,3 +354,17 @@ def test_the_cli_names_three_uneven_files_and_counts_the_rest(tmp_path, monkeypa
     monkeypatch.setenv("WORLD_SIZE", "2")  # another rank of a launch: rank 0 prints the same warnings
     assert main(["info", "--data", str(tmp_path), "--splits", "zara1"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_unix_time_frame_ids_are_even_despite_float64_rounding(tmp_path, recwarn):
+    # 10 Hz frames written as Unix seconds: the text is even, the float64 gaps differ in their last bits (1e-7)
+    frames = [f"{1.7e9 + 0.1 * k:.1f}" for k in range(60)]
+    path = tmp_path / "unix.txt"
+    path.write_text("".join(f"{f}\t{p}\t{p + 0.05 * k:.3f}\t0.0\n" for k, f in enumerate(frames) for p in (1, 2)))
+    assert len(load_files([path], strict=True)) == len(load_files([path])) == 41  # every window kept
+    assert not [w for w in recwarn if "uneven" in str(w.message)]
+    holed = tmp_path / "unix_hole.txt"  # a real hole is still one
+    holed.write_text("".join(f"{f}\t{p}\t{p + 0.05 * k:.3f}\t0.0\n" for k, f in enumerate(frames) if k != 30
+                             for p in (1, 2)))
+    with pytest.warns(UserWarning, match=r"unix_hole.txt: uneven frame ids: 1 hole\(s\)"):
+        assert len(load_files([holed], strict=True)) == 11 + 10  # windows of 20 in frames 0-29 and in 31-59

@@ -149,14 +149,28 @@ class FrameWarning(UserWarning):
     """A file's frame ids are not evenly spaced: holes, jitter or a change of the frame step."""
 
 
+def id_rounding(frames: np.ndarray) -> float:
+    """How far two float64 gaps between frame ids (F,) may differ by the rounding of the ids alone: Unix-time
+    frame ids at 1.7e9 s lie 2.4e-7 s apart, so the gaps of evenly written 0.1 s steps differ by that."""
+    return 8 * float(np.spacing(np.abs(frames).max())) if len(frames) else 0.0
+
+
 def frame_steps(frames: np.ndarray) -> tuple[float, np.ndarray]:
-    """The nominal frame step (the most common gap between unique frame ids) and which gaps (F - 1,) equal it."""
+    """The nominal frame step (the most common gap between unique frame ids, its rounding aside) and which gaps
+    (F - 1,) equal it."""
     gaps = np.diff(frames)
     if not len(gaps):
         return 1.0, np.ones(0, dtype=bool)
-    values, counts = np.unique(gaps, return_counts=True)
-    nominal = float(values[counts.argmax()])
-    return nominal, np.isclose(gaps, nominal, rtol=1e-6, atol=0.0)
+    rounding = id_rounding(frames)
+    # each distinct gap counts the gaps within rounding of it: evenly written ids whose gaps differ in the last bits
+    # count as one step
+    ordered = np.sort(gaps)
+    values = np.unique(ordered)
+    tolerance = np.maximum(1e-6 * np.abs(values), rounding)
+    counts = np.searchsorted(ordered, values + tolerance, "right") - np.searchsorted(ordered, values - tolerance, "left")
+    mode = values[counts.argmax()]
+    nominal = float(np.median(gaps[np.isclose(gaps, mode, rtol=1e-6, atol=rounding)]))
+    return nominal, np.isclose(gaps, nominal, rtol=1e-6, atol=rounding)
 
 
 def frame_irregularities(frames: np.ndarray, limit: int = 3) -> list[str]:
@@ -167,7 +181,7 @@ def frame_irregularities(frames: np.ndarray, limit: int = 3) -> list[str]:
     ratio = gaps / nominal
     hole = ~regular & (ratio > 1.5) & np.isclose(ratio, np.round(ratio), rtol=0.0, atol=1e-3)
     odd = ~regular & ~hole
-    same_as_next = np.append(np.isclose(gaps[1:], gaps[:-1], rtol=1e-6, atol=0.0), False)
+    same_as_next = np.append(np.isclose(gaps[1:], gaps[:-1], rtol=1e-6, atol=id_rounding(frames)), False)
     run = odd & (same_as_next | np.insert(same_as_next[:-1], 0, False))  # part of a run of equal odd gaps
     notes = []
     for kind, where in (("hole", hole), ("jittered frame id", odd & ~run)):
