@@ -115,6 +115,12 @@ def test_float32_world_coordinates_are_refused_and_local_ones_taken():
     predictor.predict((walk + [20_000.0, 0.0]).astype(np.float32))  # 2 mm apart at 20 km: taken
     with pytest.raises(RoundedInputError, match="histories came as float32"):  # one float32 scene among float64 ones
         predictor.predict([walk[0] + UTM, (walk[0] + UTM).astype(np.float32)])
+    with pytest.raises(RoundedInputError, match="histories came as float32"):  # the same as torch tensors
+        predictor.predict([torch.from_numpy(walk[0] + UTM), torch.from_numpy(walk[0] + UTM).float()])
+    with pytest.raises(InputError, match="track 1: position must be two finite real numbers"):  # not 1.0, 0.0
+        predictor.update(0.0, {1: torch.tensor([True, False]), 2: (1.5, 2.5)})
+    with pytest.raises(RoundedInputError, match="came as float32"):  # one track a float32 tensor, 0.2 m off
+        predictor.update(0.0, {1: torch.tensor([500123.37, 5400321.71], dtype=torch.float32), 2: (500123.37, 5.4e6)})
     nested = walk[0].tolist()
     nested[3][0] = True  # numpy would read 1.0
     with pytest.raises(InputError, match="histories must hold real numbers, got a bool"):

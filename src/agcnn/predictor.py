@@ -100,8 +100,8 @@ def _check_rounding(value: np.ndarray, what: str) -> None:
 
 
 def _check_numbers(value: list | tuple, what: str) -> None:
-    """Refuse a bool, or a rounded narrow float, anywhere in nested tuples and lists: numpy would turn True into
-    1.0, and a float32 among float64 numbers into float64 without a trace. Python numbers pass in two C-level
+    """Refuse a bool, or a rounded narrow float, anywhere in nested tuples and lists (numpy arrays and torch tensors
+    among them): numpy would turn True into 1.0, and a float32 among float64 numbers into float64 without a trace. Python numbers pass in two C-level
     set builds (the usual frame of (x, y) tuples)."""
     containers = set(map(type, value))
     if containers <= PLAIN or (containers <= SEQUENCES and set(map(type, chain.from_iterable(value))) <= PLAIN):
@@ -114,8 +114,8 @@ def _check_numbers(value: list | tuple, what: str) -> None:
             raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
         if kind in SEQUENCES:
             _check_numbers(item, what)
-        elif kind is np.ndarray or isinstance(item, np.floating):
-            item = np.asarray(item)
+        elif kind is np.ndarray or isinstance(item, (np.floating, torch.Tensor)):
+            item = item.detach().cpu().numpy() if isinstance(item, torch.Tensor) else np.asarray(item)
             if item.dtype.kind == "b":
                 raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
             _check_rounding(item, what)
