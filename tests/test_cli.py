@@ -59,7 +59,7 @@ def test_train_evaluate_predict_end_to_end(tmp_path, data_root, capsys):
     capsys.readouterr()
     assert main(["predict", "--input", str(scene), "--start-frame", "0", "--model", str(final),
                  "--out", str(prefix)]) == 0
-    assert "not scored (lack the 12 following frames): pedestrian(s) 3" in capsys.readouterr().out
+    assert "not scored (not in all 12 forecast frames): pedestrian(s) 3" in capsys.readouterr().out
     summary = json.loads(prefix.with_suffix(".json").read_text())
     assert summary["ped_ids"] == [1.0, 2.0, 3.0] and len(summary["point"][0]) == 12
     assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["unscored_ped_ids"] == [3.0]
@@ -479,3 +479,27 @@ def test_predict_keeps_large_ids_exact_names_the_pedestrians_it_drops_and_times_
     assert main(["predict", "--input", str(unix), "--model", "onvehicle-probabilistic",
                  "--start-frame", "1700000000", "--out", str(tmp_path / "unix")]) == 0
     assert "not evenly spaced" not in capsys.readouterr().err
+
+
+def test_predict_scores_each_forecast_frame_against_that_frame_not_the_next_one(tmp_path, capsys):
+    # frame 100 is missing from the log: its truth is unknown, not frame 110's positions read one step early
+    rows = [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(21) for p in (1, 2) if f != 10]
+    scene = write_rows(tmp_path / "drop.txt", rows)
+    prefix = tmp_path / "drop"
+    assert main(["predict", "--input", str(scene), "--start-frame", "0", "--model", "zara1-deterministic",
+                 "--out", str(prefix)]) == 0
+    out, err = capsys.readouterr()
+    assert "drop.txt: the forecast frame(s) 100 are not in the file: their truth is unknown" in err
+    assert "not scored (not in all 12 forecast frames): pedestrian(s) 1, 2" in out
+    summary = json.loads(prefix.with_suffix(".json").read_text())
+    assert summary["frames"][:3] == [80.0, 90.0, 100.0]
+    assert summary["scored_ped_ids"] == [] and summary["unscored_ped_ids"] == [1.0, 2.0]
+    whole = write_rows(tmp_path / "whole.txt", [(10 * f, p, 0.4 * f, p + 0.01 * f) for f in range(21) for p in (1, 2)])
+    assert main(["predict", "--input", str(whole), "--start-frame", "0", "--model", "zara1-deterministic",
+                 "--out", str(tmp_path / "whole")]) == 0
+    summary = json.loads((tmp_path / "whole.json").read_text())
+    f = np.arange(8, 20)
+    truth = np.stack([np.stack([0.4 * f, p + 0.01 * f], 1) for p in (1, 2)])  # each frame's own row
+    errors = np.linalg.norm(np.asarray(summary["point"]) - truth, axis=-1)
+    assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["ade"] == pytest.approx(errors.mean())
+    capsys.readouterr()

@@ -91,15 +91,26 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     present = np.isfinite(window).all(axis=(0, 2))
     if not present.any():
         raise DataError(f"{source}: no pedestrian is present in all {obs_len} observed frames")
-    future = grid[begin + obs_len : begin + obs_len + pred_len][:, present]
-    truth = None if len(future) == 0 else np.full((pred_len, int(present.sum()), 2), np.nan)
-    if truth is not None:
-        truth[: len(future)] = future
-    last = frames[begin + obs_len - 1]
+    future_frames = frames[begin + obs_len - 1] + step * np.arange(1, pred_len + 1)
+    # the truth of each forecast frame is that frame's row, looked up by its id: a frame missing from the log (a
+    # dropped sensor frame) is no truth, not the next frame's positions read one step late
+    tolerance = max(rounding, 1e-6 * abs(step))
+    at = np.minimum(np.searchsorted(frames, future_frames - tolerance), len(frames) - 1)
+    found = np.abs(frames[at] - future_frames) <= tolerance
+    truth = None
+    if found.any():
+        truth = np.full((pred_len, int(present.sum()), 2), np.nan)
+        truth[found] = grid[at[found]][:, present]
+        absent = ~found & (future_frames <= frames[-1] + tolerance)
+        if absent.any():
+            warnings.warn(FrameWarning(
+                f"{source}: the forecast frame(s) {', '.join(number_text(f) for f in future_frames[absent][:3])}"
+                f"{' and more' if absent.sum() > 3 else ''} are not in the file: their truth is unknown, so no "
+                "pedestrian is scored there"), stacklevel=2)
     seen = np.isfinite(window).all(axis=2).any(axis=0)
     return Window(ped_ids=peds[present], observed=window[:, present].swapaxes(0, 1),
                   truth=None if truth is None else truth.swapaxes(0, 1),
-                  future_frames=last + step * np.arange(1, pred_len + 1), incomplete_ids=peds[seen & ~present])
+                  future_frames=future_frames, incomplete_ids=peds[seen & ~present])
 
 
 def output_paths(prefix: str) -> list[Path]:
@@ -158,10 +169,10 @@ def run_predict(args: argparse.Namespace) -> None:
     title = f"{args.model} on {Path(source).name}"
     notes = []
     if window.truth is None:
-        notes.append("no frames follow the observed window: nothing to score")
+        notes.append("no forecast frame is in the file: nothing to score")
     elif not scored.all():
         missing = ", ".join(number_text(p) for p in peds[~scored])
-        notes.append(f"not scored (lack the {pred_len} following frames): pedestrian(s) {missing}")
+        notes.append(f"not scored (not in all {pred_len} forecast frames): pedestrian(s) {missing}")
     if len(window.incomplete_ids):  # neither forecast nor anyone's neighbour: say so
         missing = ", ".join(number_text(p) for p in window.incomplete_ids)
         notes.append(f"not forecast (missing from some of the {obs_len} observed frames): pedestrian(s) {missing}")
