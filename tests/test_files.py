@@ -395,3 +395,21 @@ def test_a_replaced_file_keeps_its_permissions(tmp_path):
     finally:
         os.umask(mask)
     assert (tmp_path / "new.json").stat().st_mode & 0o777 == 0o644
+
+
+def test_the_run_lock_never_writes_through_a_link(tmp_path):
+    from agcnn.files import OutputError, run_lock
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("precious notes")
+    for name, make in (("soft", lambda lock: lock.symlink_to(notes)), ("hard", lambda lock: os.link(notes, lock))):
+        run = tmp_path / name
+        run.mkdir()
+        make(run / "train.lock")
+        with pytest.raises(OutputError, match=r"train.lock is (a symbolic link|not agcnn's lock file)"):
+            with run_lock(run):
+                pass
+        assert notes.read_text() == "precious notes"  # before: replaced by the locking process's id and host
+    with run_lock(tmp_path / "fresh"):  # the usual case: a plain file of its own, removed on release
+        assert (tmp_path / "fresh" / "train.lock").read_text().startswith(str(os.getpid()))
+    assert not (tmp_path / "fresh").exists()

@@ -193,6 +193,17 @@ def test_modified_weights_or_a_missing_digest_are_refused(tmp_path):
     ("position_scale", [1.0] * 11 + [math.inf], "position_scale"),
     ("position_scale", ["a"] * 12, "position_scale must be a list of numbers"),
     ("cholesky_jitter", 0.1, r"unknown field\(s\) \['cholesky_jitter'\]"),
+    # each of these had failed deep inside torch (TypeError), loaded as something else, or failed at the first forecast
+    ("obs_len", "8", "obs_len must be an integer from 2"),
+    ("obs_len", 8.0, "obs_len must be an integer"),
+    ("pred_len", True, "pred_len must be an integer"),
+    ("kernel_size", 4, "kernel_size must be odd"),
+    ("txp_layers", 10**12, "txp_layers must be an integer from 1 to 1000"),
+    ("dropout", "x", r"dropout must be a number in \[0, 1\)"),
+    ("velocity_prior", "no", "velocity_prior must be true or false"),
+    ("equivariant", 1, "equivariant must be true or false"),
+    ("graph_kernel", "bogus", "graph_kernel must be one of"),
+    ("normalisation", "bogus", "normalisation must be one of"),
 ])
 def test_a_bad_config_is_refused_naming_the_field(tmp_path, field, value, message):
     path = _saved(tmp_path, **{field: value})
@@ -281,3 +292,11 @@ def test_a_file_that_is_no_checkpoint_is_not_called_unsafe(tmp_path, capsys):
         assert main(["info", "--model", str(tmp_path / name)]) == 2
         line = _one_error_line(capsys, "info")
         assert f"{name}: not a readable checkpoint" in line and "run code" not in line
+
+
+def test_info_prints_metadata_lists_that_mix_dicts_and_numbers(tmp_path, capsys):
+    blob = read_checkpoint(PRETRAINED_DIR / f"{DEFAULT_MODEL}.pt")
+    save_atomic({**blob, "history": [{"epoch": 1}, 2], "runs": [{"seed": 0}, {"seed": 1}]}, tmp_path / "meta.pt")
+    assert main(["info", "--model", str(tmp_path / "meta.pt")]) == 0  # before: AttributeError: 'int' ... 'items'
+    out = capsys.readouterr().out
+    assert re.search(r"^history +\{'epoch': 1\} 2$", out, re.M) and re.search(r"^runs\[1\]\.seed +1$", out, re.M)

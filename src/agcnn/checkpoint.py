@@ -183,7 +183,7 @@ def _build(blob: dict, path: Path) -> AttentionalGCNN:
     try:
         model = AttentionalGCNN(config)
         model.load_state_dict(blob["model"])
-    except (RuntimeError, ValueError) as error:  # missing/unexpected keys, wrong shapes
+    except (RuntimeError, TypeError, ValueError) as error:  # missing/unexpected keys, wrong shapes
         first = str(error).strip().splitlines()
         raise CheckpointError(f"{path}: weights do not fit its model_config: "
                               f"{' '.join(line.strip() for line in first)[:400]}") from None

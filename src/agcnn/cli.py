@@ -111,7 +111,7 @@ def _flatten(meta: dict, prefix: str = "") -> list[tuple[str, str]]:
     for key, value in meta.items():
         if isinstance(value, dict) and value:
             rows.extend(_flatten(value, f"{prefix}{key}."))
-        elif isinstance(value, list) and value and isinstance(value[0], dict):
+        elif isinstance(value, list) and value and all(isinstance(item, dict) for item in value):
             rows.extend(row for i, item in enumerate(value) for row in _flatten(item, f"{prefix}{key}[{i}]."))
         else:
             rows.append((f"{prefix}{key}", _cell(value)))

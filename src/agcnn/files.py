@@ -3,6 +3,7 @@ file unless asked, and always atomically (a temporary file beside the target, re
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -183,7 +184,18 @@ def run_lock(folder: Path) -> Iterator[None]:
     created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     while True:
-        descriptor = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+        try:  # never through a link: the lock is truncated and written, which would overwrite the link's target
+            descriptor = os.open(lock, os.O_CREAT | os.O_RDWR | os.O_NOFOLLOW, 0o644)
+        except OSError as error:
+            if error.errno not in (errno.ELOOP, errno.EISDIR):
+                raise
+            raise OutputError(f"{lock} is a symbolic link or a folder, not agcnn's lock file: remove it, or give this "
+                              "run another --out") from None
+        status = os.fstat(descriptor)
+        if not stat.S_ISREG(status.st_mode) or status.st_nlink > 1:  # a hard link's other name is someone's file
+            os.close(descriptor)
+            raise OutputError(f"{lock} is not agcnn's lock file (not a regular file, or a hard link to another): "
+                              "remove it, or give this run another --out")
         try:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

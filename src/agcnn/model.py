@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from .gaussian import SAMPLERS
-from .graph import SparseAdjacency, aggregate, row_sums
+from .graph import KERNELS, NORMALISATIONS, SparseAdjacency, aggregate, row_sums
 
 Adjacency = torch.Tensor | SparseAdjacency  # dense (B, T, N, N) or sparse neighbour edges (graph.py)
 
@@ -33,6 +33,7 @@ LAYOUTS = ("transpose", "reference")
 FRAMES = ("world", "heading")
 UNCERTAINTIES = ("steps", "positions")
 VELOCITY_ESTIMATES = ("last", "lsq")
+INTEGER_LIMIT = 1000  # the largest step count or layer count a config may hold (a file's 10**12 would allocate)
 TAIL_SCALE_LIMIT = 1e3  # the widest heavy tail a config may hold (fitted ones are about 3)
 OUT_CHANNELS = 5  # μx, μy, log σx, log σy, atanh ρ; the deterministic head is trained on (μx, μy) alone
 
@@ -84,9 +85,21 @@ class ModelConfig:
     def __post_init__(self):
         for name, choices in (("head", HEADS), ("layout", LAYOUTS), ("frame", FRAMES),
                               ("velocity_estimate", VELOCITY_ESTIMATES), ("uncertainty", UNCERTAINTIES),
-                              ("sampler", SAMPLERS)):
+                              ("sampler", SAMPLERS), ("graph_kernel", KERNELS), ("normalisation", NORMALISATIONS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        # a checkpoint's config comes from a file: "8", 8.0 or True would fail deep inside torch, or read as true
+        for name, low in (("obs_len", 2), ("pred_len", 1), ("kernel_size", 1), ("txp_layers", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= INTEGER_LIMIT:
+                raise ValueError(f"{name} must be an integer from {low} to {INTEGER_LIMIT}, got {value!r}")
+        if self.kernel_size % 2 == 0:  # "same" padding needs an odd kernel
+            raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
+        for name in ("equivariant", "velocity_prior"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.dropout, bool) or not isinstance(self.dropout, (int, float)) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
         if self.speed_floor is not None and (self.frame != "heading" or not 0 < self.speed_floor < math.inf):
             raise ValueError(f"speed_floor needs frame 'heading' and a positive number, got {self.speed_floor!r}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < OUT_CHANNELS:
