@@ -101,8 +101,8 @@ def _check_rounding(value: np.ndarray, what: str) -> None:
 
 def _check_numbers(value: list | tuple, what: str) -> None:
     """Refuse a bool, or a rounded narrow float, anywhere in nested tuples and lists (numpy arrays and torch tensors
-    among them): numpy would turn True into 1.0, and a float32 among float64 numbers into float64 without a trace. Python numbers pass in two C-level
-    set builds (the usual frame of (x, y) tuples)."""
+    among them): numpy would turn True into 1.0, and a float32 among float64 numbers into float64 without a trace.
+    Python numbers pass in two C-level set builds (the usual frame of (x, y) tuples)."""
     containers = set(map(type, value))
     if containers <= PLAIN or (containers <= SEQUENCES and set(map(type, chain.from_iterable(value))) <= PLAIN):
         return
