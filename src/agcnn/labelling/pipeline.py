@@ -280,7 +280,11 @@ class Labeller:
         if len(predicted) == 0 or c.lidar_search <= 0:
             return np.zeros((0, 2)), None
         position, rotation = self.inputs.poses.at(np.array([t]))
-        local = rotation.inv().apply(np.column_stack([predicted, np.zeros(len(predicted))]) - position)[:, :2]
+        # the base_link ground points (x, y, 0) whose world (x, y) are the predicted ones, as ``centres`` maps them:
+        # world xy = p_xy + R[:2, :2] (x, y). Inverting the whole pose at a world height of 0 would let the vehicle's
+        # altitude leak into x and y through any pitch or roll (4.5 m at 300 m and 2°)
+        plane = rotation.as_matrix()[0][:2, :2]
+        local = np.linalg.solve(plane, (predicted - position[0, :2]).T).T
         near = ~used & (np.linalg.norm(points[:, None, :2] - local[None], axis=-1).min(1) < c.lidar_search)
         index = np.nonzero(near)[0]
         labels = cluster_labels(points[index, :2], c.cluster)
