@@ -383,3 +383,41 @@ def test_loss_warnings_name_what_lost_the_data():
     assert loss_warnings({**unused, "nan_points": 1000}, 3) == [  # no point at all: the boxes are not the cause
         "the 30 sweeps with a pose hold no finite point (1000 NaN returns): check the lidar topic and its "
         "PointCloud2 fields"]
+
+
+def test_both_label_rates_put_a_walk_in_the_phase_where_it_starts(tmp_path):
+    from agcnn.labelling.output import write_dataset
+
+    # frames 0-59: train is frames 0-35. A walk over 35-59 starts in train; its first 2.5 Hz row (frame 36) is in
+    # val, which had put the 2.5 Hz walk in val while the 10 Hz one is in train
+    walk = np.array([[f, 1, 0.1 * f, 0.0] for f in range(35, 60)])
+    other = np.array([[f, 2, 0.1 * f, 1.0] for f in range(40, 60)])  # starts in val at both rates
+    write_dataset(tmp_path, "labels", "log", np.vstack([walk, other]), frames=60)
+    def ids(folder):
+        path = tmp_path / folder / "log.txt"
+        return set(np.loadtxt(path, ndmin=2)[:, 1].tolist()) if path.exists() else set()
+    for name in ("labels", "labels-2.5hz"):
+        assert 1.0 not in ids(f"{name}/val") and 1.0 not in ids(f"{name}/test")  # only where it starts
+        assert 2.0 in ids(f"{name}/val") and 2.0 not in ids(f"{name}/train")
+    assert ids("labels/train") == {1.0}
+
+
+def test_the_vehicles_altitude_under_pitch_does_not_move_the_lidar_search(log, tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    pitch = Rotation.from_euler("y", 2.0, degrees=True)
+
+    def pitched(height):
+        def edit(topic, t, m):
+            if topic == "/odom":
+                p = m.pose.pose
+                q = Rotation.from_quat([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]) * pitch
+                p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = map(float, q.as_quat())
+                p.position.z += height
+            return m
+        return label_bag(rewrite(log, tmp_path / f"z{height}.bag", edit), progress=False)
+
+    ground, high = pitched(0.0), pitched(300.0)  # a GNSS altitude: before, the search circle moved by z sin(pitch)
+    assert ground.counts["lidar_only_clusters"] > 0
+    assert high.counts == ground.counts
+    assert np.abs(high.rows - ground.rows).max() < 1e-6

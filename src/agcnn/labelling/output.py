@@ -20,7 +20,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from .. import files
 from ..data import PHASES
-from ..onvehicle import phase_of, track_phases
+from ..onvehicle import phase_of, start_phases, track_phases
 from . import rosio
 from .pipeline import DETECTION_COLUMNS, REJECTION_COLUMNS, LabelResult
 from .world import subsample
@@ -48,6 +48,10 @@ def write_dataset(out: Path, name: str, log: str, rows: np.ndarray, phase: str |
     3/5 : 1/5 : 1/5, each track in the phase where it starts (``onvehicle.track_phases``). Returns the rows each
     phase got at the full rate."""
     written = {folder: 0 for folder in PHASES}
+    total = frames if frames is not None else int(rows[:, 0].max()) + 1 if len(rows) else 0
+    # where each walk starts at the full rate: every rate puts it in that phase (a subsampled walk's first row
+    # may lie past the cut its full-rate first row is before)
+    starts = start_phases(phase_of(rows[:, 0], total), rows[:, 1]) if phase is None and len(rows) else None
     for suffix, every in RATES.items():
         part = subsample(rows, every)
         if phase is not None:
@@ -56,8 +60,7 @@ def write_dataset(out: Path, name: str, log: str, rows: np.ndarray, phase: str |
             if every == 1:
                 written[phase] = len(part)
             continue
-        phases = track_phases(phase_of(part[:, 0], frames if frames is not None else int(rows[:, 0].max()) + 1),
-                              part[:, 1])
+        phases = track_phases(phase_of(part[:, 0], total), part[:, 1], starts)
         for index, folder in enumerate(PHASES):
             if (phases == index).any():
                 write_rows(out / f"{name}{suffix}" / folder / f"{log}.txt", part[phases == index])
