@@ -129,6 +129,30 @@ def test_camera_without_calibration_names_topic_and_time(log, tmp_path):
 
     fails(rewrite(log, tmp_path / "bag", edit), tmp_path, "/camera_1/camera_info", "not calibrated")
 
+    def nan(topic, t, m):  # before: "differs from the log's first camera_info", NaN being unequal to itself
+        if topic == "/camera_1/camera_info":
+            m.k = np.full(9, np.nan)
+        return m
+
+    fails(rewrite(log, tmp_path / "nan", nan), tmp_path, "/camera_1/camera_info", "not calibrated")
+
+
+def test_a_binned_or_cropped_camera_is_refused_not_projected_with_the_full_k(log, tmp_path):
+    def binned(topic, t, m):  # before: every box missed its lidar points, and nothing said why
+        if topic == "/camera_1/camera_info":
+            m.binning_x = m.binning_y = 2
+        return m
+
+    fails(rewrite(log, tmp_path / "binned", binned), tmp_path, "/camera_1/camera_info", "binning 2x2",
+          "not in the pixels of its k")
+
+    def cropped(topic, t, m):
+        if topic == "/camera_1/camera_info":
+            m.roi.x_offset, m.roi.width, m.roi.height = 100, 640, 480
+        return m
+
+    fails(rewrite(log, tmp_path / "cropped", cropped), tmp_path, "region of interest (100, 0, 640x480)")
+
 
 def test_lidar_time_going_backwards_names_topic_and_time(log, tmp_path):
     state = {"count": 0}

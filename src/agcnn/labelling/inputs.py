@@ -97,6 +97,7 @@ def read_inputs(reader: BagReader, topics: Topics, from_images: bool = False) ->
     lidar_frame = None
     for topic, time_ns, message in reader.messages([t for t in needed if t != topics.lidar]):
         if needed[topic] == CAMERA_INFO:
+            read_camera_info(message, f"{topic} at t={time_ns} ns")  # uncalibrated or unusable: said as such
             first = infos.setdefault(topic, (time_ns, message))[1]
             if _calibration(message) != _calibration(first):  # the boxes would be projected with the first one
                 raise BagError(f"{topic} at t={time_ns} ns: the calibration (k, d, size, distortion model or frame) "

@@ -205,6 +205,14 @@ def read_camera_info(message: Any, where: str = "") -> CameraModel:
                        f"[{FOCAL_RANGE[0]:g}, {FOCAL_RANGE[1]:g}]: k is not in pixels")
     if message.width <= 0 or message.height <= 0:
         raise BagError(f"{where}: image size {message.width}x{message.height}")
+    # k and the size describe the full-resolution sensor: binned or cropped images and their boxes are in other pixels
+    roi = message.roi
+    full = (roi.x_offset, roi.y_offset) == (0, 0) and (roi.width, roi.height) in ((0, 0), (message.width, message.height))
+    if message.binning_x > 1 or message.binning_y > 1 or not full:
+        raise BagError(f"{where}: binning {message.binning_x}x{message.binning_y}, region of interest "
+                       f"({roi.x_offset}, {roi.y_offset}, {roi.width}x{roi.height}): images and boxes of a binned or "
+                       "cropped camera are not in the pixels of its k; record the full-resolution camera_info and "
+                       "images, or rescale k")
     return CameraModel(k=k, d=d, width=int(message.width), height=int(message.height), frame_id=message.header.frame_id)
 
 
