@@ -187,7 +187,7 @@ def test_forecasts_are_the_scene_rows_built_on_reading():
 
 
 def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_still_work(tmp_path):
-    from agcnn.export import EndToEnd, OnnxForecaster, _export, export_onnx
+    from agcnn.export import EndToEnd, OnnxForecaster, _describe, _export, export_onnx
 
     model = _model(ModelConfig(step_correlation=0.5))
     normal = np.random.default_rng(0).standard_normal((20, 12, 3, 2)).astype(np.float32)
@@ -201,8 +201,9 @@ def test_the_graph_check_is_the_sum_of_every_number_and_old_files_without_it_sti
     assert not math.isfinite(session.run_checked(jump, normal)[1])
     axes = {"positions": {0: "N"}, "normal": {0: "K", 2: "N"}, "path": {0: "N"}, "samples": {0: "K", 1: "N"},
             "raw": {1: "N"}}  # a file exported before the check
-    old = _export(EndToEnd(model), (torch.from_numpy(WALKERS), torch.from_numpy(normal)), tmp_path / "old.onnx",
-                  ["positions", "normal"], ["path", "samples", "raw"], axes)
+    old = _describe(_export(EndToEnd(model), (torch.from_numpy(WALKERS), torch.from_numpy(normal)),
+                            tmp_path / "old.onnx", ["positions", "normal"], ["path", "samples", "raw"], axes),
+                    model, False, None)  # its metadata, as every file agcnn export wrote since has
     predictor = Predictor(model, backend="onnx", onnx_path=old)
     assert not predictor._onnx.checked and predictor.predict(WALKERS).samples.shape == (20, 3, 12, 2)
     with pytest.raises(InputError, match="non-finite"):
@@ -238,6 +239,47 @@ def test_an_onnx_file_of_another_model_is_refused(tmp_path):
     with pytest.raises(ValueError, match="exported from another model: its agcnn\\.model_config differs "
                                          "in step_correlation"):
         Predictor(other_config, backend="onnx", onnx_path=path)
+
+
+def test_an_onnx_file_whose_graph_is_not_the_models_is_refused(tmp_path):
+    """Metadata can be removed, or copied onto altered weights or a forged check (a reviewer's files: another
+    model's file without metadata gave a path 0.60 m off, a weight times 1.5 under the real metadata 0.57 m off, a
+    NaN weight with a constant check a NaN forecast; each was accepted)."""
+    import onnx
+    from onnx import numpy_helper
+
+    from agcnn.export import export_onnx
+
+    model = _model()
+    path = export_onnx(model, tmp_path / "model.onnx")
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    onnx.save(proto, str(tmp_path / "bare.onnx"))
+    with pytest.raises(ValueError, match=r"bare\.onnx lacks agcnn's metadata"):
+        Predictor(model, backend="onnx", onnx_path=tmp_path / "bare.onnx")
+
+    def altered(name, change):
+        proto = onnx.load(str(path))
+        largest = max(proto.graph.initializer, key=lambda t: numpy_helper.to_array(t).size)
+        largest.CopyFrom(numpy_helper.from_array(change(numpy_helper.to_array(largest).copy()), largest.name))
+        onnx.save(proto, str(tmp_path / name))
+        return tmp_path / name
+
+    with pytest.raises(ValueError, match=r"scaled.onnx does not compute this model's forecast: on a probe scene its "
+                                         r"path differs by"):
+        Predictor(model, backend="onnx", onnx_path=altered("scaled.onnx", lambda w: 1.5 * w))
+    with pytest.raises(ValueError, match=r"nan\.onnx does not compute this model's forecast"):
+        Predictor(model, backend="onnx", onnx_path=altered("nan.onnx", lambda w: np.where(
+            np.arange(w.size).reshape(w.shape) == 0, np.nan, w)))
+    forged = onnx.load(str(path))  # the model's own weights, its check replaced by a constant: always finite
+    for node in forged.graph.node:
+        node.output[:] = ["unused_check" if o == "check" else o for o in node.output]
+    forged.graph.node.append(onnx.helper.make_node("Constant", [], ["check"], value=onnx.helper.make_tensor(
+        "forged", onnx.TensorProto.DOUBLE, [], [0.0])))
+    onnx.save(forged, str(tmp_path / "forged.onnx"))
+    with pytest.raises(ValueError, match=r"forged\.onnx: its check output is finite for a non-finite input"):
+        Predictor(model, backend="onnx", onnx_path=tmp_path / "forged.onnx")
+    Predictor(model, backend="onnx", onnx_path=path).predict(WALKERS)  # its own file is taken
 
 
 def test_onnx_backend_switches_to_the_sparse_pytorch_graph_for_large_crowds():
@@ -297,7 +339,7 @@ def test_exporting_the_default_design_model_traces_without_warnings(tmp_path):
         export_onnx(model, tmp_path / "model.onnx", 20)
 
 
-def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp_path):
+def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp_path, capsys):
     import json
 
     import onnxruntime as ort
@@ -327,6 +369,13 @@ def test_the_exported_file_describes_itself_well_enough_to_run_without_agcnn(tmp
     default = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
     other_path, other_samples, _, _ = default.run(None, {"positions": histories, "normal": design})
     assert np.abs(other_path - want.point).max() < 1e-5 and np.abs(other_samples - want.samples).max() < 1e-5
+    # exported for another count than the design's points, the file reads standard normals, and says so (before: its
+    # config's design points were all it named, and fed to it they gave samples up to 86 m from Predictor's)
+    assert main(["export", "--format", "onnx", "--samples", "12", "--out", str(tmp_path / "twelve.onnx")]) == 0
+    assert "drawing 12 samples from the quantized design" in capsys.readouterr().err
+    twelve = ort.InferenceSession(str(tmp_path / "twelve.onnx"), providers=["CPUExecutionProvider"])
+    interface = twelve.get_modelmeta().custom_metadata_map["agcnn.interface"]
+    assert "standard normals (K, T_pred, N, 2)" in interface and "not agcnn.model_config's sample_design" in interface
 
 
 def test_predictor_sessions_run_without_the_nchwc_layout(tmp_path):
@@ -361,4 +410,5 @@ def test_a_quantized_export_says_how_predictor_draws_for_it(tmp_path):
 
     export_onnx(_model(HEADING), tmp_path / "model.onnx")
     meta = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"]).get_modelmeta()
-    assert "feeds this sampler 'quantized' the K k-means centres" in meta.custom_metadata_map["agcnn.interface"]
+    assert ("for this sampler 'quantized' agcnn's Predictor feeds it the K k-means centres"
+            in meta.custom_metadata_map["agcnn.interface"])

@@ -744,7 +744,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export a model's positions → trajectories path to ONNX")
     p.add_argument("--format", choices=["onnx"], default="onnx", help="file format")
     p.add_argument("--model", default=DEFAULT_MODEL, help="checkpoint file or shipped model name (see 'agcnn models')")
-    p.add_argument("--samples", type=POSITIVE_INT, default=20, help="example sample count (the file takes any)")
+    p.add_argument("--samples", type=POSITIVE_INT, default=20,
+                   help="example sample count (the file takes any; for a design model, a count other than its "
+                        "design's points gives a file that reads standard normals in the world frame, as its "
+                        "agcnn.interface says)")
     p.add_argument("--out", default="model.onnx", help="ONNX file to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.set_defaults(func=cmd_export)

@@ -145,11 +145,15 @@ def _describe(path: Path, model: AttentionalGCNN, heading_frame: bool, time_step
     if config.head == "deterministic":
         interface = "positions (N, T_obs, 2) float64 world positions -> path (N, T_pred, 2) float64, check"
     else:
+        quantized = ("agcnn's Predictor feeds it the K k-means centres of the 2-D standard normal, turned by one "
+                     "random angle per scene, as (K, 1, 1, 2)")
         draws = ("the scene's design points (K, 1, 1, 2) float32: agcnn.model_config's sample_design"
                  if heading_frame else "standard normals (K, T_pred, N, 2) float32, or a shape that broadcasts"
-                 + ("; agcnn's Predictor feeds this sampler 'quantized' the K k-means centres of the 2-D standard "
-                    "normal, turned by one random angle per scene, as (K, 1, 1, 2)" if config.sampler == "quantized"
-                    else ""))
+                 + {"quantized": f"; for this sampler 'quantized' {quantized}",
+                    # exported for another sample count than the fitted design's: its own points are not the draws
+                    "design": "; not agcnn.model_config's sample_design (this file was exported for another sample "
+                              f"count than the design's points, and reads its draws in the world frame): {quantized}",
+                    }.get(config.sampler, ""))
         what = ("each future position's Gaussian" if config.uncertainty == "positions" else
                 "each step displacement's Gaussian, the steps' noise correlated by step_correlation")
         interface = (f"positions (N, T_obs, 2) float64 world positions, normal = {draws} -> path (N, T_pred, 2) "

@@ -473,22 +473,25 @@ class Predictor:
         self._state = _Tracks()
 
     def _check_onnx_file(self, path: Path) -> None:
-        """Refuse an ONNX file exported from another model (its config or weights digest differ), or one that
-        reads its draws in another way than ``sampler`` gives them."""
+        """Refuse an ONNX file exported from another model (its config or weights digest differ, or it lacks them),
+        one that reads its draws in another way than ``sampler`` gives them, and one that does not compute this
+        model's forecast or flag a non-finite input (``_probe_onnx_file``)."""
         assert self._onnx is not None
-        written = self._onnx.metadata.get("agcnn.model_config")
-        if written is not None:  # as configs: a file written before a field existed has that field's default
-            ours = self.config.to_dict()
-            try:
-                theirs = ModelConfig(**json.loads(written)).to_dict()
-            except (TypeError, ValueError) as error:
-                raise ValueError(f"{path}: its agcnn.model_config is not a model config ({error})") from None
-            differ = sorted(k for k in ours if ours[k] != theirs[k])
-            if differ:
-                raise ValueError(f"{path} was exported from another model: its agcnn.model_config differs in "
-                                 f"{', '.join(differ[:6])}; export this model (agcnn export) or pass its own file")
-        digest = self._onnx.metadata.get("agcnn.weights_sha256")
-        if digest is not None and digest != weights_digest(self.model.state_dict()):
+        written, digest = self._onnx.metadata.get("agcnn.model_config"), self._onnx.metadata.get("agcnn.weights_sha256")
+        if written is None or digest is None:
+            raise ValueError(f"{path} lacks agcnn's metadata (agcnn.model_config, agcnn.weights_sha256): it was not "
+                             "written by agcnn export, or its metadata was removed; export this model (agcnn export) "
+                             "or pass its own file")
+        ours = self.config.to_dict()  # as configs: a file written before a field existed has that field's default
+        try:
+            theirs = ModelConfig(**json.loads(written)).to_dict()
+        except (TypeError, ValueError, RecursionError) as error:
+            raise ValueError(f"{path}: its agcnn.model_config is not a model config ({error})") from None
+        differ = sorted(k for k in ours if ours[k] != theirs[k])
+        if differ:
+            raise ValueError(f"{path} was exported from another model: its agcnn.model_config differs in "
+                             f"{', '.join(differ[:6])}; export this model (agcnn export) or pass its own file")
+        if digest != weights_digest(self.model.state_dict()):
             raise ValueError(f"{path} holds other weights than this model (agcnn.weights_sha256 differs): it was "
                              "exported from another checkpoint; export this one or pass its own file")
         if self.probabilistic and self._onnx.scene_design != (self.sampler == "design"):
@@ -498,6 +501,39 @@ class Predictor:
                              f"{'the design' if self.sampler == 'design' else 'other draws'}: export the file for "
                              f"this sampler (export_onnx(..., heading_frame={self.sampler == 'design'})) or use "
                              "the sampler it was exported for")
+        self._probe_onnx_file(path)
+
+    def _probe_onnx_file(self, path: Path) -> None:
+        """Run a file from disk and this model on one probe scene, and refuse the file unless its outputs are this
+        model's (within float32 rounding) and its ``check`` flags a non-finite input: metadata can be copied onto
+        altered weights or another graph, and ``predict`` trusts ``check`` to show a forecast finite."""
+        assert self._onnx is not None
+        steps = np.arange(self.config.obs_len, dtype=np.float64)[:, None]
+        probe = np.stack([[1.0, 2.0] + 0.4 * steps * [1.0, 0.1], [4.0, 1.0] + 0.3 * steps * [-0.2, 1.0],
+                          [6.0, 5.0] + 0.02 * steps * [1.0, 1.0]])  # three walkers, one nearly standing: (3, T_obs, 2)
+        normal = None
+        if self._onnx.scene_design and self._design is not None:  # the design sampler's file (checked above)
+            normal = self._design.astype(np.float32).reshape(-1, 1, 1, 2)
+        elif self.probabilistic:
+            normal = np.random.default_rng(0).standard_normal((self.num_samples, self.config.pred_len, 3, 2),
+                                                              dtype=np.float32)
+        outputs, check = self._onnx.run_checked(probe, normal)
+        with torch.inference_mode():
+            *expected, _ = self._end_to_end(torch.from_numpy(probe), None if normal is None else torch.from_numpy(normal))
+        for name, got, want in zip(("path", "samples", "raw"), outputs, expected):
+            want = want.numpy()
+            if got.shape != want.shape or not np.allclose(got, want, rtol=1e-4, atol=1e-3):
+                gap = float(np.max(np.abs(got - want))) if got.shape == want.shape else math.inf
+                raise ValueError(f"{path} does not compute this model's forecast: on a probe scene its {name} differs "
+                                 f"by {gap:.3g} (other weights or another graph under this model's metadata); "
+                                 "export this model (agcnn export) or pass its own file")
+        if check is not None:  # a file written before check existed has none: predict then tests every number
+            broken = probe.copy()
+            broken[0, 0, 0] = math.nan
+            flagged = self._onnx.run_checked(broken, normal)[1]
+            if flagged is not None and math.isfinite(flagged):
+                raise ValueError(f"{path}: its check output is finite for a non-finite input, so it cannot show a "
+                                 "forecast finite; export this model (agcnn export) or pass its own file")
 
     @classmethod
     def from_checkpoint(cls, name_or_path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> Predictor:
