@@ -222,7 +222,8 @@ def test_collect_without_patches_is_cluster_set_and_the_split_holds_out_the_last
     assert surface_offset(expected, rows, "x") == np.median(expected.along_error[person])
 
 
-def test_empty_cases_are_refused_naming_the_logs(tmp_path, capsys):
+def test_empty_cases_are_refused_naming_the_logs(tmp_path, capsys, monkeypatch):
+    from agcnn.labelling import experiment
     from agcnn.labelling.experiment import ClusterSet
     from agcnn.labelling.image_branch import first_held_out, surface_offset
 
@@ -230,6 +231,12 @@ def test_empty_cases_are_refused_naming_the_logs(tmp_path, capsys):
                          np.zeros(3, np.int64))
     with pytest.raises(ValueError, match=r"log_a, log_b: no pedestrian clusters to fit the surface offset on"):
         surface_offset(posters, np.arange(3), "log_a, log_b")  # was NaN, saved with only a warning
+    monkeypatch.setattr(experiment, "cluster_set", lambda logs, config, progress=True: posters)
+    with pytest.raises(ValueError, match="no pedestrian clusters to fit the surface offset on"):  # the 3D-only path
+        experiment.train_from_logs([tmp_path / "a", tmp_path / "b"], tmp_path / "nan.pt", LabelConfig(), epochs=1,
+                                   held_out=0.5, progress=False)
+    assert not (tmp_path / "nan.pt").exists()  # before: trained and saved with a NaN surface offset
+    monkeypatch.undo()
     logs = [tmp_path / "one", tmp_path / "two"]
     with pytest.raises(ValueError, match=r"holding out 0.2 of 2 logs \(.*one, .*two\) leaves 0 to score"):
         first_held_out(logs, 0.2)  # ceil(2 x 0.8) = 2: nothing would be scored

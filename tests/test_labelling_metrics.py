@@ -101,3 +101,17 @@ def test_classifier_shares_pool_counts_so_a_log_without_posters_does_not_make_th
     pooled = pool_classifier_rows([row(0, 0, 10, 9), row(4, 3, 6, 6)])["cnn"]  # before: the first log's NaN share
     assert pooled == {"poster_rejected": 0.75, "pedestrians_kept": 15 / 16, "posters": 4, "pedestrians": 16}
     assert pool_classifier_rows([row(0, 0, 0, 0)])["cnn"]["poster_rejected"] is None
+
+
+def test_a_track_where_nobody_is_counts_as_a_false_positive():
+    # pedestrian 1 in frames 0-3, then nobody; a phantom track (a poster) in frames 4-7 is 4 false positives, as
+    # the same phantom beside the pedestrian is (before: frames without truth were never visited, MOTA 1.0)
+    truth = Truth(np.array([[f * 1e8, 1, 0.1 * f, 0.0, 1] for f in range(4)], float), {})
+    walker = [[f, 1, 0.1 * f, 0.0] for f in range(4)]
+    after = tracking_metrics([accumulate(np.array(walker + [[f, 9, 10.0, 10.0] for f in range(4, 8)], float),
+                                         truth, RATE)], ["log"])
+    beside = tracking_metrics([accumulate(np.array(walker + [[f, 9, 10.0, 10.0] for f in range(4)], float),
+                                          truth, RATE)], ["log"])
+    for m in (after, beside):
+        assert m["num_false_positives"] == 4 and m["mota"] == pytest.approx(0.0) and m["precision"] == 0.5
+    assert after["hota"] == pytest.approx(beside["hota"])

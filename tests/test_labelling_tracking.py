@@ -154,3 +154,15 @@ def test_fill_gaps_matches_the_grid_version_and_joins_tracker_ids_to_label_ids()
 def test_pose_track_rejects_backwards_time():
     with pytest.raises(DataError, match=r"/odom.*backwards"):
         PoseTrack(np.array([0, 2, 1]), np.zeros((3, 3)), Rotation.identity(3))
+
+
+def test_embeddings_in_some_steps_only_keep_one_appearance_row_per_track():
+    for first, second in ((None, np.eye(2)), (np.eye(1), None)):  # before: IndexError a step later, either order
+        tracker = Tracker(TrackerConfig(n_init=1, appearance_weight=0.5))
+        tracker.step(0, 0.0, np.array([[0.0, 0.0]]), first)
+        tracker.step(1, 0.1, np.array([[0.0, 0.0], [5.0, 5.0]]), second)
+        width = 2 if first is None else 1
+        assert tracker.embedding is not None and tracker.embedding.shape == (2, width)
+        assert tracker.step(2, 0.2, np.array([[0.0, 0.0], [5.0, 5.0]]), np.ones((2, width))).tolist() == [1, 2]
+    # a track born without an embedding takes the direction of its first matched one
+    assert np.allclose(tracker.embedding[1] / np.linalg.norm(tracker.embedding[1]), [1.0])

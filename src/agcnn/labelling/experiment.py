@@ -68,7 +68,9 @@ def accumulate(rows: np.ndarray, truth: Truth, rate_hz: float) -> TrackedLog:
     frame_of = np.round(p[:, 0] * 1e-9 * rate_hz).astype(np.int64)
     hyp_frame = rows[:, 0].astype(np.int64)
     gt_ids, hyp_ids, similarities = [], [], []
-    for frame in np.unique(frame_of):  # evaluation only: one motmetrics update per frame
+    # every frame with a pedestrian or a track: a track where nobody is (a poster, after the last walker) is a false
+    # positive, which a loop over the truth's frames alone never saw
+    for frame in np.union1d(frame_of, hyp_frame):  # evaluation only: one motmetrics update per frame
         gt = p[frame_of == frame]
         hyp = rows[hyp_frame == frame]
         hidden = gt[gt[:, 4] == 0]
@@ -195,17 +197,18 @@ def train_from_logs(logs: list[Path], out: Path, config: LabelConfig, epochs: in
     the last ``held_out`` share of the logs is kept out of training and scored. Consecutive sweeps give
     nearly the same clusters, so at most ``max_clusters`` random ones train. Saves the file ``out``."""
     from .classifier import fit_geometric_rule, pedestrian_probability, save_classifier, train_classifier
+    from .image_branch import surface_offset
 
     data = cluster_set(logs, config, progress)
     first_held = int(np.ceil(len(logs) * (1 - held_out))) if len(logs) > 1 else len(logs)
     train, test = data.logs < first_held, data.logs >= first_held
     chosen = np.random.default_rng(seed).permutation(np.nonzero(train)[0])[:max_clusters]
     train = np.isin(np.arange(len(train)), chosen)
+    # refused before training: logs without a pedestrian cluster had given a NaN offset, saved in the file
+    offset = surface_offset(data, train, f"the training logs {[str(log) for log in logs[:first_held]][:3]}")
     model = train_classifier(data.voxels[torch.from_numpy(train)], torch.from_numpy(data.label[train]), epochs=epochs, seed=seed,
                              progress=progress)
     rule = fit_geometric_rule(data.shape[train], data.label[train])
-    along = data.along_error[train & (data.label == 1)]
-    offset = float(np.median(along[np.isfinite(along)]))
 
     def scores(keep: np.ndarray, label: np.ndarray) -> dict:
         return {"pedestrians_kept": float(keep[label == 1].mean()), "others_rejected": float((~keep[label == 0]).mean())}

@@ -146,10 +146,13 @@ class Tracker:
         self.hits = np.concatenate([self.hits, np.ones(count, dtype=np.int64)])
         self.misses = np.concatenate([self.misses, np.zeros(count, dtype=np.int64)])
         self.confirmed = np.concatenate([self.confirmed, np.full(count, self.config.n_init <= 1)])
+        # one appearance row per track once any track has one: a track born without an embedding (or before the
+        # first) gets a zero row, which its first matched embedding then sets (the cosine ignores the length)
+        if embeddings is None and self.embedding is not None:
+            embeddings = np.zeros((count, self.embedding.shape[1]))
         if embeddings is not None:
-            width = embeddings.shape[1]
-            self.embedding = np.concatenate([self.embedding if self.embedding is not None
-                                             else np.zeros((0, width)), embeddings])
+            before = self.embedding if self.embedding is not None else np.zeros((len(self.ids) - count, embeddings.shape[1]))
+            self.embedding = np.concatenate([before, embeddings])
         return ids
 
     def rows(self) -> np.ndarray:
