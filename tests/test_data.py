@@ -368,3 +368,28 @@ def test_unix_time_frame_ids_are_even_despite_float64_rounding(tmp_path, recwarn
                              for p in (1, 2)))
     with pytest.warns(UserWarning, match=r"unix_hole.txt: uneven frame ids: 1 hole\(s\)"):
         assert len(load_files([holed], strict=True)) == 11 + 10  # windows of 20 in frames 0-29 and in 31-59
+
+
+def test_citr_files_name_true_lines_take_excel_saves_and_refuse_repeats(tmp_path):
+    from agcnn.vehicle import SensorConfig, citr_clip, read_citr
+
+    path = tmp_path / "clip_traj_ped_filtered.csv"
+    path.write_text("id,frame,label,x_est,y_est\n1,101,ped,24.2,19.7\n\n\n1,102,ped,abc,19.7\n")
+    with pytest.raises(DataError, match=r"clip_traj_ped_filtered\.csv:5: not a number"):  # before: :3 (blanks skipped)
+        read_citr(path, ("id", "frame", "x_est", "y_est"))
+    path.write_bytes(b"\xef\xbb\xbfid, frame, label, x_est, y_est\n1,101,ped,24.2,19.7\n")  # Excel: BOM, spaces
+    rows, lines = read_citr(path, ("id", "frame", "x_est", "y_est"))
+    assert rows.tolist() == [[1.0, 101.0, 24.2, 19.7]] and lines.tolist() == [2]
+    path.write_bytes(b"id,frame,label,x_est,y_est\n1,101,caf\xe9,24.2,19.7\n")
+    with pytest.raises(DataError, match=r"clip_traj_ped_filtered\.csv: not UTF-8 text \(byte 0xe9"):
+        read_citr(path, ("id", "frame", "x_est", "y_est"))
+    walk = "".join(f"1,{f},ped,{0.05 * (f - 100):.2f},0.0\n" for f in range(100, 140))
+    path.write_text("id,frame,label,x_est,y_est\n" + walk + "1,110,ped,50.0,0.0\n")  # before: a 6 m spike, silently
+    with pytest.raises(DataError, match=r"clip_traj_ped_filtered\.csv:42: pedestrian and frame 1 110 again "
+                                        r"\(first at line 12\)"):
+        citr_clip(path, SensorConfig())
+    cart = tmp_path / "clip_traj_veh_filtered.csv"
+    path.write_text("id,frame,label,x_est,y_est\n" + walk)
+    cart.write_text("frame,x_est,y_est,psi_est\n100,0,0,0\n\n101,0.1,0,0\n100,0.2,0,0\n")
+    with pytest.raises(DataError, match=r"clip_traj_veh_filtered\.csv:5: frame 100 again \(first at line 2\)"):
+        citr_clip(path, SensorConfig())

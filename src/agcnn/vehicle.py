@@ -219,25 +219,43 @@ def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform,
 CITR_FPS = 29.97
 
 
-def read_citr(path: str | os.PathLike, columns: tuple[str, ...]) -> np.ndarray:
-    """Numeric columns of a CITR csv (``id,frame,label,x_est,...``), with errors naming file and line."""
-    with open(path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in columns if c not in (reader.fieldnames or [])]
-        if missing:
-            raise DataError(f"{path}: missing column(s) {missing}")
-        rows = []
-        for lineno, record in enumerate(reader, start=2):
-            try:
-                values = [parse_number(record[c]) for c in columns]
-            except (AttributeError, ValueError):  # a short row's missing fields are None
-                raise DataError(f"{path}:{lineno}: not a number in {record}") from None
-            if not all(math.isfinite(v) for v in values):
-                raise DataError(f"{path}:{lineno}: non-finite value")
-            rows.append(values)
+def read_citr(path: str | os.PathLike, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Numeric columns of a CITR csv (``id,frame,label,x_est,...``) and the file line (R,) of each row, with errors
+    naming file and line. A UTF-8 byte-order mark (an Excel save) and spaces around the header's names are taken."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as handle:
+            reader = csv.DictReader(handle)
+            names = [name.strip() for name in reader.fieldnames or []]
+            missing = [c for c in columns if c not in names]
+            if missing:
+                raise DataError(f"{path}: missing column(s) {missing} (the header names {names})")
+            reader.fieldnames = names
+            rows, lines = [], []
+            for record in reader:  # blank lines are skipped: line_num is the record's own line
+                try:
+                    values = [parse_number(record[c]) for c in columns]
+                except (AttributeError, ValueError):  # a short row's missing fields are None
+                    raise DataError(f"{path}:{reader.line_num}: not a number in {record}") from None
+                if not all(math.isfinite(v) for v in values):
+                    raise DataError(f"{path}:{reader.line_num}: non-finite value")
+                rows.append(values)
+                lines.append(reader.line_num)
+    except UnicodeDecodeError as error:
+        raise DataError(f"{path}: not UTF-8 text (byte 0x{error.object[error.start]:02x} at offset {error.start})") from None
     if not rows:
         raise DataError(f"{path}: no rows")
-    return np.asarray(rows)
+    return np.asarray(rows), np.asarray(lines)
+
+
+def _refuse_repeats(path: Path, keys: np.ndarray, lines: np.ndarray, what: str) -> np.ndarray:
+    """The row order sorting ``keys`` (R, K) (the last column fastest); a DataError naming both lines of a repeat."""
+    order = np.lexsort(keys.T[::-1])
+    repeated = np.flatnonzero((np.diff(keys[order], axis=0) == 0).all(axis=1))
+    if len(repeated):
+        first, again = order[repeated[0]], order[repeated[0] + 1]
+        raise DataError(f"{path}:{lines[again]}: {what} {' '.join(f'{v:g}' for v in keys[again])} again "
+                        f"(first at line {lines[first]})")
+    return order
 
 
 def synthetic_platform(positions: np.ndarray, speed: float = 2.0, rate_hz: float = 10.0) -> Platform:
@@ -258,19 +276,16 @@ def synthetic_platform(positions: np.ndarray, speed: float = 2.0, rate_hz: float
 
 def citr_clip(ped_csv: Path, config: SensorConfig) -> tuple[np.ndarray, np.ndarray, Platform, str]:
     """Resampled pedestrians (ped_ids, (F, P, 2)) and the platform: the golf cart where the clip has one."""
-    peds = read_citr(ped_csv, ("id", "frame", "x_est", "y_est"))
+    peds, lines = read_citr(ped_csv, ("id", "frame", "x_est", "y_est"))
+    _refuse_repeats(ped_csv, peds[:, :2], lines, "pedestrian and frame")  # two positions at one time: a spike
     ped_ids, positions, grid = resample(peds[:, 1] / CITR_FPS, peds[:, 0], peds[:, 2:4], config.rate_hz,
                                         1 / CITR_FPS, str(ped_csv))
     vehicle_csv = ped_csv.with_name(ped_csv.name.replace("_traj_ped_filtered", "_traj_veh_filtered"))
     if not vehicle_csv.exists():
-        return ped_ids, positions, synthetic_platform(positions), "synthetic"
-    veh = read_citr(vehicle_csv, ("frame", "x_est", "y_est", "psi_est"))
-    order = np.argsort(veh[:, 0], kind="stable")  # the interpolation and the heading's unwrapping need time order
-    repeated = np.flatnonzero(np.diff(veh[order, 0]) == 0)
-    if len(repeated):
-        line = int(order[repeated[0] + 1]) + 2  # the header is line 1
-        raise DataError(f"{vehicle_csv}:{line}: frame {veh[order[repeated[0]], 0]:g} again (one cart pose per frame)")
-    veh = veh[order]
+        return ped_ids, positions, synthetic_platform(positions, rate_hz=config.rate_hz), "synthetic"
+    veh, lines = read_citr(vehicle_csv, ("frame", "x_est", "y_est", "psi_est"))
+    # one cart pose per frame, in time order (the interpolation and the heading's unwrapping need it)
+    veh = veh[_refuse_repeats(vehicle_csv, veh[:, :1], lines, "frame")]
     t = veh[:, 0] / CITR_FPS
     heading = np.unwrap(veh[:, 3])
     # outside the cart's recorded span it holds its first / last pose (np.interp clamps)
