@@ -213,3 +213,22 @@ def test_session_offsets_put_clips_one_after_another():
 
     offsets, totals = session_offsets(["a", "a", "b", "a"], [10, 5, 7, 5])
     assert offsets == [0, 10, 0, 15] and totals == [20, 20, 7, 20]
+
+
+def test_the_full_view_gives_each_unbroken_stretch_of_a_walk_its_own_track(tmp_path):
+    """A walk with a hole in its annotation, alone in its file at the hole: under one id, the loader's windows had
+    stepped across the hole (2.5 m in one "0.1 s" step)."""
+    from agcnn.data import load_files
+    from agcnn.onvehicle import _full_rows
+
+    positions = np.full((60, 1, 2), np.nan)
+    positions[:25, 0] = np.stack([0.1 * np.arange(25), np.zeros(25)], -1)
+    positions[35:, 0] = np.stack([0.1 * np.arange(35, 60), np.zeros(25)], -1)
+    rows, walks = _full_rows(positions, np.array([7.0]))
+    assert rows[:, 1].tolist() == [1.0] * 25 + [2.0] * 25 and walks.tolist() == [7.0] * 50  # two tracks, one walk
+    assert (np.diff(rows[:, 0]) >= 0).all()  # frame order, as the files were written
+    path = tmp_path / "full.txt"
+    np.savetxt(path, rows, fmt=["%d", "%d", "%.4f", "%.4f"], delimiter="\t")
+    scenes = load_files([path], obs_len=4, pred_len=12, min_peds=1)
+    steps = np.linalg.norm(np.diff(scenes.positions.numpy(), axis=1), axis=-1)
+    assert len(scenes) == 2 * (25 - 16 + 1) and steps.max() == pytest.approx(0.1)  # no window spans the hole

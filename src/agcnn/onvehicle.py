@@ -26,7 +26,16 @@ import numpy as np
 
 from .data import PHASES, DataError, read_trajectory_file
 from .files import OutputError, refuse_overlap
-from .vehicle import HIDDEN_REASONS, SensorConfig, VehicleView, citr_clip, resample, synthetic_platform, vehicle_view
+from .vehicle import (
+    HIDDEN_REASONS,
+    SensorConfig,
+    VehicleView,
+    build_tracks,
+    citr_clip,
+    resample,
+    synthetic_platform,
+    vehicle_view,
+)
 
 SPLIT_FRACTIONS = (0.6, 0.2, 0.2)
 
@@ -78,20 +87,25 @@ def _write_rows(path: Path, rows: np.ndarray) -> None:
     np.savetxt(path, rows, fmt=["%d", "%d", "%.4f", "%.4f"], delimiter="\t")
 
 
-def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
-    frame, ped = np.nonzero(~np.isnan(positions[..., 0]))
-    return np.column_stack([frame, ped_ids[ped], positions[frame, ped]])
+def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every present position of (F, P, 2) as rows (frame, track id, x, y) in frame order, one track per unbroken
+    stretch of a walk, as the visible view's: under one id, a window of the data loader could step across a hole
+    in the annotation where nobody else is present (2.5 m in one "0.1 s" step). And each row's walk (ped id)."""
+    rows, _, owners = build_tracks(positions, ~np.isnan(positions[..., 0]), max_gap=0)
+    rows = rows[np.lexsort((rows[:, 1], rows[:, 0]))] if len(rows) else rows
+    return rows, ped_ids[owners[rows[:, 1].astype(np.int64) - 1]] if len(rows) else np.zeros(0)
 
 
-def _write_clip(out: Path, name: str, clip: str, view: VehicleView, rows_full: np.ndarray, offset: int,
-                total: int) -> dict[str, list[int]]:
+def _write_clip(out: Path, name: str, clip: str, view: VehicleView, full: tuple[np.ndarray, np.ndarray],
+                offset: int, total: int) -> dict[str, list[int]]:
     """Both views of a clip, split by time: each walk (pedestrian) in the phase where it first appears in the
-    recording (the full view), in both datasets, however often the vehicle lost and found it. Returns the rows
-    written per phase of each view."""
-    starts = start_phases(phase_of(offset + rows_full[:, 0], total), rows_full[:, 1])
+    recording (the full view, its ``(rows, walks)``), in both datasets, however often the vehicle lost and found
+    it. Returns the rows written per phase of each view."""
+    rows_full, walks_full = full
+    starts = start_phases(phase_of(offset + rows_full[:, 0], total), walks_full)
     written = {}
     for rows, walks, view_name, folder in ((view.rows, view.walks, "visible", name),
-                                           (rows_full, rows_full[:, 1], "full", f"{name}-full")):
+                                           (rows_full, walks_full, "full", f"{name}-full")):
         phases = track_phases(phase_of(offset + rows[:, 0], total), walks, starts)
         written[view_name] = [int((phases == index).sum()) for index in range(len(PHASES))]
         for index, phase in enumerate(PHASES):
@@ -125,7 +139,8 @@ def _clips(citr: Path | None, eth_ucy: Path | None, config: SensorConfig):
             # ETH/UCY: annotations every 10 video frames = 0.4 s, i.e. 25 frames per second
             ped_ids, positions, _ = resample(data[:, 0] / 25.0, data[:, 1], data[:, 2:4], config.rate_hz, 0.4,
                                              str(path))
-            yield path.stem, path.stem, ped_ids, positions, synthetic_platform(positions), "synthetic"
+            yield path.stem, path.stem, ped_ids, positions, synthetic_platform(positions, rate_hz=config.rate_hz), \
+                "synthetic"
 
 
 def _entries(folder: Path) -> set[str]:
