@@ -168,3 +168,9 @@ def test_training_stops_on_a_non_finite_loss_naming_epoch_and_batch(tmp_path):
     with pytest.raises(NonFiniteLossError, match=r"epoch 0, batch [1-9]\d*: the training loss is (nan|inf)"):
         train(config, tmp_path / "data", tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "best.pt").exists()  # nothing trained on NaN was written
+
+
+def test_correlated_steps_keep_the_draws_dtype():
+    normal = torch.randn(4, 12, 3, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    mixed = correlate_steps(normal, 0.7)  # before: "expected scalar type Double but found Float"
+    assert mixed.dtype == torch.float64 and torch.allclose(mixed.float(), correlate_steps(normal.float(), 0.7), atol=1e-5)

@@ -55,6 +55,21 @@ def test_heading_of_a_standing_pedestrian_is_the_world_frame():
     assert cos.tolist() == [[1.0, 0.0]] and sin.tolist() == [[0.0, -1.0]]
 
 
+def test_the_velocity_prior_of_a_walker_standing_still_is_its_own_velocity():
+    """Below the heading threshold the frame is the world's, so the prior is v itself (before: (|v|, 0), the
+    reversed direction for v = (−9e-5, 0))."""
+    torch.manual_seed(0)
+    with_prior, without = (AttentionalGCNN(ModelConfig(equivariant=True, frame="heading", velocity_prior=prior)).eval()
+                           for prior in (True, False))
+    without.load_state_dict(with_prior.state_dict())
+    for velocity in ((0.0, 9e-5), (-9e-5, 0.0), (0.3, -0.4)):
+        steps = torch.tensor(velocity).repeat(8, 1)
+        obs = (torch.tensor([[1.0, 2.0]]) + steps.cumsum(0))[None, None]  # (1, 1, 8, 2)
+        with torch.no_grad():
+            prior = run_network(with_prior, obs, None) - run_network(without, obs, None)
+        assert torch.allclose(prior[..., :2], torch.tensor(velocity).expand_as(prior[..., :2]), atol=1e-6)
+
+
 def test_gaussian_to_world_is_the_rotated_covariance():
     raw = torch.tensor([[[[0.3, -0.2, math.log(0.5), math.log(0.1), 0.4]]]])  # (1, 1, 1, 5)
     angle = 0.7

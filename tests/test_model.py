@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -43,6 +45,10 @@ def test_scene_in_padded_batch_equals_scene_alone(data_root, config):
     assert batch.mask.sum(1).unique().numel() > 1  # really padded
     with torch.no_grad():
         together = run_network(model, batch.obs, batch.mask)
+        # padded slots may hold anything, NaN and inf too (before: NaN × 0 made every real pedestrian NaN)
+        junk = batch.obs.masked_fill(~batch.mask[:, :, None, None], math.nan)
+        junk[..., 0, :] = junk[..., 0, :].masked_fill(~batch.mask[:, :, None], math.inf)
+        assert torch.equal(run_network(model, junk, batch.mask), together)
         for row, index in enumerate(indices):
             alone = make_batch(scenes, [int(index)])
             single = run_network(model, alone.obs, alone.mask)

@@ -98,7 +98,7 @@ def step_noise_factor(steps: int, correlation: float) -> torch.Tensor:
 
 def apply_noise_factor(normal: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
     """Mix standard normals (..., T, N, 2) over T with a (T, T) ``step_noise_factor``."""
-    return torch.einsum("ts,...snd->...tnd", factor, normal)
+    return torch.einsum("ts,...snd->...tnd", factor.to(normal.dtype), normal)
 
 
 def correlate_steps(normal: torch.Tensor, correlation: float) -> torch.Tensor:

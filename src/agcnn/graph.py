@@ -261,7 +261,7 @@ def build_graph(
     anything) or None for unpadded scenes (the deployment fast path).
     """
     if mask is not None:
-        positions = positions * mask[:, :, None, None]
+        positions = torch.where(mask[:, :, None, None], positions, 0.0)  # not × mask: a padded NaN × 0 is NaN
     nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
     adjacency = normalise(edge_weights(positions, mask, kernel), mask, normalisation)
     return nodes, adjacency
@@ -276,6 +276,6 @@ def build_sparse_graph(
         raise ValueError(f"the sparse graph needs an NPA kernel {SPARSE_KERNELS} (its weights fall with distance), "
                          f"got {kernel!r}")
     if mask is not None:
-        positions = positions * mask[:, :, None, None]
+        positions = torch.where(mask[:, :, None, None], positions, 0.0)  # not × mask: a padded NaN × 0 is NaN
     nodes = displacements(positions).permute(0, 3, 2, 1)  # (B, 2, T, N)
     return nodes, sparse_graph(positions, mask, neighbours, normalisation, kernel)

@@ -263,7 +263,10 @@ def observed_velocity(nodes: torch.Tensor, estimate: str = "last") -> torch.Tens
     return (positions * t[:, None]).sum(dim=2) / (t * t).sum()
 
 
-def heading(velocity: torch.Tensor, min_speed: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
+HEADING_MIN_SPEED = 1e-4  # meters per step: slower, a walker stands still and its frame is the world's
+
+
+def heading(velocity: torch.Tensor, min_speed: float = HEADING_MIN_SPEED) -> tuple[torch.Tensor, torch.Tensor]:
     """Cosine and sine (B, N) of each pedestrian's direction of travel; (1, 0), the world axes, when it stands still."""
     speed = velocity.norm(dim=-1, keepdim=True)
     unit = torch.where(speed > min_speed, velocity / speed.clamp(min=min_speed), velocity.new_tensor([1.0, 0.0]))
@@ -349,9 +352,13 @@ class AttentionalGCNN(nn.Module):
         if config.frame == "heading":
             cos, sin = heading(velocity)
             nodes = rotate(nodes.permute(0, 2, 3, 1), cos[:, None], -sin[:, None]).permute(0, 3, 1, 2)
-            velocity = torch.stack([velocity.norm(dim=-1), torch.zeros_like(cos)], dim=-1)
+            speed = velocity.norm(dim=-1)
+            # the velocity in the frame: (speed, 0) along the heading; a walker standing still keeps the world axes
+            # (``heading``), and so its velocity as it is (not its speed along +x, the wrong way for (−v, 0))
+            velocity = torch.where((speed > HEADING_MIN_SPEED)[..., None],
+                                   torch.stack([speed, torch.zeros_like(speed)], dim=-1), velocity)
             if config.speed_floor is not None:
-                unit = velocity[..., 0].clamp(min=config.speed_floor)
+                unit = speed.clamp(min=config.speed_floor)
                 nodes, velocity = nodes / unit[:, None, None], velocity / unit[..., None]
         h = self.stgcnn(nodes, adjacency, mask4)  # (B, C, T_obs, N)
         if config.layout == "reference":
