@@ -1,6 +1,7 @@
 import json
 import os
 import socket
+from dataclasses import replace
 
 import torch
 import torch.distributed as dist
@@ -73,6 +74,12 @@ def test_fewer_training_scenes_than_processes_is_refused(tmp_path, data_root, mo
 
     monkeypatch.setattr(agcnn.train.distributed, "setup", lambda: Context(rank=0, world_size=4))
     config = TrainConfig(split="zara1", epochs=1, limit_scenes=3)
-    with pytest.raises(ValueError, match="3 training scene\\(s\\) for 4 processes"):
+    with pytest.raises(ValueError, match="3 training scene\\(s\\) in batches of at most 128 give batches of 3 "
+                                         "scene\\(s\\) for 4 processes"):
         train(config, data_root, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
+    # enough scenes, but batches of 5 and 4 (9 in batches of at most 5) for 5 processes: before, one rank got an
+    # empty shard of the 4 and crashed inside the batch
+    monkeypatch.setattr(agcnn.train.distributed, "setup", lambda: Context(rank=0, world_size=5))
+    with pytest.raises(ValueError, match=r"give batches of 4 scene\(s\) for 5 processes.*larger batch size"):
+        train(replace(config, limit_scenes=9, batch_size=5), data_root, tmp_path / "run", progress=False)

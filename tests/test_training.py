@@ -18,14 +18,19 @@ def _config(**kw):
     return TrainConfig(**{"split": "zara1", "epochs": 2, "batch_size": 32, "limit_scenes": 96, **kw})
 
 
-def test_training_is_seeded_and_resumable(tmp_path, data_root):
-    full = train(_config(), data_root, tmp_path / "full", progress=False)
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_training_is_seeded_and_resumable(tmp_path, data_root, dropout):
+    """With dropout too, whose masks come from torch's own stream (before: not saved, so a resumed run replayed the
+    masks that follow the initialisation, 1.6e-3 off)."""
+    model = ModelConfig(dropout=dropout)
+    full = train(_config(model=model), data_root, tmp_path / "full", progress=False)
     # interrupted after one epoch, then resumed from last.pt
-    train(_config(epochs=1), data_root, tmp_path / "split", progress=False)
+    train(_config(epochs=1, model=model), data_root, tmp_path / "split", progress=False)
     last = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
     last["train_config"]["epochs"] = 2  # the same run, continued
     save_atomic(last, tmp_path / "split" / "last.pt")
-    resumed = train(_config(), data_root, tmp_path / "split", progress=False)
+    torch.manual_seed(123)  # whatever the process drew since
+    resumed = train(_config(model=model), data_root, tmp_path / "split", progress=False)
     a = torch.load(tmp_path / "full" / "last.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -78,6 +83,16 @@ def test_a_run_resumed_on_another_thread_count_says_so_and_logs_each_epochs_coun
         torch.set_num_threads(threads)
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [(r["epoch"], r["threads"]) for r in log] == [(0, 1), (1, 2)]
+    last = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert last["threads_used"] == [1, 2]  # before: "threads" 2 alone, and a third session on 2 threads said nothing
+    last["train_config"]["epochs"] = 3
+    save_atomic(last, tmp_path / "last.pt")
+    try:
+        torch.set_num_threads(2)
+        with pytest.warns(UserWarning, match=r"trained on 1 and 2 thread\(s\) and continues on 2"):
+            train(_config(epochs=3), data_root, tmp_path, progress=False)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, data_root):

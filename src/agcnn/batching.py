@@ -169,7 +169,8 @@ def validation_metrics(model: AttentionalGCNN, batches: list[GraphBatch]) -> dic
     model.eval()
     probabilistic = model.config.head == "probabilistic"
     step_head = model.config.uncertainty == "steps"
-    totals = torch.zeros(4, dtype=torch.float64)  # ade, fde, position_nll, nll sums
+    totals = torch.zeros(4, dtype=torch.float64, device=batches[0].mask.device if batches else None)  # ade, fde,
+    # position_nll, nll sums, on the batches' device (a GPU's sums cannot be added into a CPU tensor)
     pedestrians = 0
     with torch.inference_mode():
         for batch in batches:

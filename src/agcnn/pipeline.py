@@ -190,6 +190,7 @@ def train_and_ship(
         final = {
             **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},
             "threads": blob.get("threads"),  # None: a run begun before checkpoints recorded it
+            "threads_used": blob.get("threads_used"),  # every session's count, if it was resumed on another
             "model_config": model.config.to_dict(),
             "step_correlation_fit": correlation_fit,
             "design_fit": design_fit,

@@ -227,9 +227,12 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     # NPA is not scale-invariant, and noise moves the distances: the graph is then built per batch
     per_batch_graph = (config.augment and config.augment_scale is not None) or bool(config.augment_noise)
     context = distributed.setup()  # one process, or this rank of a torchrun launch
-    if len(train_set) < context.world_size:  # every rank needs a part of every global batch
-        raise ValueError(f"{len(train_set)} training scene(s) for {context.world_size} processes: every process "
-                         "needs one of each batch; use fewer processes (torchrun --nproc_per_node)")
+    # every rank needs a part of every global batch: the smallest of the epoch's near-equal batches too
+    smallest = len(train_set) // math.ceil(len(train_set) / config.batch_size) if len(train_set) else 0
+    if smallest < context.world_size:
+        raise ValueError(f"{len(train_set)} training scene(s) in batches of at most {config.batch_size} give batches "
+                         f"of {smallest} scene(s) for {context.world_size} processes: every process needs one of each "
+                         "batch; use fewer processes (torchrun --nproc_per_node) or a larger batch size")
     train_data = PreparedScenes(train_set, kernel, normalisation, graph=not per_batch_graph)
     # scenes sorted by size, in batches of at most 1,024 scenes and 2,048 padded slots: each call costs about 2 ms
     # however small, and a batch's few crowded scenes would pad the rest to their width
@@ -244,6 +247,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
         optimizer = make_optimizer(config, model)
         generator = torch.Generator().manual_seed(config.seed)
         start_epoch, best = 0, {"score": math.inf, "epoch": -1}
+        threads_used = [torch.get_num_threads()]
 
         if resume and last_path.exists():
             state = read_checkpoint(last_path)  # weights only: a planted last.pt cannot run code
@@ -255,13 +259,19 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             if state.get("data_fingerprint") != data:
                 raise ValueError(f"{last_path} was trained on other data (fingerprint {state.get('data_fingerprint')}, "
                                  f"now {data}); use a new --out or --no-resume")
-            if state.get("threads") not in (None, torch.get_num_threads()):
-                warnings.warn(f"{last_path} was trained on {state['threads']} thread(s) and continues on "
+            used = state.get("threads_used") or ([state["threads"]] if state.get("threads") is not None else [])
+            if set(used) - {torch.get_num_threads()}:
+                warnings.warn(f"{last_path} was trained on {' and '.join(map(str, used))} thread(s) and continues on "
                               f"{torch.get_num_threads()}: the result will differ in rounding from an uninterrupted run "
-                              f"(--threads {state['threads']} keeps it)", stacklevel=2)
+                              f"(--threads {used[0]} keeps it, if it was not mixed already)", stacklevel=2)
+            threads_used = sorted({*used, torch.get_num_threads()})
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
             generator.set_state(state["generator"])
+            if "torch_rng" in state:  # dropout draws from torch's own stream: it continues where it stopped
+                torch.set_rng_state(state["torch_rng"])
+            if "cuda_rng" in state and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(list(state["cuda_rng"]))
             start_epoch, best = state["epoch"] + 1, state["best"]
             if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
                 kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
@@ -279,6 +289,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             "data_fingerprint": {"train": train_set.fingerprint(), "val": val_set.fingerprint()},
             "prepare_seconds": prepare_seconds,
             "threads": torch.get_num_threads(),  # the numbers depend on it: reproducible for a seed and thread count
+            "threads_used": threads_used,  # every session's count, a resumed run's too
         }
         network = distributed.wrap(model, context)  # DistributedDataParallel under torchrun
         bar = tqdm(range(start_epoch, config.epochs), desc=label or f"{config.split}/{mc.head}",
@@ -306,8 +317,11 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
                       "seconds": time.perf_counter() - epoch_start, "threads": base["threads"]}
             with open(log_path, "a", encoding="utf-8") as log:
                 log.write(json.dumps(record) + "\n")
+            rng = {"torch_rng": torch.get_rng_state()}
+            if torch.cuda.is_available():
+                rng["cuda_rng"] = torch.stack(torch.cuda.get_rng_state_all())
             save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                         "generator": generator.get_state(), "epoch": epoch, "best": best}, last_path)
+                         "generator": generator.get_state(), "epoch": epoch, "best": best, **rng}, last_path)
             bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
         distributed.barrier(context)  # every rank sees the finished checkpoints
         return best_path
