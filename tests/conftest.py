@@ -10,7 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="session")
 def data_root() -> Path:
     """The ETH/UCY splits: $AGCNN_DATA, else ../shared/datasets/eth_ucy beside the repo."""
-    root = Path(os.environ.get("AGCNN_DATA", REPO.parent / "shared" / "datasets" / "eth_ucy"))
+    root = Path(os.environ.get("AGCNN_DATA", REPO.parent / "shared" / "datasets" / "eth_ucy")).resolve()  # tests chdir
     if not (root / "zara1" / "test").is_dir():
         pytest.fail(f"ETH/UCY data not found at {root}: set AGCNN_DATA")
     return root
