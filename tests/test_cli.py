@@ -502,4 +502,12 @@ def test_predict_scores_each_forecast_frame_against_that_frame_not_the_next_one(
     truth = np.stack([np.stack([0.4 * f, p + 0.01 * f], 1) for p in (1, 2)])  # each frame's own row
     errors = np.linalg.norm(np.asarray(summary["point"]) - truth, axis=-1)
     assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["ade"] == pytest.approx(errors.mean())
+    # a jittered clock (ids within 2 of the 10-step grid) is still each frame's own row, the nearest within half a step
+    jitter = [0, 0, 0, 0, 0, 0, 0, 0, 1, -2, 2, 0, -1, 1, 2, -2, 0, 1, -1, 2]
+    jittered = write_rows(tmp_path / "jitter.txt", [(10 * f + jitter[f], p, 0.4 * f, p + 0.01 * f) for f in range(20)
+                                                     for p in (1, 2)])
+    assert main(["predict", "--input", str(jittered), "--start-frame", "0", "--model", "zara1-deterministic",
+                 "--out", str(tmp_path / "jitter")]) == 0
+    summary = json.loads((tmp_path / "jitter.json").read_text())
+    assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["ade"] == pytest.approx(errors.mean())
     capsys.readouterr()

@@ -92,11 +92,14 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     if not present.any():
         raise DataError(f"{source}: no pedestrian is present in all {obs_len} observed frames")
     future_frames = frames[begin + obs_len - 1] + step * np.arange(1, pred_len + 1)
-    # the truth of each forecast frame is that frame's row, looked up by its id: a frame missing from the log (a
-    # dropped sensor frame) is no truth, not the next frame's positions read one step late
-    tolerance = max(rounding, 1e-6 * abs(step))
-    at = np.minimum(np.searchsorted(frames, future_frames - tolerance), len(frames) - 1)
-    found = np.abs(frames[at] - future_frames) <= tolerance
+    # the truth of each forecast frame is the file's frame nearest to it within half a step (a jittered sensor
+    # clock), looked up by its id: a frame missing from the log (a dropped sensor frame) is no truth, not the next
+    # frame's positions read one step late
+    tolerance = max(rounding, 0.5 * abs(step) * (1 - 1e-6))
+    after = np.minimum(np.searchsorted(frames, future_frames), len(frames) - 1)
+    before = np.maximum(after - 1, 0)
+    at = np.where(np.abs(frames[before] - future_frames) < np.abs(frames[after] - future_frames), before, after)
+    found = (np.abs(frames[at] - future_frames) <= tolerance) & (at > begin + obs_len - 1)
     truth = None
     if found.any():
         truth = np.full((pred_len, int(present.sum()), 2), np.nan)
