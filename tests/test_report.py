@@ -10,7 +10,7 @@ from agcnn.report import format_table, update_readme
 SECTIONS = ("table1", "tail", "pace_tail", "permutation", "calibration", "qmc", "velocity_window", "deploy",
             "onvehicle", "onvehicle_eth_ucy", "onvehicle_seeds", "onvehicle_cross", "training", "validation", "seeds",
             "scaling", "labelling", "design", "single_path_ablations",
-            "scaling_allocator", "training_arithmetic")
+            "scaling_allocator", "training_arithmetic", "labelling-image-branch")
 
 
 def _committed_results(tmp_path):
