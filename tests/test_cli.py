@@ -511,3 +511,20 @@ def test_predict_scores_each_forecast_frame_against_that_frame_not_the_next_one(
     summary = json.loads((tmp_path / "jitter.json").read_text())
     assert summary["scored_ped_ids"] == [1.0, 2.0] and summary["ade"] == pytest.approx(errors.mean())
     capsys.readouterr()
+
+
+def test_easy_mistakes_name_the_command_and_what_the_path_is(tmp_path, capsys):
+    with pytest.raises(SystemExit):  # a mistyped flag: before, "agcnn: error: ... (see agcnn --help)"
+        main(["train", "--epocs", "2"])
+    assert "agcnn train: error: unrecognized arguments: --epocs 2 (see agcnn train --help)" in capsys.readouterr().err
+    run = tmp_path / "zara1-probabilistic"
+    run.mkdir()
+    shutil.copy(resolve_checkpoint("zara1-probabilistic"), run / "final.pt")
+    assert main(["export", "--model", str(run), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert "is a folder, not a checkpoint file (a run folder: pass its final.pt)" in _one_error_line(capsys, "export")
+    assert main(["evaluate", "--data", str(tmp_path), "--splits", "zara1", "--models", str(run / "final.pt")]) == 2
+    assert "is a file; --models takes a folder" in _one_error_line(capsys, "evaluate")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "index.json").write_text("{}")
+    assert main(["label", str(tmp_path / "logs"), "--out", str(tmp_path / "labels")]) == 2
+    assert "a folder of logs (its index.json lists them), not one log" in _one_error_line(capsys, "label")

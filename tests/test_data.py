@@ -136,9 +136,17 @@ def test_missing_and_empty_splits(tmp_path):
     with pytest.raises(DataError, match=r"missing split folder \S+ \(expected <data>/<split>/\{train,val,test\}/\*\.txt\)$"):
         load_split(tmp_path, "zara1", "test")
     (tmp_path / "zara1" / "test").mkdir(parents=True)
+    with pytest.raises(DataError, match=r"zara1 has test only$"):  # no command's hint for a folder of unknown origin
+        load_split(tmp_path, "zara1", "val")
     # what agcnn label leaves when no walk starts in the validation part: say so, not only "missing"
+    (tmp_path / "agcnn-manifest.json").write_text("{}")
     with pytest.raises(DataError, match=r"zara1 has test only: agcnn label writes a part only when a walk starts"):
         load_split(tmp_path, "zara1", "val")
+    (tmp_path / "agcnn-manifest.json").unlink()
+    (tmp_path / "zara1" / "summary.json").write_text("{}")  # agcnn vehicle-view's dataset (before: label was blamed)
+    with pytest.raises(DataError, match=r"zara1 has test only: agcnn vehicle-view cuts each session"):
+        load_split(tmp_path, "zara1", "val")
+    (tmp_path / "zara1" / "summary.json").unlink()
     with pytest.raises(DataError, match=r"holds no \.txt files"):
         load_split(tmp_path, "zara1", "test")
     write_rows(tmp_path / "zara1" / "test" / "short.txt", [(0, 1, 0.0, 0.0), (10, 1, 1.0, 0.0)])

@@ -301,6 +301,14 @@ def test_a_split_without_validation_fails_before_any_run_folder_exists(tmp_path)
     with pytest.raises(DataError, match=r"missing split folder .*zara1/val"):
         train(TrainConfig(split="zara1", epochs=1), tmp_path / "data", tmp_path / "runs" / "main", progress=False)
     assert not (tmp_path / "runs").exists()
+    # without a test part, agcnn train (train_and_ship) refuses before its first epoch (before: after every epoch)
+    from agcnn.pipeline import train_and_ship
+
+    write_rows(tmp_path / "data" / "zara1" / "val" / "a.txt",
+               [(10 * f, p, 0.4 * f, float(p)) for f in range(30) for p in (1, 2)])
+    with pytest.raises(DataError, match=r"missing split folder .*zara1/test"):
+        train_and_ship(tmp_path / "data", "zara1", epochs=1, out_dir=tmp_path / "runs")
+    assert not (tmp_path / "runs").exists()
 
 
 def test_step_flops_counts_a_convolution_forward_and_backward_by_hand():

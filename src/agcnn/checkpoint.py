@@ -156,6 +156,10 @@ def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
     separators = {"/", os.sep} | ({os.altsep} if os.altsep else set())
     if isinstance(name_or_path, os.PathLike) or text.endswith(".pt") or any(s in text for s in separators):
         path = Path(text).expanduser()
+        if path.is_dir():  # a run folder of agcnn train, most likely
+            final = " (a run folder: pass its final.pt)" if (path / "final.pt").is_file() or any(path.glob("*/final.pt")) \
+                else ""
+            raise FileNotFoundError(f"{path} is a folder, not a checkpoint file{final}")
         if not path.is_file():
             raise FileNotFoundError(f"no checkpoint file {path}")
         return path

@@ -388,6 +388,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         phase=args.phase,
         stride=args.frame_stride,
     )
+    if args.phase != "test" or args.frame_stride != 1:  # the tables look like the benchmark's: say they are not
+        print(f"scored on the {args.phase} part" + (f", steps of {args.frame_stride} annotated frames"
+                                                   if args.frame_stride != 1 else "") + ":\n")
     print(format_table(results))
     if args.anchors is None:  # said, not silent: the table then lacks the official weights' rows
         print("agcnn evaluate: note: no --anchors DIR, so the official Social-STGCNN weights are left out",
@@ -842,6 +845,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default="results", help="folder of the result files")
     p.add_argument("--readme", default="README.md", help="the README to update")
     p.set_defaults(func=cmd_report)
+    for command in sub.choices.values():  # an unknown flag is its command's usage error (``main``)
+        command.set_defaults(command_parser=command)
     return parser
 
 
@@ -865,7 +870,9 @@ RESULT_FLAGS = ("json", "scaling", "sparse_accuracy", "training")  # the options
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:  # named by the command that does not take them, with its own --help (not the top level's)
+        args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
 
     uneven = 0  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
 

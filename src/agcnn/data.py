@@ -329,7 +329,8 @@ def load_files(paths: list[Path], obs_len: int = 8, pred_len: int = 12, min_peds
         data = read_trajectory_file(path)
         notes = frame_irregularities(np.unique(data[:, 0]))
         if notes:
-            policy = "windows are cut there (strict)" if strict else "standard windows span them (--strict-frames cuts)"
+            policy = ("windows are cut there (strict)" if strict
+                      else "standard windows span them (agcnn train / evaluate --strict-frames cut there)")
             warnings.warn(f"{path}: uneven frame ids: {'; '.join(notes)}; {policy}", FrameWarning, stacklevel=2)
         positions, scene_sizes, ped_ids, first_frames = cut_strided(data, obs_len, pred_len, min_peds, strict, stride)
         chunks.append(positions)
@@ -357,8 +358,15 @@ def split_files(root: str | os.PathLike, split: str, phase: str) -> list[Path]:
     folder = Path(root) / split / phase
     if not folder.is_dir():
         present = [p for p in PHASES if (Path(root) / split / p).is_dir()]
-        why = (f"; {folder.parent} has {', '.join(present)} only: agcnn label writes a part only when a walk "
-               "starts in it (its warning named the empty part), so label a longer log or several" if present else "")
+        why = ""
+        if present:  # which command wrote the others says why this part is missing
+            why = f"; {folder.parent} has {', '.join(present)} only"
+            if (Path(root) / "agcnn-manifest.json").is_file():  # agcnn label's output folder
+                why += (": agcnn label writes a part only when a walk starts in it (its warning named the empty "
+                        "part), so label a longer log or several")
+            elif (folder.parent / "summary.json").is_file():  # agcnn vehicle-view's dataset
+                why += (": agcnn vehicle-view cuts each session 3/5 : 1/5 : 1/5 by time and writes a part only when a "
+                        "walk starts in it, so a short session leaves one empty: add sessions or clips")
         raise DataError(f"missing split folder {folder} (expected <data>/<split>/{{train,val,test}}/*.txt){why}")
     files = sorted(p for p in folder.glob("*.txt") if p.is_file())
     if not files:

@@ -144,6 +144,8 @@ def train_and_ship(
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale,
                          augment_noise=augment_noise, nll_on=nll_on,
                          min_peds=min_peds, **recipe)
+    # the test part is read before any training: a missing or too short one would otherwise fail after every epoch
+    test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     # one training of this run folder at a time, its fits, test and final.pt included (rank 0 alone writes)
     with run_lock(run_dir) if distributed.setup().is_main else nullcontext():
         search = None
@@ -185,7 +187,6 @@ def train_and_ship(
             print(f"{label}: position tail fitted on the training split (weight {tail[0]:.3f}, scale {tail[1]:.2f}; "
                   f"position NLL of its sample, Gaussian → tail: {fit['train_position_nll_before']:.3f} → "
                   f"{fit['train_position_nll_after']:.3f})")
-        test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
         test = evaluate(network_forecaster(model), test_set, seeds=(0, 1, 2))
         final = {
             **{k: blob[k] for k in ("train_config", "parameters", "library_version", "epoch", "val")},

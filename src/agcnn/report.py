@@ -66,7 +66,8 @@ def _model_files(models: str | Path, split: str) -> dict[str, Path]:
     """Models of ``split`` in a folder: shipped-style ``<split>-<name>.pt`` or run dirs ``<split>-<name>/final.pt``."""
     folder = PRETRAINED_DIR if str(models) == "pretrained" else Path(models)
     if not folder.is_dir():
-        raise FileNotFoundError(f"--models {models}: no such folder")
+        raise FileNotFoundError(f"--models {models}: " + ("is a file; --models takes a folder of <split>-<name>.pt or "
+                                                          "<split>-<name>/final.pt" if folder.is_file() else "no such folder"))
     found = {p.stem[len(split) + 1 :]: p for p in sorted(folder.glob(f"{split}-*.pt"))}
     for run in sorted(p for p in folder.glob(f"{split}-*") if p.is_dir()):
         name, final = run.name[len(split) + 1 :], run / "final.pt"

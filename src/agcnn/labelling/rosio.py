@@ -299,6 +299,9 @@ class BagReader:
         try:
             self._reader = Reader(self.path)
         except Exception as error:  # rosbags raises several types for a missing / malformed bag
+            if (self.path / "index.json").is_file():  # what simulate-log writes for several logs
+                raise BagError(f"{self.path}: a folder of logs (its index.json lists them), not one log: label each "
+                               "<log>/ in it") from None
             raise BagError(f"{self.path}: not a readable ROS 2 bag: {error}") from None
 
     def __enter__(self) -> BagReader:
