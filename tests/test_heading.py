@@ -70,6 +70,18 @@ def test_the_velocity_prior_of_a_walker_standing_still_is_its_own_velocity():
         assert torch.allclose(prior[..., :2], torch.tensor(velocity).expand_as(prior[..., :2]), atol=1e-6)
 
 
+def test_a_nearly_degenerate_gaussian_keeps_its_determinant_in_the_world_frame():
+    """1 − ρ² comes from the determinant, which the rotation keeps (before: ρ clamped to 1 − 1e-6, atanh ρ at most
+    7.25, so at atanh ρ = 8 the world Gaussian's log det was −14.12 against −15.61)."""
+    from agcnn.gaussian import StepGaussians
+
+    for rho_raw, angle in ((8.0, 0.0), (10.0, 0.7), (-9.0, 2.0), (0.6, 0.3), (0.1, 1.0)):
+        raw = torch.tensor([[[[0.0, 0.0, 0.0, -0.5, rho_raw]]]], dtype=torch.float64)
+        cos, sin = torch.tensor([[math.cos(angle)]], dtype=torch.float64), torch.tensor([[math.sin(angle)]], dtype=torch.float64)
+        world = StepGaussians.from_raw(gaussian_to_world(raw, cos, sin)).covariance()[0, 0, 0]
+        assert torch.logdet(world).item() == pytest.approx(-1.0 - 2 * math.log(math.cosh(rho_raw)), abs=1e-6)
+
+
 def test_gaussian_to_world_is_the_rotated_covariance():
     raw = torch.tensor([[[[0.3, -0.2, math.log(0.5), math.log(0.1), 0.4]]]])  # (1, 1, 1, 5)
     angle = 0.7

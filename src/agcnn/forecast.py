@@ -142,7 +142,10 @@ def heading_frame_forecast(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tens
     """World outputs, position means and factors of a head's outputs given in each pedestrian's heading frame, from one
     set of factor entries: the world covariance of each position is F Fᵀ = R Σₕ Rᵀ, so the world ``raw`` needs no
     rotation of its own (the deployment graph computes the three together). ``raw`` describes the Gaussians that
-    ``to_world`` gives, within float32 rounding of their parameters (nearer float64's for nearly degenerate ones)."""
+    ``to_world`` gives, within float32 rounding of their parameters (nearer float64's for nearly degenerate ones),
+    except that its correlations are clamped to ±(1 − 1e-6), where ``to_world`` reads them from the determinant: a
+    Gaussian whose axes are beyond about 1000 : 1 comes out wider here than its samples (the exact form would cost
+    the deployment graph 22 nodes a call)."""
     mean, (first, second) = _heading_frame_terms(raw, cos, sin)
     variances = first * first + second * second  # the diagonal of F Fᵀ, (..., 2)
     covariance = (first[..., 0] * first[..., 1] + second[..., 0] * second[..., 1])

@@ -293,14 +293,29 @@ def gaussian_to_world(raw: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -
     world_a = c * c * a - 2 * c * s * b + s * s * d
     world_d = s * s * a + 2 * c * s * b + c * c * d
     world_b = c * s * (a - d) + (c * c - s * s) * b
-    return covariance_to_raw(mean, torch.stack([world_a, world_d], dim=-1), world_b)
+    return covariance_to_raw(mean, torch.stack([world_a, world_d], dim=-1), world_b, raw_log_det(raw))
 
 
-def covariance_to_raw(mean: torch.Tensor, variances: torch.Tensor, covariance: torch.Tensor) -> torch.Tensor:
-    """Raw Gaussians (..., 5) of means (..., 2), variances (..., 2) and covariances (...) of x and y."""
+def raw_log_det(raw: torch.Tensor) -> torch.Tensor:
+    """log det Σ (...) of raw Gaussians (..., 5): 2 log σx + 2 log σy + log(1 − ρ²), the last as −2 log cosh(atanh ρ)
+    without cancellation as |ρ| → 1 (a rotation keeps it)."""
+    r = raw[..., 4].abs()
+    return 2 * (raw[..., 2] + raw[..., 3]) - 2 * (r + nn.functional.softplus(-2 * r) - math.log(2.0))
+
+
+def covariance_to_raw(mean: torch.Tensor, variances: torch.Tensor, covariance: torch.Tensor,
+                      log_det: torch.Tensor | None = None) -> torch.Tensor:
+    """Raw Gaussians (..., 5) of means (..., 2), variances (..., 2) and covariances (...) of x and y. With the
+    matrix's ``log_det`` (...), a correlation beyond ±0.5 is read from it (1 − ρ² = det / (σx² σy²)): the ρ of the
+    entries alone is clamped to ±(1 − 1e-6), which widens a nearly degenerate Gaussian (axes 1000 : 1 and more)."""
     log_sigma = 0.5 * variances.clamp(min=1e-30).log()
     rho = (covariance * torch.exp(-log_sigma.sum(dim=-1))).clamp(-1 + 1e-6, 1 - 1e-6)
     atanh_rho = 0.5 * torch.log((1 + rho) / (1 - rho))  # atanh, written out: the ONNX exporter has no atanh
+    if log_det is not None:
+        log_one_minus = (log_det - 2 * log_sigma.sum(dim=-1)).clamp(max=math.log(0.75))  # |ρ| ≥ 0.5 where used
+        size = (1 - log_one_minus.exp()).sqrt()  # |ρ|
+        exact = torch.sign(covariance) * (torch.log(1 + size) - 0.5 * log_one_minus)  # atanh |ρ|, signed
+        atanh_rho = torch.where(rho.abs() > 0.5, exact, atanh_rho)
     return torch.cat([mean, log_sigma, atanh_rho[..., None]], dim=-1)
 
 
