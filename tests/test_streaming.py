@@ -268,3 +268,21 @@ def test_shared_weight_histories_equal_the_per_track_interpolation_bit_for_bit()
         mixed += bool(coasted.any()) and not coasted.all()
         predictor._state = state
     assert checked > 500 and mixed > 10  # many tracks, and frames with coasted and detected ones together
+
+
+def test_a_track_coasting_after_a_second_gap_is_forecast_until_max_gap_with_its_velocity():
+    """On-vehicle models see 0.3 s of history and bridge 1 s: a walker seen to 2.0 s, missed to 2.4 s, seen once at
+    2.5 s and then missed is coasted until 3.5 s at its walking velocity (before: the frames kept covered the history
+    window alone, so from 3.4 s it had one detection left and no forecast, silently)."""
+    model, meta = load_checkpoint("onvehicle-probabilistic")
+    predictor = Predictor(model, meta, seed=0)
+    start = 1.7e9
+    coasted = {}
+    for k in range(35):
+        t = start + k / 10
+        out = predictor.update(t, {"a": (500000.0 + (t - start), 5.5e6)} if k <= 20 or k == 25 else {})
+        if k >= 30:
+            coasted[k] = "a" in out and out["a"].coasted
+    assert all(coasted.values()), coasted
+    walked = out["a"].point.reshape(-1, 2)[0] - np.array([500000.0 + 2.5, 5.5e6])  # the first step, 0.9 s on
+    assert walked[0] > 0.9 and abs(walked[1]) < 0.1  # on at about 1 m/s, eastwards

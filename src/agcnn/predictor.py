@@ -685,7 +685,11 @@ class Predictor:
         history[timestamp - last_seen > max_gap] = np.nan  # gone longer than a bridgeable gap: forgotten
         times = np.append(state.times, timestamp)
         history = np.concatenate([history, column], axis=1)
-        keep_frames = times >= timestamp - (self.config.obs_len - 1) * self.time_step - self.max_gap
+        # what a forecast can read: the history window and the detection before it (up to max_gap earlier); for a
+        # track coasting since a detection up to max_gap ago, the step before that detection and the one before it
+        # (before: the window alone, so with max_gap above it a coasting track lost its velocity or its forecast)
+        span = max((self.config.obs_len - 1) * self.time_step, max_gap + self.time_step)
+        keep_frames = times >= timestamp - span - max_gap
         history, times = history[:, keep_frames], times[keep_frames]
         alive = ~np.isnan(history[..., 0]).all(1)
         return _Tracks([t for t, a in zip(all_ids, alive) if a], times, history[alive])
@@ -757,7 +761,8 @@ class Predictor:
         seen again; until then it continues at its last velocity and its Prediction says ``coasted``); one
         missed for longer is dropped and starts afresh. A track is forecast once its detections cover
         ``(obs_len - 1) * time_step`` seconds; a younger one is kept, but neither forecast nor used as a
-        neighbour. Memory is bounded by the live tracks × the frames of that span plus ``max_gap``.
+        neighbour. Memory is bounded by the live tracks × the frames of that span (or of ``max_gap`` and a step, if
+        longer) plus ``max_gap``.
 
         Timestamps must strictly increase and positions be two finite real numbers (``InputError``). A
         frame that is rejected, or whose inference raises, leaves the state exactly as it was, so it can be
