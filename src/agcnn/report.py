@@ -4,6 +4,7 @@ markdown), the on-vehicle experiment, and the README sections generated from bot
 from __future__ import annotations
 
 import json
+import math
 import re
 import statistics
 import warnings
@@ -817,7 +818,10 @@ def format_labelling(results: dict) -> str:
     if ov is None:  # experiment labelling --part tracking only
         return "\n".join(lines)
     seeds = len(ov["seeds"])
-    lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs, mean of {seeds} training seeds), "
+    # files written before the spread was the sample one (n − 1) hold the population one: the same numbers, rescaled
+    to_sample = 1.0 if ov.get("seed_std") == "sample" or seeds < 2 else math.sqrt(seeds / (seeds - 1))
+    lines += ["", f"| on-vehicle model (obs 4, pred 12 at 10 Hz, {ov['epochs']} epochs, mean ± sample std of {seeds} "
+              "training seeds), "
               f"tested on the truth ({ov['test']['scenes']} scenes) | ADE/FDE | best of 20 per pedestrian "
               "| 2σ coverage at 0.4 / 1.2 s |", "|---|---|---|---|"]
     for name in ("linear", "cv"):
@@ -829,7 +833,8 @@ def format_labelling(results: dict) -> str:
             sampled = (f"{r['bon_ped_ade']:.3f}/{r['bon_ped_fde']:.3f} | {100 * r['coverage_2sigma@4']:.0f} % / "
                        f"{100 * r['coverage_2sigma@12']:.0f} %" if head == "probabilistic" else "– | –")
             lines.append(f"| {head} (`{setting}`, as the shipped `onvehicle-{head}`), {label} | "
-                         f"{r['ade']:.3f} ± {r['ade_seed_std']:.3f} / {r['fde']:.3f} ± {r['fde_seed_std']:.3f} | "
+                         f"{r['ade']:.3f} ± {to_sample * r['ade_seed_std']:.3f} / {r['fde']:.3f} ± "
+                         f"{to_sample * r['fde_seed_std']:.3f} | "
                          f"{sampled} |")
     lines += ["", "ADE on auto-labels / ADE on the truth: "
               + ", ".join(f"{head} {ratio:.3f}" for head, ratio in ov["ade_ratio"].items()) + "."]

@@ -355,8 +355,10 @@ def train_compare(root: Path, out: Path, epochs: int, seeds: tuple[int, ...], ob
                              **(coverage_intervals(forecaster, test) if head == "probabilistic" else {})})
             rows[f"{head}-{name}"] = {**{k: float(np.mean([r[k] for r in runs])) for k in runs[0]
                                          if isinstance(runs[0][k], float)},
-                                      **{f"{k}_seed_std": float(np.std([r[k] for r in runs])) for k in ("ade", "fde")},
+                                      # the sample spread (n − 1), as every other "± over seeds" of the README
+                                      **{f"{k}_seed_std": float(np.std([r[k] for r in runs], ddof=1))
+                                         if len(runs) > 1 else 0.0 for k in ("ade", "fde")},
                                       "train_scenes": len(load_split(root, name, "train", obs_len, pred_len, min_peds=1))}
         ratios[head] = rows[f"{head}-auto"]["ade"] / rows[f"{head}-truth"]["ade"]
     return {"test": {"scenes": len(test), "pedestrians": test.num_peds}, "epochs": epochs, "seeds": list(seeds),
-            "settings": settings, "rows": rows, "ade_ratio": ratios}
+            "seed_std": "sample", "settings": settings, "rows": rows, "ade_ratio": ratios}
