@@ -4,11 +4,12 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import zipfile
 
 import numpy as np
 import pytest
-from conftest import write_rows
+from conftest import REPO, write_rows
 from test_vehicle import _write_citr_clip
 
 from agcnn import onvehicle
@@ -413,3 +414,77 @@ def test_the_run_lock_never_writes_through_a_link(tmp_path):
     with run_lock(tmp_path / "fresh"):  # the usual case: a plain file of its own, removed on release
         assert (tmp_path / "fresh" / "train.lock").read_text().startswith(str(os.getpid()))
     assert not (tmp_path / "fresh").exists()
+
+
+def test_outputs_never_land_inside_an_input_or_on_each_other(tmp_path):
+    from agcnn.files import OutputError, check_outputs
+
+    log = tmp_path / "logs" / "log1"
+    (log / "bag").mkdir(parents=True)
+    (log / "bag" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}")
+    with pytest.raises(OutputError, match=r"metadata\.yaml lies inside the input .*log1"):  # before: replaced by weights
+        check_outputs([log / "bag" / "metadata.yaml"], [log], force=True)
+    with pytest.raises(OutputError, match=r"c\.pt is also this command's"):  # two outputs, one path
+        check_outputs([tmp_path / "out" / "c.pt", tmp_path / "out" / ".." / "out" / "c.pt"], [log])
+    check_outputs([tmp_path / "out" / "c.pt"], [log])  # beside the input: fine
+
+
+def test_report_writes_its_readme_and_plots_atomically_and_never_through_links(tmp_path):
+    import shutil
+
+    from agcnn.files import OutputError
+    from agcnn.report import update_readme
+
+    results = tmp_path / "results"
+    results.mkdir()
+    for name in ("on_vehicle.json", "eth_ucy.json"):
+        shutil.copy(REPO / "results" / name, results)
+    readme = tmp_path / "README.md"
+    shutil.copy(REPO / "README.md", readme)
+    photo = tmp_path / "photo.png"
+    photo.write_bytes(b"\x89PNG\r\n\x1a\nmy holiday")
+    os.link(photo, results / "on_vehicle.png")  # a hard link: the plot replaces the name, not the photo
+    update_readme(readme, results)
+    assert photo.read_bytes() == b"\x89PNG\r\n\x1a\nmy holiday" and (results / "on_vehicle.png").stat().st_size > 10_000
+    (results / "eth_ucy_calibration.png").unlink()
+    (results / "eth_ucy_calibration.png").symlink_to(photo)
+    with pytest.raises(OutputError, match=r"eth_ucy_calibration\.png is a symbolic link"):
+        update_readme(readme, results)
+    assert photo.read_bytes() == b"\x89PNG\r\n\x1a\nmy holiday"  # before: overwritten by the plot
+    (results / "eth_ucy_calibration.png").unlink()
+    link = tmp_path / "LINK.md"
+    link.symlink_to(readme)
+    with pytest.raises(OutputError, match=r"LINK\.md is a symbolic link"):
+        update_readme(link, results)
+
+
+def test_a_run_folder_that_is_a_link_or_holds_the_users_files_is_refused_before_training(tmp_path, data_root):
+    from agcnn.files import OutputError
+    from agcnn.pipeline import train_and_ship
+
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "final.pt").write_text("my notes")
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "zara1-probabilistic").symlink_to(precious)
+    with pytest.raises(OutputError, match="is a symbolic link; refusing to train into it"):
+        train_and_ship(data_root, "zara1", epochs=1, out_dir=tmp_path / "runs", limit_scenes=20)
+    (tmp_path / "runs" / "zara1-probabilistic").unlink()
+    shutil.copytree(precious, tmp_path / "runs" / "zara1-probabilistic")
+    with pytest.raises(OutputError, match=r"final\.pt is not a file agcnn train wrote"):
+        train_and_ship(data_root, "zara1", epochs=1, out_dir=tmp_path / "runs", limit_scenes=20)
+    assert (precious / "final.pt").read_text() == "my notes"  # before: replaced by a checkpoint
+
+
+def test_a_results_file_inside_the_data_and_a_linked_checkpoint_upgrade_are_refused(tmp_path, capsys, data_root):
+    from agcnn.checkpoint import PRETRAINED_DIR
+
+    (tmp_path / "data" / "citr").mkdir(parents=True)
+    summary = tmp_path / "data" / "citr" / "summary.json"
+    summary.write_text('{"files": []}')  # a dataset's manifest: JSON, but not a result
+    assert main(["experiment", "on-vehicle", "--data", str(tmp_path / "data"), "--json", str(summary)]) == 2
+    assert "lies inside --data" in capsys.readouterr().err and summary.read_text() == '{"files": []}'
+    link = tmp_path / "current.pt"
+    link.symlink_to(PRETRAINED_DIR / "zara1-probabilistic.pt")
+    assert main(["upgrade-checkpoint", str(link)]) == 2
+    assert "is a symbolic link; upgrade its target" in capsys.readouterr().err

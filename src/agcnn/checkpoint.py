@@ -222,6 +222,8 @@ def upgrade_checkpoints(paths: list[str | os.PathLike], **metadata: Any) -> list
 
 def _upgraded(path: Path, **metadata: Any) -> dict:
     """What ``upgrade_checkpoint`` writes for ``path``, every check made, nothing written."""
+    if path.is_symlink():  # the rename would replace the link, leaving its target as it was
+        raise CheckpointError(f"{path} is a symbolic link; upgrade its target ({path.resolve()}) instead")
     blob = read_checkpoint(path, verify=False)
     if DIGEST_KEY in blob:
         _check_digest(blob, path)

@@ -19,7 +19,7 @@ from . import __version__
 from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, FrameWarning, load_split, resolve_data_root
-from .files import check_result_file, write_text_atomic
+from .files import OutputError, check_result_file, write_text_atomic
 from .model import ModelConfig
 
 
@@ -189,7 +189,7 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
     lacks, None: it qualifies); ``fit(model, load)`` returns the record and a line to print, and writes the file."""
     from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
     from .data import SceneSet
-    from .files import OutputError, check_outputs
+    from .files import check_outputs
 
     torch.set_num_threads(args.threads)
     data_loading.STRICT_FRAMES = args.strict_frames
@@ -887,9 +887,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
 
     try:
+        data = Path(args.data) if isinstance(getattr(args, "data", None), str) else None
         for flag in RESULT_FLAGS:  # before any work: a result never replaces another kind of file
             if getattr(args, flag, None):
-                check_result_file(Path(getattr(args, flag)))
+                result = Path(getattr(args, flag))
+                check_result_file(result)
+                if data is not None and data.is_dir() and result.resolve().is_relative_to(data.resolve()):
+                    raise OutputError(f"--{flag.replace('_', '-')} {result} lies inside --data {data} (a dataset's own "
+                                      "files, such as its summary.json, are not results); choose a path outside it")
         if getattr(args, "scaling", None):
             check_result_file(Path(args.scaling).with_suffix(".png"), "png")
         with warnings.catch_warnings():

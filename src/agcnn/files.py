@@ -27,9 +27,10 @@ def _same(a: Path, b: Path) -> bool:
 
 
 def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: bool = False) -> None:
-    """Refuse, before anything is written, any output that is a symlink, a folder or an input, or exists
-    (unless ``force``)."""
+    """Refuse, before anything is written, any output that is a symlink, a folder, an input or inside an input
+    folder, or another output of the same command, or exists (unless ``force``)."""
     inputs = list(inputs)
+    seen: dict[Path, Path] = {}  # resolved → as given
     for path in paths:
         if path.is_symlink():
             raise OutputError(f"{path} is a symbolic link; refusing to write through it")
@@ -37,6 +38,13 @@ def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: boo
             raise OutputError(f"{path} is a directory")
         if any(_same(path, source) for source in inputs):
             raise OutputError(f"{path} is an input of this command; choose another output")
+        folder = next((source for source in inputs if source.is_dir() and path.resolve().is_relative_to(source.resolve())),
+                      None)
+        if folder is not None:  # a log's metadata.yaml, a dataset's index.json
+            raise OutputError(f"{path} lies inside the input {folder}; choose an output outside it")
+        if path.resolve() in seen:
+            raise OutputError(f"{path} is also this command's {seen[path.resolve()]}; give each output its own path")
+        seen[path.resolve()] = path
         if path.exists() and not force:
             raise OutputError(f"{path} exists; pass --force to overwrite it")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import zipfile
 from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Any
 from . import distributed
 from .checkpoint import (
     ETH_UCY_TIME_STEP,
+    PICKLE_START,
     PRETRAINED_DIR,
     CheckpointError,
     load_checkpoint,
@@ -106,6 +108,34 @@ def _logged_seconds(runs: list[Path]) -> float:
     return sum(json.loads(line)["seconds"] for log in logs if log.is_file() for line in log.read_text().splitlines())
 
 
+RUN_FILES = ("final.pt", "*/best.pt", "*/last.pt", "*/log.jsonl")  # what a run folder's training writes or removes
+
+
+def check_run_folder(run_dir: Path) -> None:
+    """Refuse, before any training, a run folder that is a symbolic link (its target would be written), or one
+    holding files of the run's names that a training did not write: ``final.pt``, ``best.pt``, ``last.pt`` that are
+    not checkpoints, a ``log.jsonl`` whose first line is not JSON (a user's folder named as ``--out``)."""
+    for folder in (run_dir, *run_dir.glob("*")):
+        if folder.is_symlink():
+            raise OutputError(f"{folder} is a symbolic link; refusing to train into it (choose another --out)")
+    for pattern in RUN_FILES:
+        for path in run_dir.glob(pattern):
+            if path.is_symlink() or not path.is_file():
+                raise OutputError(f"{path} is a symbolic link or not a file; refusing to replace it (choose another --out)")
+            if path.suffix == ".pt":
+                with open(path, "rb") as file:
+                    ours = file.read(1) == PICKLE_START or zipfile.is_zipfile(path)
+            else:
+                try:
+                    first = path.read_text(encoding="utf-8").split("\n", 1)[0]
+                    ours = not first or isinstance(json.loads(first), dict)
+                except (OSError, UnicodeDecodeError, ValueError):
+                    ours = False
+            if not ours:
+                raise OutputError(f"{path} is not a file agcnn train wrote (not a checkpoint / not its JSON log); "
+                                  "refusing to replace it (choose another --out)")
+
+
 def train_and_ship(
     root: Path,
     split: str,
@@ -144,6 +174,7 @@ def train_and_ship(
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale,
                          augment_noise=augment_noise, nll_on=nll_on,
                          min_peds=min_peds, **recipe)
+    check_run_folder(run_dir)
     # the test part is read before any training: a missing or too short one would otherwise fail after every epoch
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     # one training of this run folder at a time, its fits, test and final.pt included (rank 0 alone writes)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import textwrap
+from pathlib import Path
 
 import matplotlib
 
@@ -12,7 +13,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy.stats import gaussian_kde
 
+from .files import atomic_output
 from .gaussian import region_probability
+
+
+def save_figure(fig, path: str | os.PathLike, **options) -> None:
+    """``fig.savefig`` through a temporary file renamed over ``path``: never written through a link, a hard link's
+    other name keeps its file, and a failed write leaves the old plot."""
+    with atomic_output(Path(path)) as tmp:
+        fig.savefig(tmp, **options)
 
 
 def plot_scene(
@@ -47,7 +56,7 @@ def plot_scene(
     ax.set_title(textwrap.fill(title, 70), fontsize=10)  # a model name and its scores: wrapped, not cut off
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_figure(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -82,5 +91,5 @@ def reliability_plot(curves: dict[str, dict], pred_len: int, path: str | os.Path
     ax.set_ylim(0, 1)
     ax.set_title(f"{title}\nsolid: 2σ region, dashed: 1σ region", fontsize=10)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_figure(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -26,6 +26,7 @@ from .evaluate import (
     permutation_sensitivity,
     with_calibration,
 )
+from .files import OutputError, check_result_file, write_text_atomic
 from .gaussian import region_probability
 from .model import AttentionalGCNN
 
@@ -643,6 +644,8 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
     protocol is not what its name says, is an error naming it and the section, and the README is left as it was."""
     if not results_dir.is_dir():
         raise ValueError(f"{results_dir} is not a folder of results (--results)")
+    if readme.is_symlink():  # rewritten in place, its target would be: refuse, as every other output
+        raise OutputError(f"{readme} is a symbolic link; refusing to write through it (pass its target as --readme)")
     from .benchmarks.latency import format_benchmark
     from .benchmarks.scaling import format_allocator_comparison, format_scaling
     from .benchmarks.training import format_training_arithmetic
@@ -706,6 +709,10 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         replace("labelling-image-branch", format_section(_read_results(branch)))
     else:
         skipped.append(f"section 'labelling-image-branch' left as it was: {branch.as_posix()} missing")
+    plots = [p for p in (results_dir / "on_vehicle.png", results_dir / "on_vehicle_eth_ucy.png",
+                         results_dir / "eth_ucy_calibration.png") if p.with_name(PLOT_SOURCES[p.name]).exists()]
+    for plot in plots:  # a plot replaces an earlier plot only, and never through a link: checked before any write
+        check_result_file(plot, "png")
     for experiment in (results_dir / "on_vehicle.json", results_dir / "on_vehicle_eth_ucy.json"):
         if experiment.exists():
             plot_reliability(_read_results(experiment), experiment.with_suffix(".png"))
@@ -716,8 +723,13 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         reliability_plot(calibration_curves(results, PLOTTED), results["protocol"]["pred_len"],
                          results_dir / "eth_ucy_calibration.png",
                          "ETH/UCY test, five-split average (grey: nominal)", step_label="prediction step (0.4 s)")
-    readme.write_text(text)
+    if text != readme.read_text():  # atomically, and only when a section changed
+        write_text_atomic(readme, text)
     return updated, skipped
+
+
+PLOT_SOURCES = {"on_vehicle.png": "on_vehicle.json", "on_vehicle_eth_ucy.png": "on_vehicle_eth_ucy.json",
+                "eth_ucy_calibration.png": "eth_ucy.json"}  # the plots agcnn report draws, and what each is drawn from
 
 
 # --- the on-vehicle experiment (onvehicle.run_experiment) ------------------------------------------

@@ -122,6 +122,8 @@ def plot_latency(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ..plot import save_figure
+
     fig, ax = plt.subplots(figsize=(5, 3.4))
     for graph, backend in sorted({(r["graph"], r["backend"]) for r in results["rows"]}):
         rows = [r for r in results["rows"] if (r["graph"], r["backend"]) == (graph, backend)]
@@ -135,7 +137,7 @@ def plot_latency(results: dict, path: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
 
 
