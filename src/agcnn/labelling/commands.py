@@ -106,8 +106,9 @@ def cmd_label(args: argparse.Namespace) -> None:
             report = train(logs, temporary, config, epochs=args.epochs, seed=args.seed, held_out=args.held_out)
         print(json.dumps(report, indent=1))
         print(f"wrote {args.out}")
-        if args.ship:
-            shutil.copyfile(args.out, SHIPPED)
+        if args.ship:  # atomically, and never through a link at the shipped path
+            with atomic_output(SHIPPED) as staged:
+                shutil.copyfile(args.out, staged)
             print(f"installed as {SHIPPED}")
         return
     if args.log[0] == "evaluate-image-branch":
