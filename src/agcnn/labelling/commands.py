@@ -107,8 +107,8 @@ def cmd_label(args: argparse.Namespace) -> None:
         print(json.dumps(report, indent=1))
         print(f"wrote {args.out}")
         if args.ship:  # atomically, and never through a link at the shipped path
-            with atomic_output(SHIPPED) as staged:
-                shutil.copyfile(args.out, staged)
+            with atomic_output(SHIPPED) as installing:
+                shutil.copyfile(args.out, installing)
             print(f"installed as {SHIPPED}")
         return
     if args.log[0] == "evaluate-image-branch":
