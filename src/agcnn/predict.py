@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from .checkpoint import resolve_checkpoint
-from .data import DataError, FrameWarning, read_trajectory_file
+from .data import DataError, FrameWarning, id_rounding, read_trajectory_file
 from .files import OutputError, atomic_output, check_outputs
 from .metrics import ade_fde
 from .plot import plot_scene
@@ -81,8 +81,7 @@ def select_window(data: np.ndarray, obs_len: int, pred_len: int, start_frame: fl
     observed_frames = frames[begin : begin + obs_len]
     gaps = np.diff(observed_frames)
     step = float(np.median(gaps)) if len(gaps) else 1.0  # the observed window's own step, not the file's
-    # rounding of the frame ids themselves is no gap: Unix-time frames at 1.7e9 s are 2.4e-7 s apart in float64
-    rounding = 8 * float(np.spacing(np.abs(observed_frames).max()))
+    rounding = id_rounding(observed_frames)  # the ids' own rounding is no gap (Unix-time frames at 1.7e9 s)
     if len(gaps) and not np.allclose(gaps, step, rtol=1e-6, atol=rounding):
         warnings.warn(FrameWarning(
             f"{source}: the observed frames {number_text(observed_frames[0])}..{number_text(observed_frames[-1])} are "
