@@ -68,6 +68,14 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> None:
         torch.save(obj, tmp)
 
 
+def written_by_torch_save(path: Path) -> bool:
+    """Whether the file at ``path`` has the form ``torch.save`` writes: its zip archive, or a pickle of protocol 2
+    or later (its first byte); what it holds is not read."""
+    with open(path, "rb") as file:
+        start = file.read(1)
+    return start == PICKLE_START or zipfile.is_zipfile(path)
+
+
 def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
     """The checkpoint dict at ``path``, read with ``torch.load(weights_only=True)``.
 
@@ -77,9 +85,7 @@ def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    with open(path, "rb") as file:
-        start = file.read(1)
-    if start != PICKLE_START and not zipfile.is_zipfile(path):  # an ONNX file, a text file: not unsafe, just not ours
+    if not written_by_torch_save(path):  # an ONNX file, a text file: not unsafe, just not ours
         raise CheckpointError(f"{path}: not a readable checkpoint (not written by torch.save: neither its zip "
                               "archive nor a pickle of protocol 2 or later)")
     try:

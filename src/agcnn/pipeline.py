@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import zipfile
 from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
@@ -13,12 +12,12 @@ from typing import Any
 from . import distributed
 from .checkpoint import (
     ETH_UCY_TIME_STEP,
-    PICKLE_START,
     PRETRAINED_DIR,
     CheckpointError,
     load_checkpoint,
     read_checkpoint,
     save_atomic,
+    written_by_torch_save,
 )
 from .data import load_split
 from .evaluate import (
@@ -123,8 +122,7 @@ def check_run_folder(run_dir: Path) -> None:
             if path.is_symlink() or not path.is_file():
                 raise OutputError(f"{path} is a symbolic link or not a file; refusing to replace it (choose another --out)")
             if path.suffix == ".pt":
-                with open(path, "rb") as file:
-                    ours = file.read(1) == PICKLE_START or zipfile.is_zipfile(path)
+                ours = written_by_torch_save(path)
             else:
                 try:
                     first = path.read_text(encoding="utf-8").split("\n", 1)[0]
