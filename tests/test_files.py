@@ -474,6 +474,14 @@ def test_a_run_folder_that_is_a_link_or_holds_the_users_files_is_refused_before_
     with pytest.raises(OutputError, match=r"final\.pt is not a file agcnn train wrote"):
         train_and_ship(data_root, "zara1", epochs=1, out_dir=tmp_path / "runs", limit_scenes=20)
     assert (precious / "final.pt").read_text() == "my notes"  # before: replaced by a checkpoint
+    from agcnn.train import TrainConfig, train  # the Python API too: --no-resume removes last.pt and log.jsonl
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "log.jsonl").write_text("my lab journal\n")
+    with pytest.raises(OutputError, match=r"log\.jsonl is not a file agcnn train wrote"):
+        train(TrainConfig(split="zara1", epochs=1, limit_scenes=20), data_root, tmp_path / "mine", resume=False,
+              progress=False)
+    assert (tmp_path / "mine" / "log.jsonl").read_text() == "my lab journal\n"
 
 
 def test_a_results_file_inside_the_data_and_a_linked_checkpoint_upgrade_are_refused(tmp_path, capsys, data_root):

@@ -17,7 +17,6 @@ from .checkpoint import (
     load_checkpoint,
     read_checkpoint,
     save_atomic,
-    written_by_torch_save,
 )
 from .data import load_split
 from .evaluate import (
@@ -30,7 +29,7 @@ from .evaluate import (
 )
 from .files import OutputError, atomic_output, run_lock
 from .model import ModelConfig
-from .train import TrainConfig, train
+from .train import TrainConfig, check_run_folder, train
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "agcnn": {},
@@ -110,30 +109,6 @@ def _logged_seconds(runs: list[Path]) -> float:
 RUN_FILES = ("final.pt", "*/best.pt", "*/last.pt", "*/log.jsonl")  # what a run folder's training writes or removes
 
 
-def check_run_folder(run_dir: Path) -> None:
-    """Refuse, before any training, a run folder that is a symbolic link (its target would be written), or one
-    holding files of the run's names that a training did not write: ``final.pt``, ``best.pt``, ``last.pt`` that are
-    not checkpoints, a ``log.jsonl`` whose first line is not JSON (a user's folder named as ``--out``)."""
-    for folder in (run_dir, *run_dir.glob("*")):
-        if folder.is_symlink():
-            raise OutputError(f"{folder} is a symbolic link; refusing to train into it (choose another --out)")
-    for pattern in RUN_FILES:
-        for path in run_dir.glob(pattern):
-            if path.is_symlink() or not path.is_file():
-                raise OutputError(f"{path} is a symbolic link or not a file; refusing to replace it (choose another --out)")
-            if path.suffix == ".pt":
-                ours = written_by_torch_save(path)
-            else:
-                try:
-                    first = path.read_text(encoding="utf-8").split("\n", 1)[0]
-                    ours = not first or isinstance(json.loads(first), dict)
-                except (OSError, UnicodeDecodeError, ValueError):
-                    ours = False
-            if not ours:
-                raise OutputError(f"{path} is not a file agcnn train wrote (not a checkpoint / not its JSON log); "
-                                  "refusing to replace it (choose another --out)")
-
-
 def train_and_ship(
     root: Path,
     split: str,
@@ -172,7 +147,7 @@ def train_and_ship(
                          limit_scenes=limit_scenes, augment=augment, augment_scale=augment_scale,
                          augment_noise=augment_noise, nll_on=nll_on,
                          min_peds=min_peds, **recipe)
-    check_run_folder(run_dir)
+    check_run_folder(run_dir, RUN_FILES)
     # the test part is read before any training: a missing or too short one would otherwise fail after every epoch
     test_set = load_split(root, split, "test", config.model.obs_len, config.model.pred_len, min_peds)
     # one training of this run folder at a time, its fits, test and final.pt included (rank 0 alone writes)

@@ -24,9 +24,9 @@ from .batching import (
     validation_metrics,
     with_graph,
 )
-from .checkpoint import read_checkpoint, save_atomic
+from .checkpoint import read_checkpoint, save_atomic, written_by_torch_save
 from .data import SceneSet, load_split
-from .files import run_lock, write_text_atomic
+from .files import OutputError, run_lock, write_text_atomic
 from .losses import (
     NonFiniteLossError,
     cde_loss,
@@ -207,6 +207,30 @@ def _subset(scenes: SceneSet, count: int | None) -> SceneSet:
     )
 
 
+def check_run_folder(folder: Path, names: tuple[str, ...]) -> None:
+    """Refuse, before any training, a run folder that is (or holds) a symbolic link, its target would be written, or
+    one holding files of the run's ``names`` (glob patterns) that a training did not write: ``.pt`` files that are not
+    checkpoints, a ``log.jsonl`` whose first line is not JSON (a user's folder named as ``--out``)."""
+    for entry in (folder, *folder.glob("*")):
+        if entry.is_symlink():
+            raise OutputError(f"{entry} is a symbolic link; refusing to train into it (choose another --out)")
+    for pattern in names:
+        for path in folder.glob(pattern):
+            if path.is_symlink() or not path.is_file():
+                raise OutputError(f"{path} is a symbolic link or not a file; refusing to replace it (choose another --out)")
+            if path.suffix == ".pt":
+                ours = written_by_torch_save(path)
+            else:
+                try:
+                    first = path.read_text(encoding="utf-8").split("\n", 1)[0]
+                    ours = not first or isinstance(json.loads(first), dict)
+                except (OSError, UnicodeDecodeError, ValueError):
+                    ours = False
+            if not ours:
+                raise OutputError(f"{path} is not a file agcnn train wrote (not a checkpoint / not its JSON log); "
+                                  "refusing to replace it (choose another --out)")
+
+
 def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resume: bool = True, progress: bool = True,
           label: str | None = None) -> Path:
     """Train one model; writes ``last.pt`` (resumable), ``best.pt`` and ``log.jsonl`` into ``out_dir``.
@@ -238,6 +262,7 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
     # however small, and a batch's few crowded scenes would pad the rest to their width
     val_batches = [b.to(context.device) for b in
                    PreparedScenes(val_set, kernel, normalisation).fixed(batch_size=1024, slots=2048)]
+    check_run_folder(out_dir, ("best.pt", "last.pt", "log.jsonl"))  # train replaces them, --no-resume removes two
     out_dir.mkdir(parents=True, exist_ok=True)  # once the data has loaded: a failed load leaves no empty run folder
     prepare_seconds = time.perf_counter() - prepare_start
 
