@@ -517,6 +517,9 @@ def test_easy_mistakes_name_the_command_and_what_the_path_is(tmp_path, capsys):
     with pytest.raises(SystemExit):  # a mistyped flag: before, "agcnn: error: ... (see agcnn --help)"
         main(["train", "--epocs", "2"])
     assert "agcnn train: error: unrecognized arguments: --epocs 2 (see agcnn train --help)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # before the command it is agcnn's own flag
+        main(["--bogus", "info"])
+    assert "agcnn: error: unrecognized arguments: --bogus (see agcnn --help)" in capsys.readouterr().err
     run = tmp_path / "zara1-probabilistic"
     run.mkdir()
     shutil.copy(resolve_checkpoint("zara1-probabilistic"), run / "final.pt")

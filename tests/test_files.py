@@ -482,6 +482,10 @@ def test_a_run_folder_that_is_a_link_or_holds_the_users_files_is_refused_before_
         train(TrainConfig(split="zara1", epochs=1, limit_scenes=20), data_root, tmp_path / "mine", resume=False,
               progress=False)
     assert (tmp_path / "mine" / "log.jsonl").read_text() == "my lab journal\n"
+    (tmp_path / "killed").mkdir()  # a run killed while writing its first log line is still resumed, not refused
+    (tmp_path / "killed" / "log.jsonl").write_text('{"epoch": 0, "train_loss": 1.2, "val_ad')
+    train(TrainConfig(split="zara1", epochs=1, limit_scenes=20), data_root, tmp_path / "killed", progress=False)
+    assert json.loads((tmp_path / "killed" / "log.jsonl").read_text().splitlines()[0])["epoch"] == 0
 
 
 def test_a_results_file_inside_the_data_and_a_linked_checkpoint_upgrade_are_refused(tmp_path, capsys, data_root):
@@ -492,6 +496,8 @@ def test_a_results_file_inside_the_data_and_a_linked_checkpoint_upgrade_are_refu
     summary.write_text('{"files": []}')  # a dataset's manifest: JSON, but not a result
     assert main(["experiment", "on-vehicle", "--data", str(tmp_path / "data"), "--json", str(summary)]) == 2
     assert "lies inside --data" in capsys.readouterr().err and summary.read_text() == '{"files": []}'
+    assert main(["evaluate", "--data", "", "--json", str(tmp_path / "out.json")]) == 2  # an empty AGCNN_DATA is no path,
+    assert "no data path" in capsys.readouterr().err  # not the current folder holding every relative --json
     link = tmp_path / "current.pt"
     link.symlink_to(PRETRAINED_DIR / "zara1-probabilistic.pt")
     assert main(["upgrade-checkpoint", str(link)]) == 2

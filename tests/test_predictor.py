@@ -121,6 +121,8 @@ def test_float32_world_coordinates_are_refused_and_local_ones_taken():
         predictor.update(0.0, {1: torch.tensor([True, False]), 2: (1.5, 2.5)})
     with pytest.raises(RoundedInputError, match="came as float32"):  # one track a float32 tensor, 0.2 m off
         predictor.update(0.0, {1: torch.tensor([500123.37, 5400321.71], dtype=torch.float32), 2: (500123.37, 5.4e6)})
+    with pytest.raises(InputError, match="histories is not an array of numbers"):  # before: a bare TypeError
+        predictor.predict([torch.from_numpy(walk[0]).to(torch.bfloat16)])
     nested = walk[0].tolist()
     nested[3][0] = True  # numpy would read 1.0
     with pytest.raises(InputError, match="histories must hold real numbers, got a bool"):

@@ -870,9 +870,13 @@ RESULT_FLAGS = ("json", "scaling", "sparse_accuracy", "training")  # the options
 
 
 def main(argv: list[str] | None = None) -> int:
-    args, unknown = build_parser().parse_known_args(argv)
-    if unknown:  # named by the command that does not take them, with its own --help (not the top level's)
-        args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the command that does not take them, with its own --help; before the command: agcnn's
+        given = list(sys.argv[1:] if argv is None else argv)
+        before = given[: given.index(args.command)] if args.command in given else []
+        (parser if any(flag in before for flag in unknown) else args.command_parser).error(
+            f"unrecognized arguments: {' '.join(unknown)}")
 
     uneven = 0  # files whose frame ids have holes: the standard ETH/UCY ones have dozens
 
@@ -887,7 +891,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agcnn {args.command}: warning: {message}", file=sys.stderr)
 
     try:
-        data = Path(args.data) if isinstance(getattr(args, "data", None), str) else None
+        data = Path(args.data).expanduser() if getattr(args, "data", None) else None  # empty: no data path given
         for flag in RESULT_FLAGS:  # before any work: a result never replaces another kind of file
             if getattr(args, flag, None):
                 result = Path(getattr(args, flag))

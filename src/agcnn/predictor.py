@@ -115,7 +115,10 @@ def _check_numbers(value: list | tuple, what: str) -> None:
         if kind in SEQUENCES:
             _check_numbers(item, what)
         elif kind is np.ndarray or isinstance(item, (np.floating, torch.Tensor)):
-            item = item.detach().cpu().numpy() if isinstance(item, torch.Tensor) else np.asarray(item)
+            try:
+                item = item.detach().cpu().numpy() if isinstance(item, torch.Tensor) else np.asarray(item)
+            except (TypeError, RuntimeError) as error:  # a bfloat16 or complex-only tensor numpy cannot hold
+                raise InputError(f"{what} is not an array of numbers: {error}") from None
             if item.dtype.kind == "b":
                 raise InputError(f"{what} must hold real numbers, got a bool in {value!r}")
             _check_rounding(item, what)

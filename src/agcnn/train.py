@@ -222,8 +222,10 @@ def check_run_folder(folder: Path, names: tuple[str, ...]) -> None:
                 ours = written_by_torch_save(path)
             else:
                 try:
-                    first = path.read_text(encoding="utf-8").split("\n", 1)[0]
-                    ours = not first or isinstance(json.loads(first), dict)
+                    first, complete, _ = path.read_text(encoding="utf-8").partition("\n")
+                    # a first line cut short by a kill is one resume drops: still this run's log
+                    ours = not first or (first.startswith('{"epoch"') if not complete
+                                         else isinstance(json.loads(first), dict))
                 except (OSError, UnicodeDecodeError, ValueError):
                     ours = False
             if not ours:
