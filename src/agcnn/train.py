@@ -297,8 +297,8 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             generator.set_state(state["generator"])
             if "torch_rng" in state:  # dropout draws from torch's own stream: it continues where it stopped
                 torch.set_rng_state(state["torch_rng"])
-            if "cuda_rng" in state and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all(list(state["cuda_rng"]))
+            if "cuda_rng" in state and context.device.type == "cuda":  # this rank's own GPU only
+                torch.cuda.set_rng_state(state["cuda_rng"], context.device)
             start_epoch, best = state["epoch"] + 1, state["best"]
             if log_path.exists() and context.is_main:  # a run stopped between its log line and last.pt logged an
                 kept = [line for line in log_path.read_text(encoding="utf-8").splitlines()  # epoch it redoes now
@@ -345,8 +345,8 @@ def train(config: TrainConfig, data_root: str | Path, out_dir: str | Path, resum
             with open(log_path, "a", encoding="utf-8") as log:
                 log.write(json.dumps(record) + "\n")
             rng = {"torch_rng": torch.get_rng_state()}
-            if torch.cuda.is_available():
-                rng["cuda_rng"] = torch.stack(torch.cuda.get_rng_state_all())
+            if context.device.type == "cuda":  # the GPU this rank trains on (every device's would open each one)
+                rng["cuda_rng"] = torch.cuda.get_rng_state(context.device)
             save_atomic({**base, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                          "generator": generator.get_state(), "epoch": epoch, "best": best, **rng}, last_path)
             bar.set_postfix(loss=f"{record['train_loss']:.3f}", val=f"{val['score']:.3f}", best=best["epoch"])
