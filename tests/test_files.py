@@ -502,3 +502,16 @@ def test_a_results_file_inside_the_data_and_a_linked_checkpoint_upgrade_are_refu
     link.symlink_to(PRETRAINED_DIR / "zara1-probabilistic.pt")
     assert main(["upgrade-checkpoint", str(link)]) == 2
     assert "is a symbolic link; upgrade its target" in capsys.readouterr().err
+
+
+def test_force_replaces_a_checkpoint_only_with_a_checkpoint(tmp_path, capsys):
+    from agcnn.checkpoint import PRETRAINED_DIR
+
+    trained = tmp_path / "model.pt"
+    shutil.copy(PRETRAINED_DIR / "zara1-deterministic.pt", trained)
+    before = trained.read_bytes()
+    assert main(["export", "--model", "zara1-deterministic", "--out", str(trained), "--force"]) == 2
+    assert "holds a checkpoint" in capsys.readouterr().err and trained.read_bytes() == before  # before: ONNX over it
+    onnx = tmp_path / "model.onnx"
+    assert main(["export", "--model", "zara1-deterministic", "--out", str(onnx)]) == 0
+    assert main(["export", "--model", "zara1-deterministic", "--out", str(onnx), "--force"]) == 0  # ONNX over ONNX

@@ -17,14 +17,13 @@ import os
 import pickle
 import re
 import warnings
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from .files import atomic_output
+from .files import atomic_output, written_by_torch_save
 from .model import AttentionalGCNN, ModelConfig
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -39,7 +38,6 @@ DEFAULT_MODEL = f"zara1-{DEFAULT_KIND}"
 ETH_UCY_TIME_STEP = 0.4  # seconds between the frames of the ETH/UCY splits (2.5 Hz)
 DIGEST_KEY = "weights_sha256"
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
-PICKLE_START = b"\x80"  # the PROTO opcode that opens a pickle (protocol 2 or later): torch.save's old format
 
 
 class CheckpointError(ValueError):
@@ -66,14 +64,6 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> None:
         obj = {**obj, DIGEST_KEY: weights_digest(obj["model"])}
     with atomic_output(path) as tmp:
         torch.save(obj, tmp)
-
-
-def written_by_torch_save(path: Path) -> bool:
-    """Whether the file at ``path`` has the form ``torch.save`` writes: its zip archive, or a pickle of protocol 2
-    or later (its first byte); what it holds is not read."""
-    with open(path, "rb") as file:
-        start = file.read(1)
-    return start == PICKLE_START or zipfile.is_zipfile(path)
 
 
 def read_checkpoint(path: str | os.PathLike, verify: bool = True) -> dict:

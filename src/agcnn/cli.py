@@ -207,7 +207,7 @@ def _fit_checkpoints(args: argparse.Namespace, accepts: Callable[[ModelConfig], 
             if source.is_symlink():
                 raise OutputError(f"{source} is a symbolic link; refusing to write through it")
     else:
-        check_outputs(outs, sources, force=args.force)
+        check_outputs(outs, sources, force=args.force, checkpoints=outs)
     if args.json and any(Path(args.json).resolve() == out.resolve() for out in outs):
         raise OutputError(f"--json {args.json} is one of the fitted checkpoints this command writes")
     loaded = [load_checkpoint(source) for source in sources]  # every file and its data checked before any fit

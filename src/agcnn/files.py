@@ -10,6 +10,7 @@ import os
 import shutil
 import stat
 import tempfile
+import zipfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -26,10 +27,25 @@ def _same(a: Path, b: Path) -> bool:
         return False
 
 
-def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: bool = False) -> None:
+PICKLE_START = b"\x80"  # the PROTO opcode that opens a pickle (protocol 2 or later): torch.save's old format
+
+
+def written_by_torch_save(path: Path) -> bool:
+    """Whether the file at ``path`` has the form ``torch.save`` writes: its zip archive, or a pickle of protocol 2
+    or later (its first byte); what it holds is not read."""
+    with open(path, "rb") as file:
+        start = file.read(1)
+    return start == PICKLE_START or zipfile.is_zipfile(path)
+
+
+def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: bool = False,
+                  checkpoints: Iterable[Path] = ()) -> None:
     """Refuse, before anything is written, any output that is a symlink, a folder, an input or inside an input
-    folder, or another output of the same command, or exists (unless ``force``)."""
+    folder, or another output of the same command, or exists (unless ``force``). Even with ``force``, a checkpoint
+    (or another zip or pickle) is replaced only by an output listed in ``checkpoints``, one that writes a checkpoint
+    (``export --out model.pt --force`` had written ONNX over a trained model)."""
     inputs = list(inputs)
+    writes_checkpoint = {path.resolve() for path in checkpoints}
     seen: dict[Path, Path] = {}  # resolved → as given
     for path in paths:
         if path.is_symlink():
@@ -47,6 +63,9 @@ def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: boo
         seen[path.resolve()] = path
         if path.exists() and not force:
             raise OutputError(f"{path} exists; pass --force to overwrite it")
+        if path.exists() and path.resolve() not in writes_checkpoint and written_by_torch_save(path):
+            raise OutputError(f"{path} holds a checkpoint (torch.save's zip or pickle) and this output is another kind "
+                              "of file; refusing to replace it even with --force (choose another path)")
 
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

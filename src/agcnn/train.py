@@ -24,9 +24,9 @@ from .batching import (
     validation_metrics,
     with_graph,
 )
-from .checkpoint import read_checkpoint, save_atomic, written_by_torch_save
+from .checkpoint import read_checkpoint, save_atomic
 from .data import SceneSet, load_split
-from .files import OutputError, run_lock, write_text_atomic
+from .files import OutputError, run_lock, write_text_atomic, written_by_torch_save
 from .losses import (
     NonFiniteLossError,
     cde_loss,

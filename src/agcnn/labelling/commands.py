@@ -100,7 +100,7 @@ def cmd_label(args: argparse.Namespace) -> None:
         from .image_branch import first_held_out, train_with_images
 
         first_held_out(logs, args.held_out)  # refuses a split that scores nothing, before any work
-        check_outputs([Path(args.out)], logs, args.force)
+        check_outputs([Path(args.out)], logs, args.force, checkpoints=[Path(args.out)])
         train = train_with_images if args.image_branch else train_from_logs
         with atomic_output(Path(args.out)) as temporary:
             report = train(logs, temporary, config, epochs=args.epochs, seed=args.seed, held_out=args.held_out)
@@ -120,7 +120,8 @@ def cmd_label(args: argparse.Namespace) -> None:
             raise ValueError("evaluate-image-branch takes one folder holding train/ and test/ simulated logs")
         args.json = args.json or "results/labelling_image_branch.json"
         weights = {name: Path(args.out) / f"classifier-{name}.pt" for name in MODELS}
-        check_outputs([*weights.values(), Path(args.json)], [Path(args.log[1])], args.force)
+        check_outputs([*weights.values(), Path(args.json)], [Path(args.log[1])], args.force,
+                      checkpoints=weights.values())
         with ExitStack() as stack:  # every file replaced only once all of them are written
             staged = {name: stack.enter_context(atomic_output(path)) for name, path in weights.items()}
             results = evaluate(Path(args.log[1]), staged, epochs=args.epochs, seed=args.seed)
