@@ -445,3 +445,10 @@ def test_the_vehicles_altitude_under_pitch_does_not_move_the_lidar_search(log, t
     assert ground.counts["lidar_only_clusters"] > 0
     assert high.counts == ground.counts
     assert np.abs(high.rows - ground.rows).max() < 1e-6
+    # the --bag markers stand at the vehicle's height (before: at 0, 300 m below it in RViz)
+    from agcnn.labelling.output import track_markers
+
+    assert high.ground_height == pytest.approx(ground.ground_height + 300.0)
+    _, markers = track_markers(high.rows, high.first_ns, 10.0, high.world_frame, ground=high.ground_height)[0]
+    cylinder = next(m for m in markers.markers if m.ns == "tracks")
+    assert cylinder.pose.position.z == pytest.approx(high.ground_height + 0.9)

@@ -157,7 +157,7 @@ def cmd_label(args: argparse.Namespace) -> None:
             forecasts = forecast_tracks(result.rows, config.rate_hz, args.forecast_model) if args.forecast_model else None
             copy_bag_with_markers(bag, folder / "bag", topics.tracks,
                                   track_markers(result.rows, result.first_ns, config.rate_hz, result.world_frame,
-                                                forecasts=forecasts))
+                                                forecasts=forecasts, ground=result.ground_height))
     print(f"wrote {out}: {summary['counts']['tracks']} tracks, {summary['counts']['track_points']} points, "
           f"{summary['counts']['rejected']} rejected detections, {summary['sweeps_per_cpu_second']:.1f} sweeps per CPU second")
     for warning in loss_warnings(summary["counts"], len(topics.cameras)):

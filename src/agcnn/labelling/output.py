@@ -112,16 +112,18 @@ def write_result(folder: Path, log: str, result: LabelResult, rate_hz: float, na
 # --- tracks (and forecasts) in a copy of the bag -----------------------------------------------------
 
 def _marker(stamp: int, frame_id: str, ns: str, marker_id: int, kind: int, points: np.ndarray,
-            colour: tuple[float, float, float, float], scale: float, lifetime_ns: int, text: str = "") -> object:
+            colour: tuple[float, float, float, float], scale: float, lifetime_ns: int, text: str = "",
+            ground: float = 0.0) -> object:
     m = rosio.msg
     centre = points[-1] if kind != 4 else np.zeros(2)  # 4: LINE_STRIP, whose points carry the positions
     sec, nanosec = divmod(lifetime_ns, 1_000_000_000)
     return m("visualization_msgs/msg/Marker", header=rosio.header(stamp, frame_id), ns=ns, id=marker_id, type=kind,
-             action=0, pose=rosio.pose(float(centre[0]), float(centre[1]), 0.9 if kind == 3 else 0.0, 0.0),
+             action=0, pose=rosio.pose(float(centre[0]), float(centre[1]), ground + 0.9 if kind == 3 else ground, 0.0),
              scale=m("geometry_msgs/msg/Vector3", x=scale, y=scale, z=1.8 if kind == 3 else scale),
              color=m("std_msgs/msg/ColorRGBA", r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
              lifetime=m("builtin_interfaces/msg/Duration", sec=sec, nanosec=nanosec), frame_locked=False,
              points=[m("geometry_msgs/msg/Point", x=float(x), y=float(y), z=0.05) for x, y in points] if kind == 4 else [],
+             # a line's points are relative to its pose, which stands at the ground height
              colors=[], texture_resource="",
              texture=m("sensor_msgs/msg/CompressedImage", header=rosio.header(stamp, frame_id), format="",
                        data=np.zeros(0, np.uint8)),
@@ -131,9 +133,11 @@ def _marker(stamp: int, frame_id: str, ns: str, marker_id: int, kind: int, point
 
 
 def track_markers(rows: np.ndarray, first_ns: int, rate_hz: float, frame_id: str = "map", history: int = 20,
-                  forecasts: dict[int, dict[int, np.ndarray]] | None = None) -> list[tuple[int, object]]:
+                  forecasts: dict[int, dict[int, np.ndarray]] | None = None,
+                  ground: float = 0.0) -> list[tuple[int, object]]:
     """(time, MarkerArray) per frame: a cylinder per track, its last ``history`` positions as a line and,
-    where given, the forecast path of the track (``forecasts[frame][track]`` (T, 2))."""
+    where given, the forecast path of the track (``forecasts[frame][track]`` (T, 2)), standing at ``ground``
+    (the height of the ground in ``frame_id``: a GNSS odometry's altitude)."""
     step = round(1e9 / rate_hz)
     out = []
     # rows by (track, frame) once: a track's last ``history`` positions are then one slice (no scan per frame)
@@ -150,13 +154,15 @@ def track_markers(rows: np.ndarray, first_ns: int, rate_hz: float, frame_id: str
         for row in group:
             track, path = int(tracks[row]), ordered[starts[row]: row + 1, 2:4]
             hue = ((track * 0.618) % 1.0, 0.6, 1.0 - (track * 0.618) % 1.0, 0.9)
-            markers.append(_marker(stamp, frame_id, "tracks", int(track), 3, path, hue, 0.5, 2 * step, str(track)))
+            markers.append(_marker(stamp, frame_id, "tracks", int(track), 3, path, hue, 0.5, 2 * step, str(track),
+                                   ground))
             if len(path) > 1:
-                markers.append(_marker(stamp, frame_id, "history", int(track), 4, path, hue, 0.05, 2 * step))
+                markers.append(_marker(stamp, frame_id, "history", int(track), 4, path, hue, 0.05, 2 * step,
+                                       ground=ground))
             if forecasts is not None and track in forecasts.get(int(frame), {}):
                 future = np.vstack([path[-1:], forecasts[int(frame)][int(track)]])
                 markers.append(_marker(stamp, frame_id, "forecast", int(track), 4, future, (1.0, 0.2, 0.2, 0.9),
-                                       0.08, 2 * step))
+                                       0.08, 2 * step, ground=ground))
         out.append((stamp, rosio.msg("visualization_msgs/msg/MarkerArray", markers=markers)))
     return out
 

@@ -88,6 +88,7 @@ class LabelResult:
     voxels: torch.Tensor | None = None  # (D, 1, G, G, G) with keep_voxels (classifier training)
     patches: np.ndarray | None = None  # (D, 3, H, W) uint8 RGB with keep_patches (classifier training)
     world_frame: str = "map"  # the odometry's frame_id: the frame of the labels' positions (and of track markers)
+    ground_height: float = 0.0  # the vehicle's median height in that frame (a GNSS altitude): where markers stand
 
 
 @dataclass
@@ -360,7 +361,8 @@ class Labeller:
         counts.update({f"rejected_{k}": v for k, v in sorted(reasons.items())})
         return LabelResult(rows, detections, self.rejected, self.first_ns or 0, self.last_ns or 0, counts, seconds,
                            cpu_seconds, torch.cat(self.voxels) if self.voxels else None,
-                           np.concatenate(self.patches) if self.patches else None, self.inputs.world_frame)
+                           np.concatenate(self.patches) if self.patches else None, self.inputs.world_frame,
+                           float(np.median(self.inputs.poses.positions[:, 2])))
 
 
 def label_bag(bag: str | Path, topics: Topics | None = None, config: LabelConfig | None = None,
