@@ -709,10 +709,9 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         replace("labelling-image-branch", format_section(_read_results(branch)))
     else:
         skipped.append(f"section 'labelling-image-branch' left as it was: {branch.as_posix()} missing")
-    plots = [p for p in (results_dir / "on_vehicle.png", results_dir / "on_vehicle_eth_ucy.png",
-                         results_dir / "eth_ucy_calibration.png") if p.with_name(PLOT_SOURCES[p.name]).exists()]
-    for plot in plots:  # a plot replaces an earlier plot only, and never through a link: checked before any write
-        check_result_file(plot, "png")
+    for plot, source in PLOT_SOURCES.items():  # a plot replaces an earlier plot only, never through a link: checked
+        if (results_dir / source).exists():  # before any is drawn
+            check_result_file(results_dir / plot, "png")
     for experiment in (results_dir / "on_vehicle.json", results_dir / "on_vehicle_eth_ucy.json"):
         if experiment.exists():
             plot_reliability(_read_results(experiment), experiment.with_suffix(".png"))
@@ -723,7 +722,7 @@ def update_readme(readme: Path, results_dir: Path) -> tuple[list[str], list[str]
         reliability_plot(calibration_curves(results, PLOTTED), results["protocol"]["pred_len"],
                          results_dir / "eth_ucy_calibration.png",
                          "ETH/UCY test, five-split average (grey: nominal)", step_label="prediction step (0.4 s)")
-    if text != readme.read_text():  # atomically, and only when a section changed
+    if updated:  # atomically, and only when a section changed
         write_text_atomic(readme, text)
     return updated, skipped
 
