@@ -34,6 +34,7 @@ from .vehicle import (
     citr_clip,
     resample,
     synthetic_platform,
+    track_walks,
     vehicle_view,
 )
 
@@ -93,7 +94,7 @@ def _full_rows(positions: np.ndarray, ped_ids: np.ndarray) -> tuple[np.ndarray, 
     in the annotation where nobody else is present (2.5 m in one "0.1 s" step). And each row's walk (ped id)."""
     rows, _, owners = build_tracks(positions, ~np.isnan(positions[..., 0]), max_gap=0)
     rows = rows[np.lexsort((rows[:, 1], rows[:, 0]))] if len(rows) else rows
-    return rows, ped_ids[owners[rows[:, 1].astype(np.int64) - 1]] if len(rows) else np.zeros(0)
+    return rows, track_walks(rows, owners, ped_ids)
 
 
 def _write_clip(out: Path, name: str, clip: str, view: VehicleView, full: tuple[np.ndarray, np.ndarray],

@@ -200,6 +200,11 @@ def build_tracks(positions: np.ndarray, visible: np.ndarray, max_gap: int, first
     return (np.concatenate(rows) if rows else np.zeros((0, 4))), interpolated, np.asarray(owners, dtype=np.int64)
 
 
+def track_walks(rows: np.ndarray, owners: np.ndarray, ped_ids: np.ndarray) -> np.ndarray:
+    """The pedestrian id (R,) of each row of ``build_tracks``: its track's owner's id."""
+    return ped_ids[owners[rows[:, 1].astype(np.int64) - 1]] if len(rows) else np.zeros(0)
+
+
 def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform, config: SensorConfig,
                  seed: int = 0) -> VehicleView:
     """Apply the sensor model to (F, P, 2) positions (NaN where absent) seen from ``platform``."""
@@ -209,7 +214,7 @@ def vehicle_view(positions: np.ndarray, ped_ids: np.ndarray, platform: Platform,
     rows, interpolated, owners = build_tracks(noisy, reason == 0, config.max_gap)
     present = reason >= 0
     summary = {name: float((reason == i).sum() / max(present.sum(), 1)) for i, name in enumerate(HIDDEN_REASONS)}
-    walks = ped_ids[owners[rows[:, 1].astype(np.int64) - 1]] if len(rows) else np.zeros(0)
+    walks = track_walks(rows, owners, ped_ids)
     return VehicleView(rows=rows, walks=walks, noisy=noisy, reason=reason, ped_ids=ped_ids,
                        interpolated=interpolated, tracks=len(owners), summary=summary)
 
