@@ -19,7 +19,7 @@ from . import __version__
 from . import data as data_loading
 from .checkpoint import DEFAULT_KIND, DEFAULT_MODEL
 from .data import DATA_ENV, PHASES, SPLITS, FrameWarning, load_split, resolve_data_root
-from .files import OutputError, check_result_file, write_text_atomic
+from .files import OutputError, check_result_file, lies_inside, write_text_atomic
 from .model import ModelConfig
 
 
@@ -896,7 +896,7 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(args, flag, None):
                 result = Path(getattr(args, flag))
                 check_result_file(result)
-                if data is not None and data.is_dir() and result.resolve().is_relative_to(data.resolve()):
+                if data is not None and lies_inside(result, data):
                     raise OutputError(f"--{flag.replace('_', '-')} {result} lies inside --data {data} (a dataset's own "
                                       "files, such as its summary.json, are not results); choose a path outside it")
         if getattr(args, "scaling", None):

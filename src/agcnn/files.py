@@ -54,8 +54,7 @@ def check_outputs(paths: Iterable[Path], inputs: Iterable[Path] = (), force: boo
             raise OutputError(f"{path} is a directory")
         if any(_same(path, source) for source in inputs):
             raise OutputError(f"{path} is an input of this command; choose another output")
-        folder = next((source for source in inputs if source.is_dir() and path.resolve().is_relative_to(source.resolve())),
-                      None)
+        folder = next((source for source in inputs if lies_inside(path, source)), None)
         if folder is not None:  # a log's metadata.yaml, a dataset's index.json
             raise OutputError(f"{path} lies inside the input {folder}; choose an output outside it")
         if path.resolve() in seen:
@@ -192,6 +191,11 @@ def atomic_folder(out: Path, command: str) -> Iterator[Path]:
 def write_text_atomic(path: Path, text: str) -> None:
     with atomic_output(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def lies_inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` lies inside the existing folder ``folder`` (after resolving links)."""
+    return folder.is_dir() and path.resolve().is_relative_to(folder.resolve())
 
 
 def overlaps(a: Path, b: Path) -> bool:
