@@ -515,3 +515,12 @@ def test_force_replaces_a_checkpoint_only_with_a_checkpoint(tmp_path, capsys):
     onnx = tmp_path / "model.onnx"
     assert main(["export", "--model", "zara1-deterministic", "--out", str(onnx)]) == 0
     assert main(["export", "--model", "zara1-deterministic", "--out", str(onnx), "--force"]) == 0  # ONNX over ONNX
+
+
+def test_the_run_lock_removes_only_its_own_file(tmp_path):
+    from agcnn.files import run_lock
+
+    with run_lock(tmp_path / "run"):
+        (tmp_path / "run" / "train.lock").unlink()  # someone's file under the name while the run holds the lock
+        (tmp_path / "run" / "train.lock").write_text("not the lock")
+    assert (tmp_path / "run" / "train.lock").read_text() == "not the lock"

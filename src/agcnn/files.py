@@ -246,7 +246,11 @@ def run_lock(folder: Path) -> Iterator[None]:
         os.write(descriptor, mine)
         yield
     finally:
-        lock.unlink(missing_ok=True)  # still holding it: a waiting process then locks a fresh file
+        try:  # still holding it: a waiting process then locks a fresh file; only our own file, should the name
+            if os.stat(lock, follow_symlinks=False).st_ino == os.fstat(descriptor).st_ino:  # now be another
+                lock.unlink()
+        except FileNotFoundError:
+            pass
         os.close(descriptor)
         if created and not any(folder.iterdir()):  # a run that failed before writing anything leaves no folder
             folder.rmdir()

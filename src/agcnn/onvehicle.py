@@ -359,7 +359,8 @@ def combined_dataset(folders: dict[str, Path], out: Path) -> Path:
     for phase in PHASES:
         folder = out / phase
         folder.mkdir(parents=True, exist_ok=True)
-        foreign = [p for p in folder.iterdir() if not p.is_symlink()]
+        # this experiment's links are named <dataset>--<file>: anything else is someone's, and stays
+        foreign = [p for p in folder.iterdir() if not p.is_symlink() or "--" not in p.name]
         if foreign:
             raise OutputError(f"{folder} holds {foreign[0].name}, which is not a link this experiment made")
         for link in folder.iterdir():
